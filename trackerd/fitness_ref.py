@@ -1,0 +1,127 @@
+"""Pure numpy reference of the tracker's kernels: trapezoid projection, rasterisation and fitness.
+
+Slow and simple on purpose; the Warp kernels in trackerd/kernels are tested against it
+(tests/test_kernels.py). Arithmetic is float32 in the same order as the kernels, so pixel counts
+match exactly (a pixel centre within one float32 ulp of a triangle edge could differ; random poses
+essentially never hit that).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .body import BodyDims, forward_kinematics
+from .camera import Camera
+
+f32 = np.float32
+
+
+def trapezoid_corners(A, B, radii, cam: Camera):
+    """World corners (..., 11, 4, 3) of the cones' trapezoids as seen from ``cam``: A+, A-, B-, B+."""
+    A = np.asarray(A, dtype=np.float64)
+    B = np.asarray(B, dtype=np.float64)
+    C = cam.center
+    M = 0.5 * (A + B)
+    side = np.cross(B - A, M - C)
+    n = np.linalg.norm(side, axis=-1, keepdims=True)
+    side = side / np.maximum(n, 1e-12)
+    r1 = radii[:, 0][..., None]
+    r2 = radii[:, 1][..., None]
+    return np.stack([A + r1 * side, A - r1 * side, B - r2 * side, B + r2 * side], axis=-2)
+
+
+def project_trapezoids(state, body: BodyDims, cameras: list[Camera], min_depth: float = 0.05):
+    """(quads (N, C, 11, 4, 2) pixels, ok (N, C, 11) bool) for poses ``state`` (N, 26)."""
+    fk = forward_kinematics(np.atleast_2d(state), body)
+    quads, oks = [], []
+    for cam in cameras:
+        corners = trapezoid_corners(fk.A, fk.B, fk.radii, cam)
+        uv, z = cam.project(corners, return_depth=True)
+        quads.append(uv)
+        oks.append(np.all(z >= min_depth, axis=-1))
+    return np.stack(quads, axis=1), np.stack(oks, axis=1)
+
+
+def _triangle_spans(tri: np.ndarray, ys: np.ndarray):
+    """[lo, hi] of the triangle (3, 2) on each row y (float32); lo > hi where the row misses it."""
+    lo = np.full(ys.shape, f32(1e30), dtype=f32)
+    hi = np.full(ys.shape, f32(-1e30), dtype=f32)
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        xa, ya = tri[a]
+        xb, yb = tri[b]
+        if ya == yb:
+            on = ys == ya
+            lo = np.where(on, np.minimum(lo, min(xa, xb)), lo)
+            hi = np.where(on, np.maximum(hi, max(xa, xb)), hi)
+            continue
+        inside = (ys >= min(ya, yb)) & (ys <= max(ya, yb))
+        with np.errstate(all="ignore"):
+            x = (xa + (ys - ya) * (xb - xa) / (yb - ya)).astype(f32)
+        lo = np.where(inside, np.minimum(lo, x), lo)
+        hi = np.where(inside, np.maximum(hi, x), hi)
+    return lo, hi
+
+
+def model_mask(quads: np.ndarray, ok: np.ndarray, width: int, height: int):
+    """Rasterise one particle in one camera: (mask HxW bool, outline HxW bool).
+
+    ``quads`` (11, 4, 2), ``ok`` (11,). The outline holds the first and last pixel of every run of
+    covered pixels in a row, where the fitness samples the edge distance map.
+    """
+    q = quads.astype(f32)
+    mask = np.zeros((height, width), dtype=bool)
+    ys = np.arange(height, dtype=f32)
+    cols = np.arange(width)
+    for s in range(q.shape[0]):
+        if not ok[s]:
+            continue
+        qs = q[s]
+        ymin, ymax = qs[:, 1].min(), qs[:, 1].max()
+        active = (ys >= ymin) & (ys <= ymax)
+        for tri in (qs[[0, 1, 2]], qs[[0, 2, 3]]):
+            lo, hi = _triangle_spans(tri, ys)
+            hit = hi >= lo
+            lo_i = np.ceil(np.where(hit, np.maximum(lo, f32(-1.0)), 0)).astype(np.int64)
+            hi_i = np.floor(np.where(hit, np.minimum(hi, f32(width)), -1)).astype(np.int64)
+            lo_i = np.maximum(lo_i, 0)
+            hi_i = np.minimum(hi_i, width - 1)
+            valid = active & hit & (lo_i <= hi_i)
+            mask |= valid[:, None] & (cols[None, :] >= lo_i[:, None]) & (cols[None, :] <= hi_i[:, None])
+    left = mask & ~np.pad(mask, ((0, 0), (1, 0)))[:, :-1]
+    right = mask & ~np.pad(mask, ((0, 0), (0, 1)))[:, 1:]
+    return mask, left | right
+
+
+def rasterize_counts(quads, ok, silhouette, distance):
+    """(model, overlap, outline, distance sum) for one particle in one camera."""
+    h, w = silhouette.shape
+    mask, outline = model_mask(quads, ok, w, h)
+    sil = silhouette != 0
+    return (int(mask.sum()), int((mask & sil).sum()), int(outline.sum()),
+            float(distance.astype(np.float64)[outline].sum()))
+
+
+def camera_fitness(model, overlap, outline, dsum, area, w1, w2):
+    f1 = 0.5 * (overlap / model + overlap / area) if model > 0 and area > 0 else 0.0
+    f2 = max(1.0 - dsum / outline, 0.0) if outline > 0 else 0.0
+    return 1.0 - (f1 ** w1) * (f2 ** w2)
+
+
+def fitness(state, body: BodyDims, cameras: list[Camera], silhouettes, distances, w1=1.0, w2=1.0,
+            valid=None, min_depth: float = 0.05):
+    """Swarm fitness F (N,) = mean over valid cameras of 1 - f1^w1 f2^w2, plus per-camera details."""
+    quads, oks = project_trapezoids(state, body, cameras, min_depth)
+    n, ncam = quads.shape[:2]
+    valid = np.ones(ncam, bool) if valid is None else np.asarray(valid, bool)
+    cam_fit = np.zeros((n, ncam))
+    counts = np.zeros((n, ncam, 3), dtype=np.int64)
+    cam_iou = np.zeros((n, ncam))
+    for c in range(ncam):
+        area = int((silhouettes[c] != 0).sum())
+        for p in range(n):
+            m, o, e, ds = rasterize_counts(quads[p, c], oks[p, c], silhouettes[c], distances[c])
+            counts[p, c] = (m, o, e)
+            cam_fit[p, c] = camera_fitness(m, o, e, ds, area, w1, w2)
+            union = m + area - o
+            cam_iou[p, c] = o / union if union > 0 else 0.0
+    F = cam_fit[:, valid].mean(axis=1) if valid.any() else np.ones(n)
+    return F, cam_fit, counts, cam_iou

@@ -1,0 +1,45 @@
+"""Shared Warp definitions for the PSO kernels: sizes, local vector types, rotations.
+
+Layouts (device arrays, one set per swarm; P particles, C cameras, H x W tracking resolution):
+  x, v, pbest          float32 (P, 26)       particle positions, velocities, personal bests
+  pbest_f              float32 (P,)          personal best fitness (lower is better)
+  cones_a, cones_b     vec3    (P, 11)       cone axis end points (forward kinematics)
+  quads                vec2    (P, C, 11, 4) projected trapezoid corners A+, A-, B-, B+ (pixels)
+  quad_ok              int32   (P, C, 11)    1 where all four corners are in front of the camera
+  pref                 int32   (C, H, W+1)   per-row prefix sums of the silhouette
+  dist                 float32 (C, H, W)     normalised edge distance map in [0, 1]
+"""
+from __future__ import annotations
+
+import warp as wp
+
+wp.config.enable_backward = False
+
+NDOF = 26
+NSEG = 11
+NJOINT = 16
+NTRI = 2 * NSEG
+NCAM_MAX = 16
+
+vec22i = wp.types.vector(length=NTRI, dtype=wp.int32)
+
+
+@wp.func
+def rot_x(a: float) -> wp.mat33:
+    c = wp.cos(a)
+    s = wp.sin(a)
+    return wp.mat33(1.0, 0.0, 0.0, 0.0, c, -s, 0.0, s, c)
+
+
+@wp.func
+def rot_y(a: float) -> wp.mat33:
+    c = wp.cos(a)
+    s = wp.sin(a)
+    return wp.mat33(c, 0.0, s, 0.0, 1.0, 0.0, -s, 0.0, c)
+
+
+@wp.func
+def rot_z(a: float) -> wp.mat33:
+    c = wp.cos(a)
+    s = wp.sin(a)
+    return wp.mat33(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)

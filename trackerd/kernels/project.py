@@ -1,0 +1,201 @@
+"""PSO phase 2: forward kinematics of every particle, and projection of the 11 cones into every camera.
+
+Each truncated cone (axis A-B, radii r1 at A, r2 at B) is drawn as the paper's trapezoid: the plane
+through the axis and the camera centre gives the side direction s = normalise((B - A) x (M - C)),
+M the axis midpoint, C the camera centre; the corners A + r1 s, A - r1 s, B - r2 s, B + r2 s are
+projected through the full camera model (OpenCV distortion). The numpy reference is
+:func:`trackerd.fitness_ref.project_trapezoids` and :func:`trackerd.body.forward_kinematics`.
+"""
+from __future__ import annotations
+
+import warp as wp
+
+from ..body import DIM_FIELDS
+from .common import NJOINT, NSEG, rot_x, rot_y, rot_z
+
+# Indices of body dimensions in the `body` array (trackerd.body.BodyDims.as_vector order).
+_I = {n: i for i, n in enumerate(DIM_FIELDS)}
+B_PELVIS_BELOW = wp.constant(_I["pelvis_below"])
+B_PELVIS_LEN = wp.constant(_I["pelvis_len"])
+B_HIP_HALF = wp.constant(_I["hip_half_width"])
+B_TORSO_LEN = wp.constant(_I["torso_len"])
+B_SHOULDER_HALF = wp.constant(_I["shoulder_half_width"])
+B_SHOULDER_DROP = wp.constant(_I["shoulder_drop"])
+B_HEAD_LEN = wp.constant(_I["head_len"])
+B_UARM = wp.constant(_I["upper_arm_len"])
+B_LARM = wp.constant(_I["lower_arm_len"])
+B_ULEG = wp.constant(_I["upper_leg_len"])
+B_LLEG = wp.constant(_I["lower_leg_len"])
+B_PELVIS_R1 = wp.constant(_I["pelvis_r1"])
+B_TORSO_R1 = wp.constant(_I["torso_r1"])
+B_HEAD_R1 = wp.constant(_I["head_r1"])
+B_UARM_R1 = wp.constant(_I["upper_arm_r1"])
+B_LARM_R1 = wp.constant(_I["lower_arm_r1"])
+B_ULEG_R1 = wp.constant(_I["upper_leg_r1"])
+B_LLEG_R1 = wp.constant(_I["lower_leg_r1"])
+
+
+@wp.func
+def limb_mid(root: wp.vec3, Ru: wp.mat33, length: float) -> wp.vec3:
+    return root + Ru * wp.vec3(0.0, 0.0, -length)
+
+
+@wp.kernel
+def forward_kinematics(x: wp.array2d(dtype=float), body: wp.array(dtype=float),
+                       cones_a: wp.array2d(dtype=wp.vec3), cones_b: wp.array2d(dtype=wp.vec3),
+                       joints: wp.array2d(dtype=wp.vec3)):
+    """One thread per particle: the kinematic chain of trackerd.body.forward_kinematics."""
+    p = wp.tid()
+    e3 = wp.vec3(0.0, 0.0, 1.0)
+    p0 = wp.vec3(x[p, 0], x[p, 1], x[p, 2])
+    R0 = rot_z(x[p, 3]) * rot_y(x[p, 4]) * rot_x(x[p, 5])
+    lumbar = p0 + R0 * (e3 * body[B_PELVIS_LEN])
+    pel_a = p0 - R0 * (e3 * body[B_PELVIS_BELOW])
+    Rt = R0 * rot_y(x[p, 6]) * rot_x(x[p, 7]) * rot_z(x[p, 8])
+    tl = body[B_TORSO_LEN]
+    neck = lumbar + Rt * (e3 * tl)
+    sh_h = tl - body[B_SHOULDER_DROP]
+    sh_l = lumbar + Rt * wp.vec3(0.0, body[B_SHOULDER_HALF], sh_h)
+    sh_r = lumbar + Rt * wp.vec3(0.0, -body[B_SHOULDER_HALF], sh_h)
+    head = neck + (Rt * rot_y(x[p, 9])) * (e3 * body[B_HEAD_LEN])
+
+    # arms: Ru = Rt Ry(-flex) Rx(side abd) Rz(side twist); elbow Ry(-flex)
+    Rul = Rt * rot_y(-x[p, 10]) * rot_x(x[p, 11]) * rot_z(x[p, 12])
+    el_l = limb_mid(sh_l, Rul, body[B_UARM])
+    wr_l = limb_mid(el_l, Rul * rot_y(-x[p, 13]), body[B_LARM])
+    Rur = Rt * rot_y(-x[p, 14]) * rot_x(-x[p, 15]) * rot_z(-x[p, 16])
+    el_r = limb_mid(sh_r, Rur, body[B_UARM])
+    wr_r = limb_mid(el_r, Rur * rot_y(-x[p, 17]), body[B_LARM])
+    # legs: knee Ry(+flex)
+    hip_l = p0 + R0 * wp.vec3(0.0, body[B_HIP_HALF], 0.0)
+    hip_r = p0 + R0 * wp.vec3(0.0, -body[B_HIP_HALF], 0.0)
+    Rll = R0 * rot_y(-x[p, 18]) * rot_x(x[p, 19]) * rot_z(x[p, 20])
+    kn_l = limb_mid(hip_l, Rll, body[B_ULEG])
+    an_l = limb_mid(kn_l, Rll * rot_y(x[p, 21]), body[B_LLEG])
+    Rlr = R0 * rot_y(-x[p, 22]) * rot_x(-x[p, 23]) * rot_z(-x[p, 24])
+    kn_r = limb_mid(hip_r, Rlr, body[B_ULEG])
+    an_r = limb_mid(kn_r, Rlr * rot_y(x[p, 25]), body[B_LLEG])
+
+    cones_a[p, 0] = pel_a
+    cones_b[p, 0] = lumbar
+    cones_a[p, 1] = lumbar
+    cones_b[p, 1] = neck
+    cones_a[p, 2] = neck
+    cones_b[p, 2] = head
+    cones_a[p, 3] = sh_l
+    cones_b[p, 3] = el_l
+    cones_a[p, 4] = el_l
+    cones_b[p, 4] = wr_l
+    cones_a[p, 5] = sh_r
+    cones_b[p, 5] = el_r
+    cones_a[p, 6] = el_r
+    cones_b[p, 6] = wr_r
+    cones_a[p, 7] = hip_l
+    cones_b[p, 7] = kn_l
+    cones_a[p, 8] = kn_l
+    cones_b[p, 8] = an_l
+    cones_a[p, 9] = hip_r
+    cones_b[p, 9] = kn_r
+    cones_a[p, 10] = kn_r
+    cones_b[p, 10] = an_r
+
+    joints[p, 0] = p0
+    joints[p, 1] = lumbar
+    joints[p, 2] = neck
+    joints[p, 3] = head
+    joints[p, 4] = sh_l
+    joints[p, 5] = el_l
+    joints[p, 6] = wr_l
+    joints[p, 7] = sh_r
+    joints[p, 8] = el_r
+    joints[p, 9] = wr_r
+    joints[p, 10] = hip_l
+    joints[p, 11] = kn_l
+    joints[p, 12] = an_l
+    joints[p, 13] = hip_r
+    joints[p, 14] = kn_r
+    joints[p, 15] = an_r
+
+
+@wp.func
+def cone_radius(body: wp.array(dtype=float), s: int, end: int) -> float:
+    # radii pairs (r1, r2) in trackerd.body.SEGMENTS order; left/right limbs share dimensions
+    base = B_PELVIS_R1
+    if s == 1:
+        base = B_TORSO_R1
+    elif s == 2:
+        base = B_HEAD_R1
+    elif s == 3 or s == 5:
+        base = B_UARM_R1
+    elif s == 4 or s == 6:
+        base = B_LARM_R1
+    elif s == 7 or s == 9:
+        base = B_ULEG_R1
+    elif s == 8 or s == 10:
+        base = B_LLEG_R1
+    return body[base + end]
+
+
+@wp.func
+def project_point(X: wp.vec3, R: wp.mat33, t: wp.vec3, K: wp.mat33, k1: float, k2: float, p1: float,
+                  p2: float, k3: float) -> wp.vec3:
+    """World point to (u, v, depth) through the OpenCV camera model."""
+    Xc = R * X + t
+    z = Xc[2]
+    zs = wp.where(wp.abs(z) < 1.0e-12, 1.0e-12, z)
+    xn = Xc[0] / zs
+    yn = Xc[1] / zs
+    r2 = xn * xn + yn * yn
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = xn * radial + 2.0 * p1 * xn * yn + p2 * (r2 + 2.0 * xn * xn)
+    yd = yn * radial + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn
+    u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
+    v = K[1, 1] * yd + K[1, 2]
+    return wp.vec3(u, v, z)
+
+
+@wp.kernel
+def project_trapezoids(cones_a: wp.array2d(dtype=wp.vec3), cones_b: wp.array2d(dtype=wp.vec3),
+                       body: wp.array(dtype=float), cam_R: wp.array(dtype=wp.mat33),
+                       cam_t: wp.array(dtype=wp.vec3), cam_K: wp.array(dtype=wp.mat33),
+                       cam_dist: wp.array2d(dtype=float), cam_center: wp.array(dtype=wp.vec3),
+                       min_depth: float,
+                       quads: wp.array4d(dtype=wp.vec2), quad_ok: wp.array3d(dtype=wp.int32)):
+    """One thread per (particle, camera, cone): the four trapezoid corners in pixels."""
+    p, c, s = wp.tid()
+    A = cones_a[p, s]
+    B = cones_b[p, s]
+    r1 = cone_radius(body, s, 0)
+    r2 = cone_radius(body, s, 1)
+    C = cam_center[c]
+    M = 0.5 * (A + B)
+    side = wp.cross(B - A, M - C)
+    n = wp.length(side)
+    if n < 1.0e-9:
+        # looking straight along the axis: any perpendicular side direction
+        side = wp.cross(B - A, wp.vec3(0.0, 0.0, 1.0))
+        n = wp.length(side)
+        if n < 1.0e-9:
+            side = wp.vec3(1.0, 0.0, 0.0)
+            n = 1.0
+    side = side / n
+    R = cam_R[c]
+    t = cam_t[c]
+    K = cam_K[c]
+    k1 = cam_dist[c, 0]
+    k2 = cam_dist[c, 1]
+    p1 = cam_dist[c, 2]
+    p2 = cam_dist[c, 3]
+    k3 = cam_dist[c, 4]
+    q0 = project_point(A + r1 * side, R, t, K, k1, k2, p1, p2, k3)
+    q1 = project_point(A - r1 * side, R, t, K, k1, k2, p1, p2, k3)
+    q2 = project_point(B - r2 * side, R, t, K, k1, k2, p1, p2, k3)
+    q3 = project_point(B + r2 * side, R, t, K, k1, k2, p1, p2, k3)
+    ok = int(1)
+    if q0[2] < min_depth or q1[2] < min_depth or q2[2] < min_depth or q3[2] < min_depth:
+        ok = 0
+    quads[p, c, s, 0] = wp.vec2(q0[0], q0[1])
+    quads[p, c, s, 1] = wp.vec2(q1[0], q1[1])
+    quads[p, c, s, 2] = wp.vec2(q2[0], q2[1])
+    quads[p, c, s, 3] = wp.vec2(q3[0], q3[1])
+    quad_ok[p, c, s] = ok

@@ -1,0 +1,158 @@
+"""PSO phases 1 and 4: re-diversification of the swarm, random coefficients, personal and global
+bests, and the velocity/position update (global-best synchronous PSO with inertia and clamping).
+
+Random state lives in a per-particle uint32 array so that a captured CUDA graph draws new numbers
+on every replay (kernel scalars are frozen into a graph). Normals come from wp.randn (Box-Muller).
+"""
+from __future__ import annotations
+
+import warp as wp
+
+from .common import NDOF
+
+KEY_NONE = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
+FIT_SCALE = wp.constant(1.0e6)
+FIT_MAX = wp.constant(4000.0)
+
+
+@wp.kernel
+def seed_rng(seed: int, rng: wp.array(dtype=wp.uint32)):
+    p = wp.tid()
+    rng[p] = wp.rand_init(seed, p)
+
+
+@wp.kernel
+def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype=float),
+                motion: wp.array(dtype=float), sigma: wp.array(dtype=float),
+                sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
+                rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float), v: wp.array2d(dtype=float),
+                pbest_f: wp.array(dtype=float)):
+    """x ~ N(c, diag(sigma^2)) around the motion-predicted last best c; particle 0 keeps c exactly."""
+    p = wp.tid()
+    state = rng[p]
+    for d in range(NDOF):
+        c = center_prev[d] + motion[d] * (center_prev[d] - center_prev2[d])
+        c = wp.clamp(c, lo[d], hi[d])
+        xd = c
+        if p > 0:
+            xd = wp.clamp(c + sigma[d] * wp.randn(state), lo[d], hi[d])
+        x[p, d] = xd
+        v[p, d] = sigma_v[d] * wp.randn(state)
+    rng[p] = state
+    pbest_f[p] = 1.0e30
+
+
+@wp.kernel
+def draw_uniforms(rng: wp.array(dtype=wp.uint32), r: wp.array2d(dtype=float)):
+    """All r1, r2 of the frame's iterations at once: r[p] holds K x 2 x D uniforms (the paper)."""
+    p = wp.tid()
+    state = rng[p]
+    for i in range(r.shape[1]):
+        r[p, i] = wp.randf(state)
+    rng[p] = state
+
+
+@wp.kernel
+def update_pbest(cam_fit: wp.array2d(dtype=float), cam_iou: wp.array2d(dtype=float),
+                 cam_valid: wp.array(dtype=wp.int32), x: wp.array2d(dtype=float),
+                 fit: wp.array(dtype=float), pbest: wp.array2d(dtype=float), pbest_f: wp.array(dtype=float),
+                 pbest_cam_fit: wp.array2d(dtype=float), pbest_cam_iou: wp.array2d(dtype=float)):
+    """F = mean fitness over the valid cameras; keep the particle's best position."""
+    p = wp.tid()
+    ncam = cam_fit.shape[1]
+    acc = float(0.0)
+    nv = int(0)
+    for c in range(ncam):
+        if cam_valid[c] != 0:
+            acc += cam_fit[p, c]
+            nv += 1
+    f = float(1.0)
+    if nv > 0:
+        f = acc / float(nv)
+    if not wp.isfinite(f):
+        f = FIT_MAX
+    fit[p] = f
+    if f < pbest_f[p]:
+        pbest_f[p] = f
+        for d in range(NDOF):
+            pbest[p, d] = x[p, d]
+        for c in range(ncam):
+            pbest_cam_fit[p, c] = cam_fit[p, c]
+            pbest_cam_iou[p, c] = cam_iou[p, c]
+
+
+@wp.kernel
+def reset_best(best_key: wp.array(dtype=wp.uint64)):
+    best_key[0] = KEY_NONE
+
+
+@wp.func
+def fitness_key(f: float, p: int) -> wp.uint64:
+    q = wp.uint64(wp.uint32(wp.clamp(f, 0.0, FIT_MAX) * FIT_SCALE))
+    return (q << wp.uint64(32)) | wp.uint64(p)
+
+
+@wp.kernel
+def global_best(pbest_f: wp.array(dtype=float), best_key: wp.array(dtype=wp.uint64)):
+    """Parallel arg-min: a tile minimum per block of particles, then one atomic per block."""
+    i, lane = wp.tid()
+    p = i * wp.block_dim() + lane
+    key = KEY_NONE
+    if p < pbest_f.shape[0]:
+        key = fitness_key(pbest_f[p], p)
+    m = wp.tile_min(wp.tile(key))
+    if lane == 0:
+        wp.atomic_min(best_key, 0, m[0])
+
+
+@wp.func
+def best_index(best_key: wp.array(dtype=wp.uint64)) -> int:
+    return int(best_key[0] & wp.uint64(0xFFFFFFFF))
+
+
+@wp.kernel
+def record_history(best_key: wp.array(dtype=wp.uint64), pbest_f: wp.array(dtype=float), k: int,
+                   history: wp.array(dtype=float)):
+    history[k] = pbest_f[best_index(best_key)]
+
+
+@wp.kernel
+def update_swarm(k: int, w: float, c1: float, c2: float, vmax: wp.array(dtype=float),
+                 lo: wp.array(dtype=float), hi: wp.array(dtype=float), r: wp.array2d(dtype=float),
+                 best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=float),
+                 x: wp.array2d(dtype=float), v: wp.array2d(dtype=float)):
+    """v <- w v + c1 r1 (pbest - x) + c2 r2 (gbest - x), clamped per DOF; x <- x + v within limits."""
+    p = wp.tid()
+    g = best_index(best_key)
+    base = k * 2 * NDOF
+    for d in range(NDOF):
+        xd = x[p, d]
+        vd = w * v[p, d] + c1 * r[p, base + d] * (pbest[p, d] - xd) + c2 * r[p, base + NDOF + d] * (pbest[g, d] - xd)
+        vd = wp.clamp(vd, -vmax[d], vmax[d])
+        xd = xd + vd
+        if xd < lo[d]:
+            xd = lo[d]
+            vd = 0.0
+        if xd > hi[d]:
+            xd = hi[d]
+            vd = 0.0
+        x[p, d] = xd
+        v[p, d] = vd
+
+
+@wp.kernel
+def finish_frame(best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=float),
+                 pbest_f: wp.array(dtype=float), pbest_cam_fit: wp.array2d(dtype=float),
+                 pbest_cam_iou: wp.array2d(dtype=float), center_prev: wp.array(dtype=float),
+                 center_prev2: wp.array(dtype=float), out: wp.array(dtype=float)):
+    """out = [state (26), fitness, per-camera fitness (C), per-camera IoU (C)]; shift the motion history."""
+    g = best_index(best_key)
+    ncam = pbest_cam_fit.shape[1]
+    for d in range(NDOF):
+        center_prev2[d] = center_prev[d]
+        center_prev[d] = pbest[g, d]
+        out[d] = pbest[g, d]
+    out[NDOF] = pbest_f[g]
+    for c in range(ncam):
+        out[NDOF + 1 + c] = pbest_cam_fit[g, c]
+        out[NDOF + 1 + ncam + c] = pbest_cam_iou[g, c]

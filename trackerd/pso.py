@@ -1,0 +1,302 @@
+"""Host orchestration of one swarm on one Warp device: buffers, the frame's launch sequence, and
+its capture as one graph (CUDA graph on GPUs, Warp's CPU graph on the CPU device where available).
+
+Per frame only the observation maps go in (into fixed staging buffers, pinned on CUDA) and the
+best pose comes out (into a fixed staging buffer); everything between is one ``capture_launch``.
+The kernels are in trackerd/kernels (one module per PSO phase); this module never computes
+anything itself. Every Warp call names its device and stream explicitly (the default device and
+stream are process-global in Warp, and several evaluation threads may share the process).
+"""
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+import warp as wp
+
+from .body import DOF_LOWER, DOF_UPPER, NDOF, NSEG, BodyDims
+from .camera import Camera
+from .errors import DeviceError
+from .kernels import fitness as kfit
+from .kernels import project as kproj
+from .kernels import swarm as kswarm
+
+log = logging.getLogger(__name__)
+
+_LOAD_LOCK = threading.Lock()
+_LOADED: set[str] = set()
+KERNEL_MODULES = (kproj, kfit, kswarm)
+
+
+def resolve_device(name: str):
+    """The Warp device for ``name`` ("cpu", "cuda", "cuda:N"); DeviceError if it is not there."""
+    wp.init()
+    try:
+        dev = wp.get_device(name)
+    except Exception as e:  # warp raises RuntimeError/ValueError for unknown devices
+        cuda = [d.alias for d in wp.get_cuda_devices()] if wp.is_cuda_available() else []
+        raise DeviceError(f"compute device {name!r} is not available (CUDA devices here: {cuda or 'none'}): {e}") from None
+    return dev
+
+
+def load_kernels(device) -> None:
+    """Compile/load every kernel module for ``device`` (before any capture, before worker threads)."""
+    key = str(device)
+    with _LOAD_LOCK:
+        if key in _LOADED:
+            return
+        for m in KERNEL_MODULES:
+            wp.load_module(m, device=device)
+        _LOADED.add(key)
+
+
+@dataclass
+class PSOParams:
+    """Global-best PSO coefficients and the per-DOF sampling scales (all arrays are (26,))."""
+
+    w: float = 0.7             # inertia
+    c1: float = 1.5            # cognitive
+    c2: float = 1.5            # social
+    w1: float = 1.0            # exponent of the silhouette overlap term f1
+    w2: float = 1.0            # exponent of the edge term f2
+    sigma: np.ndarray = field(default_factory=lambda: np.full(NDOF, 0.05))     # re-diversification sd
+    sigma_v: np.ndarray = field(default_factory=lambda: np.full(NDOF, 0.02))   # initial velocity sd
+    vmax: np.ndarray = field(default_factory=lambda: np.full(NDOF, 0.1))       # velocity clamp
+    motion: np.ndarray = field(default_factory=lambda: np.zeros(NDOF))         # constant-velocity prediction gain
+    min_depth: float = 0.05    # corners closer than this to the camera plane (m) invalidate a cone
+
+
+@dataclass
+class FrameResult:
+    state: np.ndarray
+    fitness: float
+    camera_fitness: np.ndarray
+    camera_iou: np.ndarray
+    history: np.ndarray       # gbest fitness after each iteration
+
+
+class SwarmEngine:
+    """One particle swarm over one rig of cameras on one device."""
+
+    def __init__(self, cameras: list[Camera], body: BodyDims, particles: int, iterations: int,
+                 params: PSOParams | None = None, device: str = "cpu", seed: int = 0,
+                 use_graph: bool | None = None, block_dim: int | None = None):
+        if particles < 1 or iterations < 1:
+            raise ValueError("particles and iterations must be >= 1")
+        sizes = {(c.width, c.height) for c in cameras}
+        if len(sizes) != 1:
+            raise ValueError(f"all cameras must share the tracking resolution, got {sorted(sizes)}")
+        self.cameras = cameras
+        self.width, self.height = sizes.pop()
+        self.P, self.K, self.C = int(particles), int(iterations), len(cameras)
+        self.params = params or PSOParams()
+        self.device = resolve_device(device)
+        self.is_cuda = self.device.is_cuda
+        self.stream = wp.Stream(self.device) if self.is_cuda else None
+        self.block_dim = block_dim or (64 if self.is_cuda else 1)
+        self.gb_block = 256 if self.is_cuda else 1
+        load_kernels(self.device)
+        self._alloc(body, seed)
+        self.graph = None
+        want_graph = True if use_graph is None else use_graph
+        if want_graph:
+            self._capture()
+
+    # ------------------------------------------------------------------ buffers
+    def _alloc(self, body: BodyDims, seed: int) -> None:
+        d, P, C, H, W = self.device, self.P, self.C, self.height, self.width
+        f32 = np.float32
+        arr = lambda a, dt=float: wp.array(np.asarray(a, dtype=f32) if dt is float else a, dtype=dt, device=d)
+        pinned = self.is_cuda
+        self.body = arr(body.as_vector())
+        self.lo = arr(DOF_LOWER)
+        self.hi = arr(DOF_UPPER)
+        p = self.params
+        self.sigma = arr(p.sigma)
+        self.sigma_v = arr(p.sigma_v)
+        self.vmax = arr(p.vmax)
+        self.motion = arr(p.motion)
+        self.cam_R = wp.array(np.stack([c.R for c in self.cameras]).astype(f32), dtype=wp.mat33, device=d)
+        self.cam_t = wp.array(np.stack([c.t for c in self.cameras]).astype(f32), dtype=wp.vec3, device=d)
+        self.cam_K = wp.array(np.stack([c.K for c in self.cameras]).astype(f32), dtype=wp.mat33, device=d)
+        self.cam_dist = wp.array(np.stack([c.dist for c in self.cameras]).astype(f32), dtype=float, device=d)
+        self.cam_center = wp.array(np.stack([c.center for c in self.cameras]).astype(f32), dtype=wp.vec3, device=d)
+        # observations: device maps and their host staging buffers
+        self.sil = wp.zeros((C, H, W), dtype=wp.uint8, device=d)
+        self.dist = wp.zeros((C, H, W), dtype=float, device=d)
+        self.cam_valid = wp.zeros(C, dtype=wp.int32, device=d)
+        self.h_sil = wp.zeros((C, H, W), dtype=wp.uint8, device="cpu", pinned=pinned)
+        self.h_dist = wp.zeros((C, H, W), dtype=float, device="cpu", pinned=pinned)
+        self.h_valid = wp.zeros(C, dtype=wp.int32, device="cpu", pinned=pinned)
+        self.pref = wp.zeros((C, H, W + 1), dtype=wp.int32, device=d)
+        self.sil_area = wp.zeros(C, dtype=wp.int32, device=d)
+        # swarm
+        self.rng = wp.zeros(P, dtype=wp.uint32, device=d)
+        wp.launch(kswarm.seed_rng, dim=P, inputs=[int(seed), self.rng], device=d, stream=self.stream)
+        self.x = wp.zeros((P, NDOF), dtype=float, device=d)
+        self.v = wp.zeros((P, NDOF), dtype=float, device=d)
+        self.pbest = wp.zeros((P, NDOF), dtype=float, device=d)
+        self.pbest_f = wp.zeros(P, dtype=float, device=d)
+        self.fit = wp.zeros(P, dtype=float, device=d)
+        self.r = wp.zeros((P, self.K * 2 * NDOF), dtype=float, device=d)
+        self.cones_a = wp.zeros((P, NSEG), dtype=wp.vec3, device=d)
+        self.cones_b = wp.zeros((P, NSEG), dtype=wp.vec3, device=d)
+        self.joints = wp.zeros((P, 16), dtype=wp.vec3, device=d)
+        self.quads = wp.zeros((P, C, NSEG, 4), dtype=wp.vec2, device=d)
+        self.quad_ok = wp.zeros((P, C, NSEG), dtype=wp.int32, device=d)
+        self.counts = wp.zeros((P, C, 3), dtype=wp.int32, device=d)
+        self.cam_fit = wp.zeros((P, C), dtype=float, device=d)
+        self.cam_iou = wp.zeros((P, C), dtype=float, device=d)
+        self.pbest_cam_fit = wp.zeros((P, C), dtype=float, device=d)
+        self.pbest_cam_iou = wp.zeros((P, C), dtype=float, device=d)
+        self.best_key = wp.zeros(1, dtype=wp.uint64, device=d)
+        self.history = wp.zeros(self.K, dtype=float, device=d)
+        self.center_prev = wp.zeros(NDOF, dtype=float, device=d)
+        self.center_prev2 = wp.zeros(NDOF, dtype=float, device=d)
+        nout = NDOF + 1 + 2 * C
+        self.out = wp.zeros(nout, dtype=float, device=d)
+        self.h_out = wp.zeros(nout, dtype=float, device="cpu", pinned=pinned)
+        self.h_history = wp.zeros(self.K, dtype=float, device="cpu", pinned=pinned)
+
+    # ----------------------------------------------------------- launch sequence
+    def _launch(self, kernel, dim, inputs):
+        wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=self.stream)
+
+    def _evaluate(self):
+        """FK, projection, rasterisation/fitness and pbest for the current positions x."""
+        P, C = self.P, self.C
+        self._launch(kproj.forward_kinematics, P, [self.x, self.body, self.cones_a, self.cones_b, self.joints])
+        self._launch(kproj.project_trapezoids, (P, C, NSEG),
+                     [self.cones_a, self.cones_b, self.body, self.cam_R, self.cam_t, self.cam_K, self.cam_dist,
+                      self.cam_center, float(self.params.min_depth), self.quads, self.quad_ok])
+        wp.launch_tiled(kfit.rasterize_fitness, dim=[P, C],
+                        inputs=[self.quads, self.quad_ok, self.pref, self.dist, self.sil_area,
+                                float(self.params.w1), float(self.params.w2), self.counts, self.cam_fit,
+                                self.cam_iou],
+                        block_dim=self.block_dim, device=self.device, stream=self.stream)
+        self._launch(kswarm.update_pbest, P, [self.cam_fit, self.cam_iou, self.cam_valid, self.x, self.fit,
+                                              self.pbest, self.pbest_f, self.pbest_cam_fit, self.pbest_cam_iou])
+
+    def _global_best(self, k: int):
+        self._launch(kswarm.reset_best, 1, [self.best_key])
+        nblocks = (self.P + self.gb_block - 1) // self.gb_block
+        wp.launch_tiled(kswarm.global_best, dim=[nblocks], inputs=[self.pbest_f, self.best_key],
+                        block_dim=self.gb_block, device=self.device, stream=self.stream)
+        self._launch(kswarm.record_history, 1, [self.best_key, self.pbest_f, int(k), self.history])
+
+    def _frame_sequence(self):
+        """Everything one frame does, in order; recorded once into the graph."""
+        p, s = self.params, self.stream
+        wp.copy(self.sil, self.h_sil, stream=s)
+        wp.copy(self.dist, self.h_dist, stream=s)
+        wp.copy(self.cam_valid, self.h_valid, stream=s)
+        self.sil_area.zero_()
+        self._launch(kfit.prepare_observation, (self.C, self.height), [self.sil, self.pref, self.sil_area])
+        self._launch(kswarm.rediversify, self.P, [self.center_prev, self.center_prev2, self.motion, self.sigma,
+                                                  self.sigma_v, self.lo, self.hi, self.rng, self.x, self.v,
+                                                  self.pbest_f])
+        self._launch(kswarm.draw_uniforms, self.P, [self.rng, self.r])
+        for k in range(self.K):
+            if k > 0:
+                self._launch(kswarm.update_swarm, self.P,
+                             [k - 1, float(p.w), float(p.c1), float(p.c2), self.vmax, self.lo, self.hi, self.r,
+                              self.best_key, self.pbest, self.x, self.v])
+            self._evaluate()
+            self._global_best(k)
+        self._launch(kswarm.finish_frame, 1, [self.best_key, self.pbest, self.pbest_f, self.pbest_cam_fit,
+                                              self.pbest_cam_iou, self.center_prev, self.center_prev2, self.out])
+        wp.copy(self.h_out, self.out, stream=s)
+        wp.copy(self.h_history, self.history, stream=s)
+
+    def _capture(self) -> None:
+        try:
+            with wp.ScopedCapture(device=self.device, stream=self.stream) as cap:
+                self._frame_sequence()
+            self.graph = cap.graph
+        except Exception as e:  # CPU graphs are experimental in Warp: fall back to direct launches
+            if self.is_cuda:
+                raise DeviceError(f"CUDA graph capture failed on {self.device}: {e}") from e
+            log.info("graph capture unavailable on %s (%s); launching kernels directly", self.device, e)
+            self.graph = None
+
+    # -------------------------------------------------------------------- inputs
+    def set_observations(self, silhouettes, distances, valid=None) -> None:
+        """Write the frame's maps (C, H, W) into the staging buffers (uint8 0/1 and float32 [0, 1])."""
+        hs = self.h_sil.numpy()
+        hd = self.h_dist.numpy()
+        for c in range(self.C):
+            hs[c] = silhouettes[c]
+            hd[c] = distances[c]
+        v = np.ones(self.C, np.int32) if valid is None else np.asarray(valid, np.int32)
+        self.h_valid.numpy()[:] = v
+
+    def _write(self, dst, values) -> None:
+        src = wp.array(np.asarray(values, dtype=np.float32), dtype=float, device="cpu")
+        wp.copy(dst, src, stream=self.stream)
+
+    def set_center(self, state, previous=None) -> None:
+        """The pose the next frame re-diversifies around (``previous``: the one before, for the motion model)."""
+        self._write(self.center_prev, state)
+        self._write(self.center_prev2, state if previous is None else previous)
+
+    def set_body(self, body: BodyDims) -> None:
+        self._write(self.body, body.as_vector())
+
+    def set_sampling(self, sigma=None, sigma_v=None, vmax=None, motion=None) -> None:
+        for dst, val in ((self.sigma, sigma), (self.sigma_v, sigma_v), (self.vmax, vmax), (self.motion, motion)):
+            if val is not None:
+                self._write(dst, val)
+
+    # --------------------------------------------------------------------- frame
+    def run_frame(self) -> FrameResult:
+        if self.graph is not None:
+            wp.capture_launch(self.graph, stream=self.stream)
+        else:
+            self._frame_sequence()
+        if self.stream is not None:
+            wp.synchronize_stream(self.stream)
+        out = self.h_out.numpy().astype(np.float64)
+        C = self.C
+        return FrameResult(state=out[:NDOF].copy(), fitness=float(out[NDOF]),
+                           camera_fitness=out[NDOF + 1:NDOF + 1 + C].copy(),
+                           camera_iou=out[NDOF + 1 + C:NDOF + 1 + 2 * C].copy(),
+                           history=self.h_history.numpy().astype(np.float64).copy())
+
+    def swarm_positions(self) -> np.ndarray:
+        """The particles' current positions (P, 26) (a synchronising read: viewer only, not per frame)."""
+        if self.stream is not None:
+            wp.synchronize_stream(self.stream)
+        return self.x.numpy().copy()
+
+    def evaluate_states(self, states) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Fitness of given poses (n <= P) with the current observations, without touching the swarm's
+        search state: (F (n,), per-camera fitness (n, C), counts (n, C, 3), IoU (n, C)). For tests and tools."""
+        states = np.atleast_2d(np.asarray(states, dtype=np.float32))
+        n = states.shape[0]
+        if n > self.P:
+            raise ValueError(f"at most {self.P} states per call")
+        saved = self.x.numpy().copy()
+        xs = saved.copy()
+        xs[:n] = states
+        wp.copy(self.x, wp.array(xs, dtype=float, device="cpu"), stream=self.stream)
+        wp.copy(self.sil, self.h_sil, stream=self.stream)
+        wp.copy(self.dist, self.h_dist, stream=self.stream)
+        wp.copy(self.cam_valid, self.h_valid, stream=self.stream)
+        self.sil_area.zero_()
+        self._launch(kfit.prepare_observation, (self.C, self.height), [self.sil, self.pref, self.sil_area])
+        self.pbest_f.fill_(1.0e30)
+        self._evaluate()
+        if self.stream is not None:
+            wp.synchronize_stream(self.stream)
+        res = (self.fit.numpy()[:n].astype(np.float64), self.cam_fit.numpy()[:n].astype(np.float64),
+               self.counts.numpy()[:n].copy(), self.cam_iou.numpy()[:n].astype(np.float64))
+        wp.copy(self.x, wp.array(saved, dtype=float, device="cpu"), stream=self.stream)
+        return res
+
+    def projected(self) -> tuple[np.ndarray, np.ndarray]:
+        """(quads (P, C, 11, 4, 2), ok (P, C, 11)) of the last evaluation (tests)."""
+        if self.stream is not None:
+            wp.synchronize_stream(self.stream)
+        return self.quads.numpy().copy(), self.quad_ok.numpy().astype(bool)
