@@ -33,11 +33,14 @@ def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype
     for d in range(NDOF):
         c = center_prev[d] + motion[d] * (center_prev[d] - center_prev2[d])
         c = wp.clamp(c, lo[d], hi[d])
+        # draw unconditionally: a random call inside a branch would not advance the stored state
+        nx = wp.randn(state)
+        nv = wp.randn(state)
         xd = c
         if p > 0:
-            xd = wp.clamp(c + sigma[d] * wp.randn(state), lo[d], hi[d])
+            xd = wp.clamp(c + sigma[d] * nx, lo[d], hi[d])
         x[p, d] = xd
-        v[p, d] = sigma_v[d] * wp.randn(state)
+        v[p, d] = sigma_v[d] * nv
     rng[p] = state
     pbest_f[p] = 1.0e30
 

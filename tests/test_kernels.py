@@ -1,0 +1,262 @@
+"""Every PSO kernel on Warp's CPU device against the numpy reference (trackerd.fitness_ref, trackerd.body)."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import warp as wp
+
+from trackerd import fitness_ref as ref
+from trackerd.body import (DOF_LOWER, DOF_UPPER, NDOF, BodyDims, forward_kinematics, neutral_pose)
+from trackerd.camera import Camera
+from trackerd.kernels import fitness as kfit
+from trackerd.kernels import project as kproj
+from trackerd.kernels import swarm as kswarm
+from trackerd.pso import PSOParams, SwarmEngine
+
+DEV = "cpu"
+
+
+def random_states(rng, n, body=BodyDims(), spread=0.6):
+    base = neutral_pose(body)
+    s = base + rng.normal(0.0, spread, (n, NDOF)) * (DOF_UPPER - DOF_LOWER) / 6.0
+    s[:, :2] = rng.uniform(-0.5, 0.5, (n, 2))
+    s[:, 2] = rng.uniform(0.8, 1.1, n)
+    s[:, 3] = rng.uniform(-np.pi, np.pi, n)
+    return np.clip(s, DOF_LOWER, DOF_UPPER)
+
+
+def random_rig(rng, n=3, w=96, h=64):
+    cams = []
+    for i in range(n):
+        a = rng.uniform(0, 2 * np.pi)
+        eye = [rng.uniform(3.0, 5.0) * np.cos(a), rng.uniform(3.0, 5.0) * np.sin(a), rng.uniform(1.0, 2.8)]
+        dist = [rng.uniform(-0.08, 0.08), rng.uniform(-0.02, 0.02), rng.uniform(-2e-3, 2e-3),
+                rng.uniform(-2e-3, 2e-3), 0.0]
+        cams.append(Camera.looking_at(f"cam{i}", eye, [rng.uniform(-.3, .3), rng.uniform(-.3, .3), 1.0], w, h,
+                                      rng.uniform(45, 75), dist=dist))
+    return cams
+
+
+def observations_for(rng, cams, body, state, blobs=True, dmax=15.0):
+    """Silhouettes = the model of ``state`` plus random blobs; distance map of the silhouette edges."""
+    quads, ok = ref.project_trapezoids(state, body, cams)
+    sils, dists = [], []
+    for c, cam in enumerate(cams):
+        sil = ref.model_mask(quads[0, c], ok[0, c], cam.width, cam.height)[0].astype(np.uint8)
+        if blobs:
+            for _ in range(3):
+                cv2.circle(sil, (int(rng.integers(0, cam.width)), int(rng.integers(0, cam.height))),
+                           int(rng.integers(2, 10)), 1, -1)
+        edge = sil - cv2.erode(sil, np.ones((3, 3), np.uint8))
+        d = cv2.distanceTransform((1 - edge).astype(np.uint8), cv2.DIST_L2, 3)
+        sils.append(sil)
+        dists.append(np.clip(d / dmax, 0, 1).astype(np.float32))
+    return np.stack(sils), np.stack(dists)
+
+
+def test_forward_kinematics_kernel_matches_numpy():
+    rng = np.random.default_rng(1)
+    body = BodyDims().scaled(1.07)
+    states = random_states(rng, 64, body)
+    x = wp.array(states.astype(np.float32), dtype=float, device=DEV)
+    a = wp.zeros((64, 11), dtype=wp.vec3, device=DEV)
+    b = wp.zeros((64, 11), dtype=wp.vec3, device=DEV)
+    j = wp.zeros((64, 16), dtype=wp.vec3, device=DEV)
+    wp.launch(kproj.forward_kinematics, dim=64, inputs=[x, wp.array(body.as_vector().astype(np.float32),
+                                                                        dtype=float, device=DEV), a, b, j], device=DEV)
+    fk = forward_kinematics(states, body)
+    assert np.abs(a.numpy() - fk.A).max() < 1e-5
+    assert np.abs(b.numpy() - fk.B).max() < 1e-5
+    assert np.abs(j.numpy() - fk.joints).max() < 1e-5
+
+
+def test_projection_kernel_matches_reference():
+    rng = np.random.default_rng(2)
+    body = BodyDims()
+    cams = random_rig(rng, 4)
+    states = random_states(rng, 32, body)
+    eng = SwarmEngine(cams, body, 32, 1, device=DEV, use_graph=False)
+    eng.set_observations(*observations_for(rng, cams, body, states[0]))
+    eng.evaluate_states(states)
+    q, ok = eng.projected()
+    qr, okr = ref.project_trapezoids(states, body, cams)
+    assert np.array_equal(ok, okr)
+    assert np.abs(q[ok] - qr[ok]).max() < 2e-3   # pixels, float32 vs float64
+
+
+@pytest.mark.parametrize("w1,w2", [(1.0, 1.0), (0.7, 0.3), (2.0, 0.5)])
+def test_fitness_kernel_matches_reference_exact_counts(w1, w2):
+    rng = np.random.default_rng(int(w1 * 10 + w2 * 100))
+    body = BodyDims()
+    cams = random_rig(rng, 3)
+    truth = random_states(rng, 1, body)[0]
+    sils, dists = observations_for(rng, cams, body, truth)
+    states = np.concatenate([truth[None], truth + rng.normal(0, 0.05, (11, NDOF)), random_states(rng, 12, body)])
+    states = np.clip(states, DOF_LOWER, DOF_UPPER)
+    eng = SwarmEngine(cams, body, len(states), 1, params=PSOParams(w1=w1, w2=w2), device=DEV, use_graph=False)
+    valid = np.array([1, 1, 1])
+    eng.set_observations(sils, dists, valid)
+    F, cf, counts, iou = eng.evaluate_states(states)
+    # the reference rasterises the kernel's own float32 corners, so pixel counts must agree exactly
+    quads, ok = eng.projected()
+    n = len(states)
+    for p in range(n):
+        for c in range(3):
+            m, o, e, ds = ref.rasterize_counts(quads[p, c], ok[p, c], sils[c], dists[c])
+            assert tuple(counts[p, c]) == (m, o, e), (p, c)
+            area = int(sils[c].sum())
+            assert cf[p, c] == pytest.approx(ref.camera_fitness(m, o, e, ds, area, w1, w2), abs=1e-5)
+    # and the end-to-end reference (float64 projection) agrees on fitness
+    Fr, cfr, countsr, iour = ref.fitness(states, body, cams, sils, dists, w1, w2)
+    assert np.abs(F - Fr).max() < 1e-3
+    assert np.abs(F - cf.mean(axis=1)).max() < 1e-6
+    assert np.abs(iou - iour).max() < 1e-2
+    assert F[0] < np.median(F)   # the true pose explains the silhouettes best
+
+
+def test_fitness_counts_pixels_once_and_uses_only_valid_cameras():
+    rng = np.random.default_rng(5)
+    body = BodyDims()
+    cams = random_rig(rng, 2)
+    state = neutral_pose(body)
+    sils, dists = observations_for(rng, cams, body, state, blobs=False)
+    eng = SwarmEngine(cams, body, 1, 1, device=DEV, use_graph=False)
+    eng.set_observations(sils, dists, [1, 0])
+    F, cf, counts, iou = eng.evaluate_states(state[None])
+    # overlapping cones (pelvis/torso/thighs) counted once: model pixels == silhouette pixels == overlap
+    assert counts[0, 0, 0] == counts[0, 0, 1] == int(sils[0].sum())
+    assert iou[0, 0] == pytest.approx(1.0)
+    assert cf[0, 0] == pytest.approx(0.0, abs=1e-6)
+    assert F[0] == pytest.approx(cf[0, 0])     # camera 1 is invalid and ignored
+
+
+def test_prepare_observation_prefix_sums():
+    rng = np.random.default_rng(3)
+    sil = (rng.random((2, 7, 13)) > 0.6).astype(np.uint8)
+    pref = wp.zeros((2, 7, 14), dtype=wp.int32, device=DEV)
+    area = wp.zeros(2, dtype=wp.int32, device=DEV)
+    wp.launch(kfit.prepare_observation, dim=(2, 7), inputs=[wp.array(sil, dtype=wp.uint8, device=DEV), pref, area],
+              device=DEV)
+    expect = np.concatenate([np.zeros((2, 7, 1), int), np.cumsum(sil, axis=2)], axis=2)
+    assert np.array_equal(pref.numpy(), expect)
+    assert np.array_equal(area.numpy(), sil.reshape(2, -1).sum(1))
+
+
+def test_global_best_is_argmin():
+    rng = np.random.default_rng(4)
+    for n in (1, 7, 300, 1000):
+        f = rng.permutation(n).astype(np.float32) / n + 0.01
+        key = wp.zeros(1, dtype=wp.uint64, device=DEV)
+        wp.launch(kswarm.reset_best, dim=1, inputs=[key], device=DEV)
+        wp.launch_tiled(kswarm.global_best, dim=[n], inputs=[wp.array(f, dtype=float, device=DEV), key],
+                        block_dim=1, device=DEV)
+        assert int(key.numpy()[0]) & 0xFFFFFFFF == int(np.argmin(f))
+
+
+def test_update_swarm_matches_formula_and_limits():
+    rng = np.random.default_rng(6)
+    P, K = 50, 3
+    lo, hi = DOF_LOWER.astype(np.float32), DOF_UPPER.astype(np.float32)
+    x = np.clip(random_states(rng, P), lo, hi).astype(np.float32)
+    v = rng.normal(0, 0.3, (P, NDOF)).astype(np.float32)
+    pbest = np.clip(x + rng.normal(0, 0.5, x.shape), lo, hi).astype(np.float32)
+    r = rng.random((P, K * 2 * NDOF)).astype(np.float32)
+    vmax = np.full(NDOF, 0.4, np.float32)
+    g = 17
+    key = wp.array(np.array([(123 << 32) | g], dtype=np.uint64), dtype=wp.uint64, device=DEV)
+    xw, vw = wp.array(x, dtype=float, device=DEV), wp.array(v, dtype=float, device=DEV)
+    k, w, c1, c2 = 1, 0.7, 1.5, 1.5
+    arr = lambda a: wp.array(a, dtype=float, device=DEV)
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, w, c1, c2, arr(vmax), arr(lo), arr(hi), arr(r), key,
+                                                   arr(pbest), xw, vw], device=DEV)
+    r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
+    r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
+    ve = np.clip(w * v + c1 * r1 * (pbest - x) + c2 * r2 * (pbest[g] - x), -vmax, vmax)
+    xe = x + ve
+    out = (xe < lo) | (xe > hi)
+    xe = np.clip(xe, lo, hi)
+    ve[out] = 0.0
+    assert np.abs(xw.numpy() - xe).max() < 1e-5
+    assert np.abs(vw.numpy() - ve).max() < 1e-5
+    assert np.all(xw.numpy() >= lo) and np.all(xw.numpy() <= hi)
+
+
+def test_rediversify_statistics():
+    P = 4000
+    rng_state = wp.zeros(P, dtype=wp.uint32, device=DEV)
+    wp.launch(kswarm.seed_rng, dim=P, inputs=[7, rng_state], device=DEV)
+    center = neutral_pose(BodyDims()).astype(np.float32)
+    sigma = np.full(NDOF, 0.02, np.float32)
+    arr = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device=DEV)
+    x = wp.zeros((P, NDOF), dtype=float, device=DEV)
+    v = wp.zeros((P, NDOF), dtype=float, device=DEV)
+    pf = wp.zeros(P, dtype=float, device=DEV)
+    wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), rng_state,
+                                                  x, v, pf], device=DEV)
+    xs = x.numpy().copy()   # on the CPU device .numpy() is a view
+    assert np.array_equal(xs[0], center)                  # the previous best survives
+    free = (center - DOF_LOWER > 0.1) & (DOF_UPPER - center > 0.1)
+    sd = xs[1:, free].std(axis=0)
+    assert np.all(np.abs(sd / 0.02 - 1) < 0.1)
+    assert np.all(np.abs(xs[1:, free].mean(axis=0) - center[free]) < 0.002)
+    assert np.all(xs >= DOF_LOWER.astype(np.float32)) and np.all(xs <= DOF_UPPER.astype(np.float32))
+    assert np.all(pf.numpy() > 1e29)
+    # a second draw is different (the state advanced)
+    wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), rng_state,
+                                                  x, v, pf], device=DEV)
+    assert not np.allclose(x.numpy()[1:], xs[1:])
+
+
+def test_draw_uniforms_in_unit_interval():
+    P, n = 64, 3 * 2 * NDOF
+    st = wp.zeros(P, dtype=wp.uint32, device=DEV)
+    wp.launch(kswarm.seed_rng, dim=P, inputs=[3, st], device=DEV)
+    r = wp.zeros((P, n), dtype=float, device=DEV)
+    wp.launch(kswarm.draw_uniforms, dim=P, inputs=[st, r], device=DEV)
+    a = r.numpy()
+    assert a.min() >= 0.0 and a.max() < 1.0 and abs(a.mean() - 0.5) < 0.02
+
+
+def _rig_and_obs(seed=8, w=96, h=64):
+    rng = np.random.default_rng(seed)
+    body = BodyDims()
+    cams = random_rig(rng, 4, w, h)
+    truth = neutral_pose(body, 0.1, -0.2, 0.4)
+    truth[10], truth[14], truth[18], truth[21] = 0.5, -0.3, 0.3, 0.4
+    return rng, body, cams, truth, observations_for(rng, cams, body, truth, blobs=False)
+
+
+def test_graph_replay_equals_direct_launches():
+    rng, body, cams, truth, (sils, dists) = _rig_and_obs()
+    results = []
+    for use_graph in (True, False):
+        eng = SwarmEngine(cams, body, 24, 3, device=DEV, seed=11, use_graph=use_graph)
+        eng.set_observations(sils, dists)
+        eng.set_center(truth + 0.03)
+        results.append([eng.run_frame() for _ in range(2)])
+    assert results[0][0].fitness == results[1][0].fitness
+    assert np.array_equal(results[0][1].state, results[1][1].state)
+
+
+def test_pso_improves_on_the_start_pose():
+    rng, body, cams, truth, (sils, dists) = _rig_and_obs(9)
+    start = truth.copy()
+    start[:3] += [0.06, -0.05, 0.03]
+    start[10:18] += 0.25
+    eng = SwarmEngine(cams, body, 64, 8, device=DEV, seed=1,
+                      params=PSOParams(sigma=np.full(NDOF, 0.05), sigma_v=np.full(NDOF, 0.01),
+                                       vmax=np.full(NDOF, 0.05)))
+    eng.set_observations(sils, dists)
+    f0 = eng.evaluate_states(start[None])[0][0]
+    eng.set_center(start)
+    res = [eng.run_frame() for _ in range(6)]
+    assert all(np.diff([r.fitness for r in res]) <= 1e-7)        # elitism: never worse
+    assert all(np.diff(r.history).max() <= 1e-7 for r in res)      # gbest per iteration never worse
+    assert res[-1].fitness < 0.6 * f0
+    err0 = np.linalg.norm(forward_kinematics(start, body).joints - forward_kinematics(truth, body).joints, axis=1)
+    err = np.linalg.norm(forward_kinematics(res[-1].state, body).joints - forward_kinematics(truth, body).joints,
+                         axis=1)
+    assert err.mean() < 0.6 * err0.mean()

@@ -1,0 +1,300 @@
+"""The tracker: per frame, re-diversify the swarm around the last best pose, run K PSO iterations,
+output the best pose; start automatically and re-initialise when the track is lost.
+
+Automatic start (better than the paper's manual first pose):
+  1. locate the person: the silhouettes' centroids give one viewing ray per camera; the point
+     closest to all rays is the body centre, its ground projection the start position;
+  2. search orientation and pose with a larger swarm, from several heading hypotheses, for every
+     candidate body preset; keep the best;
+  3. refine the subject's scale around the chosen preset (a few scale factors, short searches).
+Lost track: fitness above ``lost_fitness`` for ``lost_frames`` frames, a non-finite pose, or a
+pelvis outside the capture volume -> state "lost", and the next frame re-initialises.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+from .body import (DOF_GROUPS, DOF_INDEX, NDOF, BodyDims, forward_kinematics, get_body, neutral_pose)
+from .camera import Camera
+from .errors import ConfigError
+from .pso import PSOParams, SwarmEngine
+from .types import Observation, PoseEstimate
+
+log = logging.getLogger(__name__)
+
+GROUPS = ("position", "orientation", "spine", "arms", "legs")
+
+
+@dataclass
+class TrackerConfig:
+    """Everything the tracker can be told (documented key by key in docs/configuration.md)."""
+
+    particles: int = 300
+    iterations: int = 10
+    w: float = 0.7
+    c1: float = 1.5
+    c2: float = 1.5
+    w1: float = 1.0
+    w2: float = 1.0
+    fps: float = 25.0
+    # expected speed of each DOF group (m/s for position, rad/s for angles): sigma = speed / fps
+    speed: dict = field(default_factory=lambda: {"position": 1.2, "orientation": 2.5, "spine": 2.0,
+                                                  "arms": 6.0, "legs": 6.0})
+    velocity_clamp: float = 1.0      # |v| <= velocity_clamp * sigma
+    velocity_init: float = 0.25      # initial velocity sd = velocity_init * sigma
+    motion_gain: float = 0.7         # constant-velocity prediction of the root position
+    seed: int = 0
+    # automatic start
+    init_particles: int = 400
+    init_iterations: int = 15
+    init_rounds: int = 3             # PSO frames per hypothesis
+    init_headings: int = 4
+    init_bodies: tuple = ("medium", "small", "large")
+    init_scales: tuple = (0.94, 0.97, 1.03, 1.06)
+    init_min_cameras: int = 2
+    # lost track
+    lost_fitness: float = 0.6
+    lost_frames: int = 3
+    volume_min: tuple = (-10.0, -10.0, 0.2)
+    volume_max: tuple = (10.0, 10.0, 2.5)
+    use_graph: bool | None = None
+
+    @classmethod
+    def from_dict(cls, d: dict, source=None, prefix: str = "tracker") -> "TrackerConfig":
+        names = {f.name: f for f in fields(cls)}
+        kw = {}
+        for k, v in (d or {}).items():
+            if k not in names:
+                raise ConfigError(source, f"{prefix}.{k}", f"one of {', '.join(sorted(names))}")
+            kw[k] = v
+        cfg = cls(**kw)
+        cfg.validate(source, prefix)
+        return cfg
+
+    def validate(self, source=None, prefix: str = "tracker") -> None:
+        def positive_int(name):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(source, f"{prefix}.{name}", "an integer >= 1", v)
+        for n in ("particles", "iterations", "init_particles", "init_iterations", "init_rounds",
+                  "init_headings", "lost_frames", "init_min_cameras"):
+            positive_int(n)
+        for n in ("w", "c1", "c2", "w1", "w2", "fps", "velocity_clamp", "velocity_init", "motion_gain",
+                  "lost_fitness"):
+            v = getattr(self, n)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
+                raise ConfigError(source, f"{prefix}.{n}", "a finite number >= 0", v)
+        if self.fps <= 0:
+            raise ConfigError(source, f"{prefix}.fps", "a frame rate > 0", self.fps)
+        if not isinstance(self.speed, dict) or set(self.speed) - set(GROUPS):
+            raise ConfigError(source, f"{prefix}.speed", f"a mapping with keys among {GROUPS}", self.speed)
+        for g, v in self.speed.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ConfigError(source, f"{prefix}.speed.{g}", "a speed > 0", v)
+
+    def sigma(self) -> np.ndarray:
+        speeds = {**TrackerConfig().speed, **self.speed}
+        return np.array([speeds[g] / self.fps for g in DOF_GROUPS])
+
+
+def _init_sigma() -> np.ndarray:
+    """Search spread around a neutral pose for the automatic start."""
+    s = np.empty(NDOF)
+    table = {"position": 0.08, "orientation": 0.15, "spine": 0.15, "arms": 0.6, "legs": 0.35}
+    for i, g in enumerate(DOF_GROUPS):
+        s[i] = table[g]
+    s[DOF_INDEX["root_z"]] = 0.05
+    return s
+
+
+def silhouette_center(cameras: list[Camera], observations: list[Observation], min_cameras: int = 2):
+    """Least-squares closest point to the rays through the silhouettes' centroids (or None)."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    used = 0
+    for cam, obs in zip(cameras, observations):
+        if not obs.valid:
+            continue
+        ys, xs = np.nonzero(obs.silhouette)
+        if xs.size < 20:
+            continue
+        d = cam.pixel_rays(np.array([xs.mean(), ys.mean()]))
+        o = cam.center
+        M = np.eye(3) - np.outer(d, d)
+        A += M
+        b += M @ o
+        used += 1
+    if used < min_cameras:
+        return None
+    return np.linalg.solve(A, b)
+
+
+class Tracker:
+    """Tracks one person through frame sets of observations (see the module docstring)."""
+
+    def __init__(self, cameras: list[Camera], body: str | BodyDims = "medium",
+                 config: TrackerConfig | None = None, device: str = "cpu"):
+        self.cameras = list(cameras)
+        self.config = config or TrackerConfig()
+        self.config.validate()
+        self.device = device
+        self.fixed_body = isinstance(body, BodyDims)
+        self.body = body if isinstance(body, BodyDims) else get_body(body)
+        cfg = self.config
+        sigma = cfg.sigma()
+        motion = np.zeros(NDOF)
+        motion[:3] = cfg.motion_gain
+        self.params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, sigma=sigma,
+                                sigma_v=cfg.velocity_init * sigma, vmax=cfg.velocity_clamp * sigma, motion=motion)
+        self.engine = SwarmEngine(self.cameras, self.body, cfg.particles, cfg.iterations, self.params,
+                                  device=device, seed=cfg.seed, use_graph=cfg.use_graph)
+        self._init_engine: SwarmEngine | None = None
+        self.initialized = False
+        self.lost_count = 0
+        self.last_state: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ helpers
+    def _obs_arrays(self, observations: list[Observation]):
+        if len(observations) != len(self.cameras):
+            raise ValueError(f"{len(observations)} observations for {len(self.cameras)} cameras")
+        h, w = self.engine.height, self.engine.width
+        sils = np.zeros((len(observations), h, w), np.uint8)
+        dists = np.ones((len(observations), h, w), np.float32)
+        valid = np.zeros(len(observations), np.int32)
+        for c, o in enumerate(observations):
+            if o.valid:
+                if o.silhouette.shape != (h, w):
+                    raise ValueError(f"camera {c}: observation {o.silhouette.shape} != tracking size {(h, w)}")
+                sils[c] = o.silhouette != 0
+                dists[c] = o.distance
+                valid[c] = 1
+        return sils, dists, valid
+
+    def _get_init_engine(self) -> SwarmEngine:
+        if self._init_engine is None:
+            cfg = self.config
+            sig = _init_sigma()
+            params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, sigma=sig,
+                               sigma_v=0.25 * sig, vmax=sig, motion=np.zeros(NDOF))
+            self._init_engine = SwarmEngine(self.cameras, self.body, cfg.init_particles, cfg.init_iterations,
+                                            params, device=self.device, seed=cfg.seed + 1, use_graph=cfg.use_graph)
+        return self._init_engine
+
+    def _search(self, eng: SwarmEngine, body: BodyDims, start: np.ndarray, rounds: int, sigma_scale=1.0):
+        eng.set_body(body)
+        sig = _init_sigma() * sigma_scale
+        eng.set_sampling(sigma=sig, sigma_v=0.25 * sig, vmax=sig)
+        eng.set_center(start)
+        best = None
+        for _ in range(rounds):
+            r = eng.run_frame()
+            if best is None or r.fitness <= best.fitness:
+                best = r
+        eng.set_center(best.state)
+        return best
+
+    def initialize(self, sils, dists, valid, observations) -> tuple | None:
+        """Automatic start: (FrameResult, body) or None when the person can't be located."""
+        cfg = self.config
+        center = silhouette_center(self.cameras, observations, cfg.init_min_cameras)
+        if center is None:
+            return None
+        eng = self._get_init_engine()
+        eng.set_observations(sils, dists, valid)
+        bodies = [self.body] if self.fixed_body else [get_body(n) for n in cfg.init_bodies]
+        best, best_body = None, None
+        for body in bodies:
+            for h in range(cfg.init_headings):
+                yaw = -np.pi + (h + 0.5) * 2 * np.pi / cfg.init_headings
+                start = neutral_pose(body, center[0], center[1], yaw)
+                r = self._search(eng, body, start, cfg.init_rounds)
+                if best is None or r.fitness < best.fitness:
+                    best, best_body = r, body
+        if not self.fixed_body:
+            base = best_body
+            for s in cfg.init_scales:
+                body = base.scaled(s, name=f"{base.name}x{s:.2f}")
+                r = self._search(eng, body, best.state, 1, sigma_scale=0.3)
+                if r.fitness < best.fitness:
+                    best, best_body = r, body
+        # polish with the chosen body
+        r = self._search(eng, best_body, best.state, cfg.init_rounds, sigma_scale=0.3)
+        if r.fitness < best.fitness:
+            best = r
+        return best, best_body
+
+    def reset(self) -> None:
+        self.initialized = False
+        self.lost_count = 0
+        self.last_state = None
+
+    def _inside_volume(self, state) -> bool:
+        lo, hi = np.asarray(self.config.volume_min), np.asarray(self.config.volume_max)
+        return bool(np.all(np.isfinite(state)) and np.all(state[:3] >= lo) and np.all(state[:3] <= hi))
+
+    # --------------------------------------------------------------------- step
+    def step(self, observations: list[Observation], frame: int = 0) -> PoseEstimate:
+        t0 = time.perf_counter()
+        sils, dists, valid = self._obs_arrays(observations)
+        ncam = len(self.cameras)
+        if not self.initialized:
+            found = self.initialize(sils, dists, valid, observations)
+            if found is None:
+                state = self.last_state if self.last_state is not None else neutral_pose(self.body)
+                return self._estimate(frame, state, 1.0, np.full(ncam, np.nan), np.full(ncam, np.nan),
+                                      "initializing", [], t0)
+            res, body = found
+            self.body = body
+            self.engine.set_body(body)
+            self.engine.set_center(res.state)
+            self.initialized = True
+            self.lost_count = 0
+            status = "initializing"
+            self.last_state = res.state
+            log.info("frame %d: initialised (body %s, fitness %.3f)", frame, body.name, res.fitness)
+            return self._masked(frame, res, valid, status, t0)
+        self.engine.set_observations(sils, dists, valid)
+        res = self.engine.run_frame()
+        state = res.state
+        status = "tracking"
+        yaw = state[DOF_INDEX["root_yaw"]]
+        if abs(yaw) > np.pi and np.isfinite(yaw):   # keep the heading inside the limits
+            wrapped = state.copy()
+            wrapped[DOF_INDEX["root_yaw"]] = (yaw + np.pi) % (2 * np.pi) - np.pi
+            self.engine.set_center(wrapped)
+            state = wrapped
+            res.state = state
+        bad = (not np.isfinite(res.fitness)) or not self._inside_volume(state)
+        if res.fitness > self.config.lost_fitness:
+            self.lost_count += 1
+        else:
+            self.lost_count = 0
+        if bad or self.lost_count >= self.config.lost_frames:
+            status = "lost"
+            log.warning("frame %d: track lost (fitness %.3f, pose %s); re-initialising", frame, res.fitness,
+                        "invalid" if bad else "valid")
+            self.reset()
+            if bad:
+                state = self.last_state if self.last_state is not None else state
+                res.state = np.nan_to_num(state)
+        else:
+            self.last_state = state
+        return self._masked(frame, res, valid, status, t0)
+
+    def _masked(self, frame, res, valid, status, t0):
+        cf = np.where(valid > 0, res.camera_fitness, np.nan)
+        ci = np.where(valid > 0, res.camera_iou, np.nan)
+        return self._estimate(frame, res.state, res.fitness, cf, ci, status, list(res.history), t0)
+
+    def _estimate(self, frame, state, fit, cam_fit, cam_iou, status, history, t0) -> PoseEstimate:
+        state = np.asarray(state, dtype=np.float64)
+        joints = forward_kinematics(state, self.body).joints
+        return PoseEstimate(frame=int(frame), state=state, joints=joints, fitness=float(fit),
+                            camera_fitness=[float(v) for v in cam_fit], camera_overlap=[float(v) for v in cam_iou],
+                            tracking_state=status, body=self.body.name, iterations=self.config.iterations,
+                            particles=self.config.particles, gbest_history=[float(h) for h in history],
+                            timings={"pso": (time.perf_counter() - t0) * 1000.0})
