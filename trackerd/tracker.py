@@ -18,7 +18,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .body import (DOF_GROUPS, DOF_INDEX, NDOF, BodyDims, forward_kinematics, get_body, neutral_pose)
+from .body import (DOF_GROUPS, DOF_INDEX, DOF_LOWER, DOF_UPPER, NDOF, BodyDims, forward_kinematics, get_body, neutral_pose)
 from .camera import Camera
 from .errors import ConfigError
 from .pso import PSOParams, SwarmEngine
@@ -42,19 +42,21 @@ class TrackerConfig:
     w2: float = 1.0
     fps: float = 25.0
     # expected speed of each DOF group (m/s for position, rad/s for angles): sigma = speed / fps
-    speed: dict = field(default_factory=lambda: {"position": 1.2, "orientation": 2.5, "spine": 2.0,
-                                                  "arms": 6.0, "legs": 6.0})
+    speed: dict = field(default_factory=lambda: {"position": 0.3, "orientation": 0.6, "spine": 0.6,
+                                                  "arms": 1.5, "legs": 1.5})
     velocity_clamp: float = 1.0      # |v| <= velocity_clamp * sigma
     velocity_init: float = 0.25      # initial velocity sd = velocity_init * sigma
     motion_gain: float = 0.7         # constant-velocity prediction of the root position
+    joint_motion_gain: float = 0.0   # the same for the angles
     seed: int = 0
     # automatic start
-    init_particles: int = 400
-    init_iterations: int = 15
-    init_rounds: int = 3             # PSO frames per hypothesis
+    init_particles: int = 300
+    init_iterations: int = 10
+    init_rounds: int = 2             # PSO frames per hypothesis
     init_headings: int = 4
     init_bodies: tuple = ("medium", "small", "large")
     init_scales: tuple = (0.94, 0.97, 1.03, 1.06)
+    init_scale_margin: float = 0.02  # relative fitness gain a scaled body needs over the preset
     init_min_cameras: int = 2
     # lost track
     lost_fitness: float = 0.6
@@ -83,8 +85,8 @@ class TrackerConfig:
         for n in ("particles", "iterations", "init_particles", "init_iterations", "init_rounds",
                   "init_headings", "lost_frames", "init_min_cameras"):
             positive_int(n)
-        for n in ("w", "c1", "c2", "w1", "w2", "fps", "velocity_clamp", "velocity_init", "motion_gain",
-                  "lost_fitness"):
+        for n in ("w", "c1", "c2", "w1", "w2", "fps", "velocity_clamp", "velocity_init", "motion_gain", "joint_motion_gain",
+                  "lost_fitness", "init_scale_margin"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ConfigError(source, f"{prefix}.{n}", "a finite number >= 0", v)
@@ -133,6 +135,23 @@ def silhouette_center(cameras: list[Camera], observations: list[Observation], mi
     return np.linalg.solve(A, b)
 
 
+def flipped_pose(state: np.ndarray) -> np.ndarray:
+    """The front/back mirror hypothesis: heading turned by pi, left and right limbs swapped,
+    forward flexion of shoulders and hips negated, twists negated."""
+    s = np.asarray(state, dtype=np.float64).copy()
+    out = s.copy()
+    out[DOF_INDEX["root_yaw"]] = (s[DOF_INDEX["root_yaw"]] + 2 * np.pi) % (2 * np.pi) - np.pi
+    out[DOF_INDEX["root_pitch"]] = -s[DOF_INDEX["root_pitch"]]
+    out[DOF_INDEX["torso_flex"]] = -s[DOF_INDEX["torso_flex"]]
+    for a, b in (("l_shoulder", "r_shoulder"), ("l_hip", "r_hip")):
+        for dof, sign in (("flex", -1.0), ("abd", 1.0), ("twist", -1.0)):
+            out[DOF_INDEX[f"{a}_{dof}"]] = sign * s[DOF_INDEX[f"{b}_{dof}"]]
+            out[DOF_INDEX[f"{b}_{dof}"]] = sign * s[DOF_INDEX[f"{a}_{dof}"]]
+    for a, b in (("l_elbow_flex", "r_elbow_flex"), ("l_knee_flex", "r_knee_flex")):
+        out[DOF_INDEX[a]], out[DOF_INDEX[b]] = s[DOF_INDEX[b]], s[DOF_INDEX[a]]
+    return np.clip(out, DOF_LOWER, DOF_UPPER)
+
+
 class Tracker:
     """Tracks one person through frame sets of observations (see the module docstring)."""
 
@@ -147,6 +166,7 @@ class Tracker:
         cfg = self.config
         sigma = cfg.sigma()
         motion = np.zeros(NDOF)
+        motion[:] = cfg.joint_motion_gain
         motion[:3] = cfg.motion_gain
         self.params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, sigma=sigma,
                                 sigma_v=cfg.velocity_init * sigma, vmax=cfg.velocity_clamp * sigma, motion=motion)
@@ -214,17 +234,26 @@ class Tracker:
                 r = self._search(eng, body, start, cfg.init_rounds)
                 if best is None or r.fitness < best.fitness:
                     best, best_body = r, body
-        if not self.fixed_body:
-            base = best_body
-            for s in cfg.init_scales:
-                body = base.scaled(s, name=f"{base.name}x{s:.2f}")
-                r = self._search(eng, body, best.state, 1, sigma_scale=0.3)
-                if r.fitness < best.fitness:
-                    best, best_body = r, body
-        # polish with the chosen body
+        # front/back: cones are symmetric about their axes, so a body turned by a half turn with
+        # mirrored limbs casts nearly the same silhouettes; only knees and elbows (which bend one
+        # way) tell them apart. Give both the same polishing search and keep the better.
+        flip = self._search(eng, best_body, flipped_pose(best.state), cfg.init_rounds, sigma_scale=0.5)
+        keep = self._search(eng, best_body, best.state, cfg.init_rounds, sigma_scale=0.5)
+        best = flip if flip.fitness < keep.fitness else keep
+        # scale: the chosen preset and its scaled variants get the same short search from the same
+        # pose; a variant must beat the preset by a margin (the comparison is noisy)
         r = self._search(eng, best_body, best.state, cfg.init_rounds, sigma_scale=0.3)
         if r.fitness < best.fitness:
             best = r
+        if not self.fixed_body:
+            base, base_fit = best_body, best.fitness
+            for s in cfg.init_scales:
+                body = base.scaled(s, name=f"{base.name}x{s:.2f}")
+                start = best.state.copy()
+                start[DOF_INDEX["root_z"]] *= s   # the feet stay on the floor
+                r = self._search(eng, body, start, cfg.init_rounds, sigma_scale=0.3)
+                if r.fitness < min(best.fitness, base_fit * (1.0 - cfg.init_scale_margin)):
+                    best, best_body = r, body
         return best, best_body
 
     def reset(self) -> None:
