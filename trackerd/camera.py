@@ -34,19 +34,24 @@ def rodrigues(rvec) -> np.ndarray:
 def rodrigues_inverse(R) -> np.ndarray:
     """Rodrigues vector of a rotation matrix (the inverse of :func:`rodrigues`)."""
     R = np.asarray(R, dtype=np.float64).reshape(3, 3)
-    cos_t = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    theta = float(np.arccos(cos_t))
+    # sin(theta) * axis from the skew part, cos(theta) from the trace; atan2 keeps theta accurate
+    # everywhere (arccos alone loses half the digits near 0 and near pi).
+    s = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+    sin_t = float(np.linalg.norm(s))
+    cos_t = float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
+    theta = float(np.arctan2(sin_t, cos_t))
     if theta < 1e-12:
         return np.zeros(3)
-    if np.pi - theta < 1e-6:
-        # Near a half turn: axis from the symmetric part.
-        M = (R + np.eye(3)) / 2.0
-        axis = np.sqrt(np.clip(np.diag(M), 0.0, None))
-        i = int(np.argmax(axis))
-        axis = M[:, i] / np.sqrt(M[i, i])
+    if cos_t < 0.0:
+        # Beyond a quarter turn the skew part shrinks to 0 at pi: take the axis from the symmetric
+        # part, (R + R^T)/2 = cos I + (1 - cos) k k^T, and its sign from the skew part.
+        kk = ((R + R.T) / 2.0 - cos_t * np.eye(3)) / (1.0 - cos_t)
+        i = int(np.argmax(np.diag(kk)))
+        axis = kk[:, i] / np.sqrt(max(kk[i, i], 1e-300))
+        if float(axis @ s) < 0.0:
+            axis = -axis
         return axis / np.linalg.norm(axis) * theta
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2.0 * np.sin(theta))
-    return w * theta
+    return s / sin_t * theta
 
 
 @dataclass
