@@ -1,0 +1,207 @@
+"""``trackerd replay RECORDING``: play a recording folder through the daemon's pipeline as if it were
+live (same threads, ring buffer, publisher, timing log), optionally on top of a configuration file.
+
+``--lossless`` tracks every frame set in order (the readers wait for the tracker); without it the
+replay is live: frames are released on their timestamps and when the tracker falls behind the latest
+frame set wins and the overwritten ones are counted as drops.
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+log = logging.getLogger("trackerd.replay")
+
+
+def _speed(text: str):
+    if text == "max":
+        return "max"
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a speed factor > 0 or 'max', got {text!r}") from None
+    if not v > 0:
+        raise argparse.ArgumentTypeError(f"expected a speed factor > 0 or 'max', got {text!r}")
+    return v
+
+
+def _size(text: str):
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT such as 240x135, got {text!r}") from None
+    return [w, h]
+
+
+def add_replay_arguments(parser, *, recording: bool = True) -> None:
+    """The options shared by replay and demo."""
+    from ..viewer import add_rerun_argument
+
+    if recording:
+        parser.add_argument("recording", metavar="RECORDING", help="recording folder (or its manifest.yaml)")
+        parser.add_argument("-c", "--config", metavar="CONFIG.yaml",
+                            help="base configuration; the recording replaces its sources and calibration")
+    parser.add_argument("--speed", type=_speed, default=None, metavar="X|max",
+                        help="replay speed factor, or 'max' (as fast as the pipeline goes; default 1.0)")
+    parser.add_argument("--lossless", action="store_true", default=None,
+                        help="track every frame set, in order (the ring buffer waits instead of dropping); "
+                             "the default with --speed max")
+    parser.add_argument("--live", action="store_true", default=None,
+                        help="latest frame set wins, overwritten sets are counted as drops (the default "
+                             "except with --speed max)")
+    parser.add_argument("--loop", action="store_true", default=None, help="start again at the end")
+    parser.add_argument("--frames", type=int, default=None, metavar="N", help="stop after N frame sets")
+    parser.add_argument("--particles", type=int, default=None, metavar="N", help="PSO particles per device")
+    parser.add_argument("--iterations", type=int, default=None, metavar="K", help="PSO iterations per frame")
+    parser.add_argument("--seed", type=int, default=None, help="random seed of the swarm")
+    parser.add_argument("--device", action="append", default=None, metavar="DEV",
+                        help="compute device: cpu, cuda, cuda:N (repeat for several)")
+    parser.add_argument("--fallback-to-cpu", action="store_true", default=None,
+                        help="run on the CPU when a CUDA device is missing (instead of exiting)")
+    parser.add_argument("--tracking-size", type=_size, default=None, metavar="WxH",
+                        help="tracking resolution, e.g. 480x270")
+    parser.add_argument("--body", default=None, metavar="PRESET", help="body preset (or 'recording')")
+    parser.add_argument("--height", default=None, metavar="M|auto", help="subject height in metres, or auto")
+    parser.add_argument("--poses", default=None, metavar="OUT.jsonl", help="write every pose to this file")
+    parser.add_argument("--timing", default=None, metavar="LOG.jsonl", help="write the WCET timing log here")
+    parser.add_argument("--deadline-ms", type=float, default=None, help="end-to-end latency budget")
+    parser.add_argument("--endpoint", default=None, metavar="ZMQ",
+                        help="publisher endpoint (default tcp://127.0.0.1:5555; tcp://127.0.0.1:* picks a port)")
+    parser.add_argument("--record-input", default=None, metavar="DIR", help="also record the raw input here")
+    add_rerun_argument(parser)
+
+
+def _rerun_doc(spec) -> dict | None:
+    if not spec:
+        return None
+    mode, target = spec
+    if mode == "save":
+        return {"mode": "save", "path": str(Path(target).absolute())}
+    if mode == "connect":
+        return {"mode": "connect", **({"address": target} if target else {"address": "rerun+http://127.0.0.1:9876/proxy"})}
+    if mode == "serve":
+        from ..viewer import parse_serve_address
+        host, port = parse_serve_address(target)
+        return {"mode": "serve", "bind": host, "port": port}
+    return {"mode": mode}
+
+
+def replay_doc(args, base: dict | None = None, recording=None) -> dict:
+    """The configuration mapping for a replay: ``base`` (a config file's mapping) with the recording and
+    the command-line options applied. Paths from the command line are made absolute (cwd-relative)."""
+    doc = {k: (dict(v) if isinstance(v, dict) else v) for k, v in (base or {}).items()}
+    rec = recording if recording is not None else getattr(args, "recording", None)
+    if rec is not None:
+        doc["recording"] = str(Path(rec).absolute())
+        doc.pop("calibration", None)
+        src = dict(doc.get("sources") or {})
+        src.pop("cameras", None)
+        doc["sources"] = src
+    src = dict(doc.get("sources") or {})
+    if args.speed == "max":
+        src["pacing"] = "max"
+    elif args.speed is not None:
+        src["pacing"] = "realtime"
+        src["speed"] = args.speed
+    if args.loop:
+        src["loop"] = True
+    if args.frames is not None:
+        src["max_frames"] = args.frames
+    doc["sources"] = src
+    if args.lossless and getattr(args, "live", None):
+        from ..errors import ConfigError
+        raise ConfigError(None, "--lossless/--live", "at most one of the two", "both")
+    lossless = args.lossless or (args.speed == "max" and not getattr(args, "live", None))
+    if lossless:
+        doc["ring_buffer"] = {**(doc.get("ring_buffer") or {}), "policy": "lossless"}
+    elif getattr(args, "live", None):
+        doc["ring_buffer"] = {**(doc.get("ring_buffer") or {}), "policy": "live"}
+    trk = dict(doc.get("tracker") or {})
+    for k in ("particles", "iterations", "seed"):
+        if getattr(args, k) is not None:
+            trk[k] = getattr(args, k)
+    if trk:
+        doc["tracker"] = trk
+    dev = doc.get("devices")
+    dev = {"use": dev} if isinstance(dev, (list, str)) else dict(dev or {})
+    if args.device:
+        dev["use"] = list(args.device)
+    if args.fallback_to_cpu:
+        dev["fallback_to_cpu"] = True
+    if dev:
+        doc["devices"] = dev
+    if args.tracking_size is not None:
+        doc["processing"] = {**(doc.get("processing") or {}), "tracking_size": args.tracking_size}
+    body = doc.get("body")
+    body = {"preset": body} if isinstance(body, str) else dict(body or {})
+    if args.body is not None:
+        body["preset"] = args.body
+    if args.height is not None:
+        body["height"] = args.height if args.height == "auto" else float(args.height)
+    if body:
+        doc["body"] = body
+    pub = dict(doc.get("publisher") or {})
+    if args.endpoint is not None:
+        pub["endpoint"] = args.endpoint
+    if args.poses is not None:
+        pub["poses_jsonl"] = str(Path(args.poses).absolute())
+    if pub:
+        doc["publisher"] = pub
+    tim = doc.get("timing")
+    tim = {"log": tim} if isinstance(tim, str) else dict(tim or {})
+    if args.timing is not None:
+        tim["log"] = str(Path(args.timing).absolute())
+    if args.deadline_ms is not None:
+        tim["deadline_ms"] = args.deadline_ms
+    if tim:
+        doc["timing"] = tim
+    if args.record_input is not None:
+        doc["record_input"] = {"path": str(Path(args.record_input).absolute())}
+    rr = _rerun_doc(getattr(args, "rerun", None))
+    if rr is not None:
+        doc["rerun"] = rr
+    return doc
+
+
+def print_summary(res, cfg, out=sys.stdout) -> None:
+    """The end-of-run report: counts, drops (and where), the timing summary, where the files are."""
+    st = res.stats
+    print(f"\nreplay finished ({res.reason}): {st.produced} frame sets produced, {st.tracked} tracked, "
+          f"{st.published} poses published in {st.elapsed_s:.1f} s", file=out)
+    d = {k: v for k, v in st.drops.items() if v}
+    print(f"drops (produced - tracked): {st.drops_total}" + (f" {d}" if d else "")
+          + (f"; {st.unfinished} in flight at stop" if st.unfinished else ""), file=out)
+    if st.incomplete_sets:
+        print(f"frame sets with a camera missing: {st.incomplete_sets}", file=out)
+    if cfg.timing.log is not None and Path(cfg.timing.log).exists():
+        from ..timing import format_summary, summarize
+        try:
+            print("\n" + format_summary(summarize(cfg.timing.log)), file=out)
+        except Exception as e:  # noqa: BLE001 - the summary is a report, never a failure
+            print(f"(timing summary unavailable: {e})", file=out)
+        print(f"timing log: {cfg.timing.log}", file=out)
+    if cfg.publisher.poses_jsonl is not None:
+        print(f"poses: {cfg.publisher.poses_jsonl}", file=out)
+    if res.endpoint:
+        print(f"published on: {res.endpoint}", file=out)
+
+
+def add_arguments(parser) -> None:
+    add_replay_arguments(parser)
+
+
+def run(args) -> int:
+    from ..config import config_from_dict, read_config_doc
+    from ..service import run_pipeline
+
+    base, base_dir, source = {}, Path.cwd(), "<trackerd replay arguments>"
+    if args.config:
+        base = read_config_doc(args.config)
+        base_dir = Path(args.config).resolve().parent
+        source = args.config
+    cfg = config_from_dict(replay_doc(args, base), source=source, base_dir=base_dir)
+    res = run_pipeline(cfg, viewer_options={"show_swarm": True} if getattr(args, "rerun_swarm", False) else None)
+    print_summary(res, cfg)
+    return res.exit_code

@@ -1,0 +1,42 @@
+"""``trackerd run -c CONFIG.yaml``: the daemon (what the systemd unit starts).
+
+Exit status: 0 after SIGTERM/SIGINT or at the end of a finite input; 78 for a bad configuration,
+calibration or recording (systemd: RestartPreventExitStatus=78); 1 for a runtime failure (missing
+GPU without fallback, a port in use, a pipeline stage that died) -- systemd restarts those.
+"""
+from __future__ import annotations
+
+import logging
+
+log = logging.getLogger("trackerd.run")
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("-c", "--config", required=True, metavar="CONFIG.yaml",
+                        help="the daemon configuration (docs/configuration.md)")
+    parser.add_argument("--check", action="store_true",
+                        help="validate the configuration, open the calibration / recording and exit "
+                             "(no camera is started, no port is bound)")
+
+
+def run(args) -> int:
+    from ..config import build_processing_config, build_tracker_config, load_config
+    from ..service import build_rig, resolve_body, run_pipeline
+
+    cfg = load_config(args.config)
+    if args.check:
+        rig = build_rig(cfg)
+        build_processing_config(cfg)
+        build_tracker_config(cfg)
+        _, body = resolve_body(cfg, rig.recording)
+        print(f"{args.config}: OK -- {len(rig.cameras)} cameras ({', '.join(rig.names)}), {rig.kind}, "
+              f"body {body.name}, devices {', '.join(cfg.devices.use)}, ring {cfg.ring_buffer.capacity}/"
+              f"{cfg.ring_buffer.policy}, publisher {cfg.publisher.endpoint}")
+        return 0
+    res = run_pipeline(cfg)
+    st = res.stats
+    log.info("exit (%s): %d frame sets produced, %d tracked, %d poses published, %d dropped",
+             res.reason, st.produced, st.tracked, st.published, st.drops_total)
+    if res.reason == "failed":
+        log.error("failure: %s", res.failure)
+    return res.exit_code
