@@ -107,6 +107,12 @@ def test_fitness_kernel_matches_reference_exact_counts(w1, w2):
             assert tuple(counts[p, c]) == (m, o, e), (p, c)
             area = int(sils[c].sum())
             assert cf[p, c] == pytest.approx(ref.camera_fitness(m, o, e, ds, area, w1, w2), abs=1e-5)
+    # the insertion-sort rasteriser (kept for GPU benchmarking) computes the same counts
+    alt = SwarmEngine(cams, body, len(states), 1, params=PSOParams(w1=w1, w2=w2, raster="insertion"), device=DEV,
+                      use_graph=False)
+    alt.set_observations(sils, dists, valid)
+    F2, cf2, counts2, _ = alt.evaluate_states(states)
+    assert np.array_equal(counts2, counts) and np.abs(F2 - F).max() < 1e-6
     # and the end-to-end reference (float64 projection) agrees on fitness
     Fr, cfr, countsr, iour = ref.fitness(states, body, cams, sils, dists, w1, w2)
     assert np.abs(F - Fr).max() < 1e-3
@@ -131,13 +137,16 @@ def test_fitness_counts_pixels_once_and_uses_only_valid_cameras():
     assert F[0] == pytest.approx(cf[0, 0])     # camera 1 is invalid and ignored
 
 
-def test_prepare_observation_prefix_sums():
+@pytest.mark.parametrize("w", [7, 13, 16, 17, 480])
+def test_prepare_observation_prefix_sums(w):
     rng = np.random.default_rng(3)
-    sil = (rng.random((2, 7, 13)) > 0.6).astype(np.uint8)
-    pref = wp.zeros((2, 7, 14), dtype=wp.int32, device=DEV)
+    sil = (rng.random((2, 7, w)) > 0.6).astype(np.uint8)
+    pref = wp.zeros((2, 7, w + 1), dtype=wp.int32, device=DEV)
+    chunks = wp.zeros((2, 7, kfit.PREFIX_CHUNKS), dtype=wp.int32, device=DEV)
     area = wp.zeros(2, dtype=wp.int32, device=DEV)
-    wp.launch(kfit.prepare_observation, dim=(2, 7), inputs=[wp.array(sil, dtype=wp.uint8, device=DEV), pref, area],
-              device=DEV)
+    s = wp.array(sil, dtype=wp.uint8, device=DEV)
+    wp.launch(kfit.row_chunk_sums, dim=(2, 7, kfit.PREFIX_CHUNKS), inputs=[s, chunks, area], device=DEV)
+    wp.launch(kfit.row_prefix, dim=(2, 7, kfit.PREFIX_CHUNKS), inputs=[s, chunks, pref], device=DEV)
     expect = np.concatenate([np.zeros((2, 7, 1), int), np.cumsum(sil, axis=2)], axis=2)
     assert np.array_equal(pref.numpy(), expect)
     assert np.array_equal(area.numpy(), sil.reshape(2, -1).sum(1))
@@ -168,7 +177,8 @@ def test_update_swarm_matches_formula_and_limits():
     xw, vw = wp.array(x, dtype=float, device=DEV), wp.array(v, dtype=float, device=DEV)
     k, w, c1, c2 = 1, 0.7, 1.5, 1.5
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
-    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, w, c1, c2, arr(vmax), arr(lo), arr(hi), arr(r), key,
+    masks = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, masks, w, c1, c2, arr(vmax), arr(lo), arr(hi), arr(r), key,
                                                    arr(pbest), xw, vw], device=DEV)
     r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
     r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
@@ -192,8 +202,9 @@ def test_rediversify_statistics():
     x = wp.zeros((P, NDOF), dtype=float, device=DEV)
     v = wp.zeros((P, NDOF), dtype=float, device=DEV)
     pf = wp.zeros(P, dtype=float, device=DEV)
+    ones = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), rng_state,
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, ones, rng_state,
                                                   x, v, pf], device=DEV)
     xs = x.numpy().copy()   # on the CPU device .numpy() is a view
     assert np.array_equal(xs[0], center)                  # the previous best survives
@@ -205,7 +216,7 @@ def test_rediversify_statistics():
     assert np.all(pf.numpy() > 1e29)
     # a second draw is different (the state advanced)
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), rng_state,
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, ones, rng_state,
                                                   x, v, pf], device=DEV)
     assert not np.allclose(x.numpy()[1:], xs[1:])
 
@@ -215,7 +226,7 @@ def test_draw_uniforms_in_unit_interval():
     st = wp.zeros(P, dtype=wp.uint32, device=DEV)
     wp.launch(kswarm.seed_rng, dim=P, inputs=[3, st], device=DEV)
     r = wp.zeros((P, n), dtype=float, device=DEV)
-    wp.launch(kswarm.draw_uniforms, dim=P, inputs=[st, r], device=DEV)
+    wp.launch(kswarm.draw_uniforms, dim=(P, n), inputs=[st, r], device=DEV)
     a = r.numpy()
     assert a.min() >= 0.0 and a.max() < 1.0 and abs(a.mean() - 0.5) < 0.02
 

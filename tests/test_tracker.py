@@ -29,7 +29,7 @@ def test_silhouette_center_locates_the_person():
 def test_automatic_start_then_tracking():
     body = get_body("medium")
     cams = rig()
-    trk = Tracker(cams, "medium", TrackerConfig(**FAST))
+    trk = Tracker(cams, "auto", TrackerConfig(**{**FAST, "init_bodies": ("medium", "large")}))
     errs, states = [], []
     for f in range(10):
         s = walking_pose(body, f / 25)

@@ -10,6 +10,7 @@ stream are process-global in Warp, and several evaluation threads may share the 
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from dataclasses import dataclass, field
 
@@ -66,6 +67,22 @@ class PSOParams:
     vmax: np.ndarray = field(default_factory=lambda: np.full(NDOF, 0.1))       # velocity clamp
     motion: np.ndarray = field(default_factory=lambda: np.zeros(NDOF))         # constant-velocity prediction gain
     min_depth: float = 0.05    # corners closer than this to the camera plane (m) invalidate a cone
+    wide_every: int = 0        # every n-th particle re-diversifies with wide_scale x sigma (0: none)
+    wide_scale: float = 3.0
+    # hierarchical schedule: (iterations, DOF mask) per stage; None = the paper's flat PSO, one stage
+    # of all iterations over all DOFs. Each later stage re-diversifies around the global best.
+    stages: list | None = None
+    raster: str = "auto"       # span sorting in the rasteriser: "network" (a fixed sorting network,
+                               # registers only), "insertion" (fewer operations, local memory), or
+                               # "auto": insertion on the CPU device, network on CUDA (docs/benchmarks.md)
+
+    def stage_plan(self, iterations: int) -> list[tuple[int, np.ndarray]]:
+        if not self.stages:
+            return [(int(iterations), np.ones(NDOF))]
+        plan = [(int(n), np.asarray(m, dtype=np.float64).reshape(NDOF)) for n, m in self.stages]
+        if sum(n for n, _ in plan) != iterations or any(n < 1 for n, _ in plan):
+            raise ValueError(f"stage iterations {[n for n, _ in plan]} must be >= 1 and sum to {iterations}")
+        return plan
 
 
 @dataclass
@@ -95,8 +112,16 @@ class SwarmEngine:
         self.device = resolve_device(device)
         self.is_cuda = self.device.is_cuda
         self.stream = wp.Stream(self.device) if self.is_cuda else None
-        self.block_dim = block_dim or (64 if self.is_cuda else 1)
+        # tuning overrides for benchmarks: TRACKERD_BLOCK_DIM, TRACKERD_RASTER (docs/benchmarks.md)
+        env_bd = os.environ.get("TRACKERD_BLOCK_DIM")
+        self.block_dim = block_dim or (int(env_bd) if env_bd and self.is_cuda else 32 if self.is_cuda else 1)
         self.gb_block = 256 if self.is_cuda else 1
+        raster = self.params.raster
+        if raster == "auto":
+            raster = os.environ.get("TRACKERD_RASTER") or ("network" if self.is_cuda else "insertion")
+        if raster not in ("network", "insertion"):
+            raise ValueError(f"rasteriser must be network or insertion, got {raster!r}")
+        self.raster = raster
         load_kernels(self.device)
         self._alloc(body, seed)
         self.graph = None
@@ -118,6 +143,8 @@ class SwarmEngine:
         self.sigma_v = arr(p.sigma_v)
         self.vmax = arr(p.vmax)
         self.motion = arr(p.motion)
+        self.plan = p.stage_plan(self.K)
+        self.masks = wp.array(np.stack([m for _, m in self.plan]).astype(f32), dtype=float, device=d)
         self.cam_R = wp.array(np.stack([c.R for c in self.cameras]).astype(f32), dtype=wp.mat33, device=d)
         self.cam_t = wp.array(np.stack([c.t for c in self.cameras]).astype(f32), dtype=wp.vec3, device=d)
         self.cam_K = wp.array(np.stack([c.K for c in self.cameras]).astype(f32), dtype=wp.mat33, device=d)
@@ -132,6 +159,7 @@ class SwarmEngine:
         self.h_valid = wp.zeros(C, dtype=wp.int32, device="cpu", pinned=pinned)
         self.pref = wp.zeros((C, H, W + 1), dtype=wp.int32, device=d)
         self.sil_area = wp.zeros(C, dtype=wp.int32, device=d)
+        self.chunk_sum = wp.zeros((C, H, kfit.PREFIX_CHUNKS), dtype=wp.int32, device=d)
         # swarm
         self.rng = wp.zeros(P, dtype=wp.uint32, device=d)
         wp.launch(kswarm.seed_rng, dim=P, inputs=[int(seed), self.rng], device=d, stream=self.stream)
@@ -146,6 +174,7 @@ class SwarmEngine:
         self.joints = wp.zeros((P, 16), dtype=wp.vec3, device=d)
         self.quads = wp.zeros((P, C, NSEG, 4), dtype=wp.vec2, device=d)
         self.quad_ok = wp.zeros((P, C, NSEG), dtype=wp.int32, device=d)
+        self.quad_y = wp.zeros((P, C, NSEG), dtype=wp.vec2, device=d)
         self.counts = wp.zeros((P, C, 3), dtype=wp.int32, device=d)
         self.cam_fit = wp.zeros((P, C), dtype=float, device=d)
         self.cam_iou = wp.zeros((P, C), dtype=float, device=d)
@@ -164,15 +193,22 @@ class SwarmEngine:
     def _launch(self, kernel, dim, inputs):
         wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=self.stream)
 
+    def _prepare_observation(self):
+        self.sil_area.zero_()
+        dim = (self.C, self.height, kfit.PREFIX_CHUNKS)
+        self._launch(kfit.row_chunk_sums, dim, [self.sil, self.chunk_sum, self.sil_area])
+        self._launch(kfit.row_prefix, dim, [self.sil, self.chunk_sum, self.pref])
+
     def _evaluate(self):
         """FK, projection, rasterisation/fitness and pbest for the current positions x."""
         P, C = self.P, self.C
         self._launch(kproj.forward_kinematics, P, [self.x, self.body, self.cones_a, self.cones_b, self.joints])
         self._launch(kproj.project_trapezoids, (P, C, NSEG),
                      [self.cones_a, self.cones_b, self.body, self.cam_R, self.cam_t, self.cam_K, self.cam_dist,
-                      self.cam_center, float(self.params.min_depth), self.quads, self.quad_ok])
-        wp.launch_tiled(kfit.rasterize_fitness, dim=[P, C],
-                        inputs=[self.quads, self.quad_ok, self.pref, self.dist, self.sil_area,
+                      self.cam_center, float(self.params.min_depth), self.quads, self.quad_ok, self.quad_y])
+        kernel = kfit.rasterize_fitness if self.raster == "network" else kfit.rasterize_fitness_insertion
+        wp.launch_tiled(kernel, dim=[P, C],
+                        inputs=[self.quads, self.quad_y, self.pref, self.dist, self.sil_area,
                                 float(self.params.w1), float(self.params.w2), self.counts, self.cam_fit,
                                 self.cam_iou],
                         block_dim=self.block_dim, device=self.device, stream=self.stream)
@@ -192,19 +228,26 @@ class SwarmEngine:
         wp.copy(self.sil, self.h_sil, stream=s)
         wp.copy(self.dist, self.h_dist, stream=s)
         wp.copy(self.cam_valid, self.h_valid, stream=s)
-        self.sil_area.zero_()
-        self._launch(kfit.prepare_observation, (self.C, self.height), [self.sil, self.pref, self.sil_area])
+        self._prepare_observation()
         self._launch(kswarm.rediversify, self.P, [self.center_prev, self.center_prev2, self.motion, self.sigma,
-                                                  self.sigma_v, self.lo, self.hi, self.rng, self.x, self.v,
+                                                  self.sigma_v, self.lo, self.hi, int(p.wide_every),
+                                                  float(p.wide_scale), self.masks, self.rng, self.x, self.v,
                                                   self.pbest_f])
-        self._launch(kswarm.draw_uniforms, self.P, [self.rng, self.r])
-        for k in range(self.K):
-            if k > 0:
-                self._launch(kswarm.update_swarm, self.P,
-                             [k - 1, float(p.w), float(p.c1), float(p.c2), self.vmax, self.lo, self.hi, self.r,
-                              self.best_key, self.pbest, self.x, self.v])
-            self._evaluate()
-            self._global_best(k)
+        self._launch(kswarm.draw_uniforms, (self.P, self.K * 2 * NDOF), [self.rng, self.r])
+        k = 0
+        for stage, (n_it, _) in enumerate(self.plan):
+            if stage > 0:
+                self._launch(kswarm.restage, self.P, [stage, self.masks, self.sigma, self.sigma_v, self.lo, self.hi,
+                                                      int(p.wide_every), float(p.wide_scale), self.best_key,
+                                                      self.pbest, self.rng, self.x, self.v, self.pbest_f])
+            for i in range(n_it):
+                if i > 0:
+                    self._launch(kswarm.update_swarm, self.P,
+                                 [k - 1, stage, self.masks, float(p.w), float(p.c1), float(p.c2), self.vmax,
+                                  self.lo, self.hi, self.r, self.best_key, self.pbest, self.x, self.v])
+                self._evaluate()
+                self._global_best(k)
+                k += 1
         self._launch(kswarm.finish_frame, 1, [self.best_key, self.pbest, self.pbest_f, self.pbest_cam_fit,
                                               self.pbest_cam_iou, self.center_prev, self.center_prev2, self.out])
         wp.copy(self.h_out, self.out, stream=s)
@@ -284,8 +327,7 @@ class SwarmEngine:
         wp.copy(self.sil, self.h_sil, stream=self.stream)
         wp.copy(self.dist, self.h_dist, stream=self.stream)
         wp.copy(self.cam_valid, self.h_valid, stream=self.stream)
-        self.sil_area.zero_()
-        self._launch(kfit.prepare_observation, (self.C, self.height), [self.sil, self.pref, self.sil_area])
+        self._prepare_observation()
         self.pbest_f.fill_(1.0e30)
         self._evaluate()
         if self.stream is not None:

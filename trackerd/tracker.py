@@ -43,18 +43,22 @@ class TrackerConfig:
     fps: float = 25.0
     # expected speed of each DOF group (m/s for position, rad/s for angles): sigma = speed / fps
     speed: dict = field(default_factory=lambda: {"position": 0.3, "orientation": 0.6, "spine": 0.6,
-                                                  "arms": 1.5, "legs": 1.5})
+                                                  "arms": 4.0, "legs": 4.0})
     velocity_clamp: float = 1.0      # |v| <= velocity_clamp * sigma
     velocity_init: float = 0.25      # initial velocity sd = velocity_init * sigma
     motion_gain: float = 0.7         # constant-velocity prediction of the root position
-    joint_motion_gain: float = 0.0   # the same for the angles
+    joint_motion_gain: float = 0.5   # the same for the angles
+    schedule: str = "hierarchical"   # "flat": the paper's single PSO over all DOFs; "hierarchical":
+                                     # trunk and legs first, then arms (each stage re-diversified)
+    wide_every: int = 4              # every n-th particle searches wide_scale x further (recovers lost limbs)
+    wide_scale: float = 3.0
     seed: int = 0
     # automatic start
     init_particles: int = 300
     init_iterations: int = 10
     init_rounds: int = 2             # PSO frames per hypothesis
     init_headings: int = 4
-    init_bodies: tuple = ("medium", "small", "large")
+    init_bodies: tuple = ("xsmall", "small", "medium", "large")
     init_scales: tuple = (0.94, 0.97, 1.03, 1.06)
     init_scale_margin: float = 0.02  # relative fitness gain a scaled body needs over the preset
     init_min_cameras: int = 2
@@ -82,11 +86,15 @@ class TrackerConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(source, f"{prefix}.{name}", "an integer >= 1", v)
+        if self.schedule not in ("flat", "hierarchical"):
+            raise ConfigError(source, f"{prefix}.schedule", "flat or hierarchical", self.schedule)
+        if isinstance(self.wide_every, bool) or not isinstance(self.wide_every, int) or self.wide_every < 0:
+            raise ConfigError(source, f"{prefix}.wide_every", "an integer >= 0 (0: off)", self.wide_every)
         for n in ("particles", "iterations", "init_particles", "init_iterations", "init_rounds",
                   "init_headings", "lost_frames", "init_min_cameras"):
             positive_int(n)
         for n in ("w", "c1", "c2", "w1", "w2", "fps", "velocity_clamp", "velocity_init", "motion_gain", "joint_motion_gain",
-                  "lost_fitness", "init_scale_margin"):
+                  "lost_fitness", "init_scale_margin", "wide_scale"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ConfigError(source, f"{prefix}.{n}", "a finite number >= 0", v)
@@ -101,6 +109,21 @@ class TrackerConfig:
     def sigma(self) -> np.ndarray:
         speeds = {**TrackerConfig().speed, **self.speed}
         return np.array([speeds[g] / self.fps for g in DOF_GROUPS])
+
+
+def schedule_stages(schedule: str, iterations: int):
+    """PSO stages for a schedule: None (flat) or [(iterations, DOF mask), ...].
+
+    hierarchical: the first half of the iterations searches the trunk (position, orientation, spine,
+    head) and the legs with the arms held; the second half the arms and the spine with the rest held.
+    """
+    if schedule == "flat" or iterations < 2:
+        return None
+    groups = np.array(DOF_GROUPS)
+    first = np.isin(groups, ["position", "orientation", "spine", "legs"]).astype(float)
+    second = np.isin(groups, ["arms", "spine"]).astype(float)
+    n1 = (iterations + 1) // 2
+    return [(n1, first), (iterations - n1, second)]
 
 
 def _init_sigma() -> np.ndarray:
@@ -155,21 +178,25 @@ def flipped_pose(state: np.ndarray) -> np.ndarray:
 class Tracker:
     """Tracks one person through frame sets of observations (see the module docstring)."""
 
-    def __init__(self, cameras: list[Camera], body: str | BodyDims = "medium",
+    def __init__(self, cameras: list[Camera], body: str | BodyDims = "auto",
                  config: TrackerConfig | None = None, device: str = "cpu"):
         self.cameras = list(cameras)
         self.config = config or TrackerConfig()
         self.config.validate()
         self.device = device
-        self.fixed_body = isinstance(body, BodyDims)
-        self.body = body if isinstance(body, BodyDims) else get_body(body)
+        # "auto": the automatic start picks the preset and its scale; a preset name: only the scale;
+        # BodyDims: exactly these dimensions
+        self.body_mode = "auto" if body == "auto" else "fixed" if isinstance(body, BodyDims) else "preset"
+        self.body = body if isinstance(body, BodyDims) else get_body("medium" if body == "auto" else body)
         cfg = self.config
         sigma = cfg.sigma()
         motion = np.zeros(NDOF)
         motion[:] = cfg.joint_motion_gain
         motion[:3] = cfg.motion_gain
         self.params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, sigma=sigma,
-                                sigma_v=cfg.velocity_init * sigma, vmax=cfg.velocity_clamp * sigma, motion=motion)
+                                sigma_v=cfg.velocity_init * sigma, vmax=cfg.velocity_clamp * sigma, motion=motion,
+                                wide_every=cfg.wide_every, wide_scale=cfg.wide_scale,
+                                stages=schedule_stages(cfg.schedule, cfg.iterations))
         self.engine = SwarmEngine(self.cameras, self.body, cfg.particles, cfg.iterations, self.params,
                                   device=device, seed=cfg.seed, use_graph=cfg.use_graph)
         self._init_engine: SwarmEngine | None = None
@@ -225,7 +252,7 @@ class Tracker:
             return None
         eng = self._get_init_engine()
         eng.set_observations(sils, dists, valid)
-        bodies = [self.body] if self.fixed_body else [get_body(n) for n in cfg.init_bodies]
+        bodies = [get_body(n) for n in cfg.init_bodies] if self.body_mode == "auto" else [self.body]
         best, best_body = None, None
         for body in bodies:
             for h in range(cfg.init_headings):
@@ -245,7 +272,7 @@ class Tracker:
         r = self._search(eng, best_body, best.state, cfg.init_rounds, sigma_scale=0.3)
         if r.fitness < best.fitness:
             best = r
-        if not self.fixed_body:
+        if self.body_mode != "fixed":
             base, base_fit = best_body, best.fitness
             for s in cfg.init_scales:
                 body = base.scaled(s, name=f"{base.name}x{s:.2f}")
@@ -306,9 +333,10 @@ class Tracker:
             status = "lost"
             log.warning("frame %d: track lost (fitness %.3f, pose %s); re-initialising", frame, res.fitness,
                         "invalid" if bad else "valid")
+            held = self.last_state          # read before reset() forgets it
             self.reset()
             if bad:
-                state = self.last_state if self.last_state is not None else state
+                state = held if held is not None else state
                 res.state = np.nan_to_num(state)
         else:
             self.last_state = state

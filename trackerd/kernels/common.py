@@ -21,7 +21,7 @@ NJOINT = 16
 NTRI = 2 * NSEG
 NCAM_MAX = 16
 
-vec22i = wp.types.vector(length=NTRI, dtype=wp.int32)
+vec11i = wp.types.vector(length=NSEG, dtype=wp.int32)
 
 
 @wp.func

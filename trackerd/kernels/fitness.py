@@ -1,11 +1,14 @@
 """PSO phase 3: rasterisation of the projected model and the fitness of each (particle, camera).
 
-Observation preparation (once per frame): per-row prefix sums of the silhouette and its area, so a
-rasterised span's overlap with the silhouette costs two reads.
+Observation preparation (once per frame): per-row prefix sums of the silhouette (two passes over
+row chunks, so no thread walks a whole row) and its area, so a rasterised span's overlap with the
+silhouette costs two reads.
 
 Rasterisation (per iteration): one thread block per (particle, camera); its threads take image
-rows in turn. For a row, each of the 22 triangles (two per trapezoid) gives at most one span of
-pixel centres; the spans are sorted and merged so pixels covered by several cones count once.
+rows in turn. For a row, each trapezoid (two triangles sharing a diagonal; convex, so the union of
+the two triangles' spans is the span between the crossings of the trapezoid's four edges) gives at
+most one span of pixel centres; the spans are sorted and merged so pixels covered by several cones
+count once.
 Per merged run [l, r]: model pixels r - l + 1, overlap pref[r + 1] - pref[l], and the run's two end
 pixels are outline pixels of the model, where the edge distance map is sampled. The block reduces
 its threads' counts with a tile sum (no atomics), and thread 0 writes the camera's fitness
@@ -21,21 +24,43 @@ from __future__ import annotations
 
 import warp as wp
 
-from .common import NSEG, NTRI, vec22i
+from .common import NSEG, vec11i
+
+SPAN_EMPTY = wp.constant(1 << 30)
+
+
+PREFIX_CHUNKS = wp.constant(16)
 
 
 @wp.kernel
-def prepare_observation(sil: wp.array3d(dtype=wp.uint8), pref: wp.array3d(dtype=wp.int32),
-                        sil_area: wp.array(dtype=wp.int32)):
-    """One thread per (camera, row): prefix sums of the silhouette row; the area by one add per row."""
-    c, v = wp.tid()
+def row_chunk_sums(sil: wp.array3d(dtype=wp.uint8), chunk_sum: wp.array3d(dtype=wp.int32),
+                   sil_area: wp.array(dtype=wp.int32)):
+    """Per-row prefix sums, pass 1: one thread per (camera, row, chunk of the row) sums its chunk."""
+    c, v, k = wp.tid()
     w = sil.shape[2]
+    n = (w + PREFIX_CHUNKS - 1) // PREFIX_CHUNKS
     acc = int(0)
-    pref[c, v, 0] = 0
-    for u in range(w):
+    for u in range(k * n, wp.min((k + 1) * n, w)):
+        acc += int(sil[c, v, u] != wp.uint8(0))
+    chunk_sum[c, v, k] = acc
+    wp.atomic_add(sil_area, c, acc)
+
+
+@wp.kernel
+def row_prefix(sil: wp.array3d(dtype=wp.uint8), chunk_sum: wp.array3d(dtype=wp.int32),
+               pref: wp.array3d(dtype=wp.int32)):
+    """Pass 2: each chunk starts from the sum of the chunks before it; pref[c, v, u] = pixels < u."""
+    c, v, k = wp.tid()
+    w = sil.shape[2]
+    n = (w + PREFIX_CHUNKS - 1) // PREFIX_CHUNKS
+    acc = int(0)
+    for j in range(k):
+        acc += chunk_sum[c, v, j]
+    if k == 0:
+        pref[c, v, 0] = 0
+    for u in range(k * n, wp.min((k + 1) * n, w)):
         acc += int(sil[c, v, u] != wp.uint8(0))
         pref[c, v, u + 1] = acc
-    wp.atomic_add(sil_area, c, acc)
 
 
 @wp.func
@@ -53,26 +78,14 @@ def edge_cross(ya: float, xa: float, yb: float, xb: float, y: float, lo: float, 
 
 
 @wp.func
-def triangle_span(a: wp.vec2, b: wp.vec2, c: wp.vec2, y: float) -> wp.vec2:
-    s = wp.vec2(1.0e30, -1.0e30)
-    s = edge_cross(a[1], a[0], b[1], b[0], y, s[0], s[1])
-    s = edge_cross(b[1], b[0], c[1], c[0], y, s[0], s[1])
-    s = edge_cross(c[1], c[0], a[1], a[0], y, s[0], s[1])
-    return s
-
-
-@wp.func
-def model_rows(quads: wp.array4d(dtype=wp.vec2), quad_ok: wp.array3d(dtype=wp.int32), p: int, c: int,
-               height: int) -> wp.vec2i:
+def model_rows(quad_y: wp.array3d(dtype=wp.vec2), p: int, c: int, height: int) -> wp.vec2i:
     """First and last image row the particle's model can cover in camera c (empty: first > last)."""
     ymin = float(1.0e30)
     ymax = float(-1.0e30)
     for s in range(NSEG):
-        if quad_ok[p, c, s] != 0:
-            for k in range(4):
-                y = quads[p, c, s, k][1]
-                ymin = wp.min(ymin, y)
-                ymax = wp.max(ymax, y)
+        e = quad_y[p, c, s]
+        ymin = wp.min(ymin, e[0])
+        ymax = wp.max(ymax, e[1])
     r0 = int(0)
     r1 = int(-1)
     if ymax >= ymin:
@@ -82,44 +95,134 @@ def model_rows(quads: wp.array4d(dtype=wp.vec2), quad_ok: wp.array3d(dtype=wp.in
 
 
 @wp.func
-def raster_row(quads: wp.array4d(dtype=wp.vec2), quad_ok: wp.array3d(dtype=wp.int32),
+def quad_span(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2), p: int, c: int, s: int,
+              y: float, width: int) -> wp.vec2i:
+    """Pixel span [l, r] of trapezoid s on row y; l > r when the row misses it.
+
+    The trapezoid is convex, so the union of its two triangles' spans on a row is the span between
+    the crossings of its four edges (the shared diagonal is interior)."""
+    out = wp.vec2i(SPAN_EMPTY, -SPAN_EMPTY)
+    ext = quad_y[p, c, s]      # empty for a cone behind the camera
+    if y >= ext[0] and y <= ext[1]:
+        q0 = quads[p, c, s, 0]
+        q1 = quads[p, c, s, 1]
+        q2 = quads[p, c, s, 2]
+        q3 = quads[p, c, s, 3]
+        sp = wp.vec2(1.0e30, -1.0e30)
+        sp = edge_cross(q0[1], q0[0], q1[1], q1[0], y, sp[0], sp[1])
+        sp = edge_cross(q1[1], q1[0], q2[1], q2[0], y, sp[0], sp[1])
+        sp = edge_cross(q2[1], q2[0], q3[1], q3[0], y, sp[0], sp[1])
+        sp = edge_cross(q3[1], q3[0], q0[1], q0[0], y, sp[0], sp[1])
+        if sp[1] >= sp[0]:
+            l = wp.max(int(wp.ceil(wp.max(sp[0], -1.0))), 0)
+            r = wp.min(int(wp.floor(wp.min(sp[1], float(width)))), width - 1)
+            if l <= r:
+                out = wp.vec2i(l, r)
+    return out
+
+
+@wp.func
+def raster_row(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
                pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
                p: int, c: int, v: int, width: int) -> wp.vec4:
-    """(model pixels, overlap pixels, outline pixels, summed distance at the outline) for one row."""
+    """(model pixels, overlap pixels, outline pixels, summed distance at the outline) for one row.
+
+    The 11 spans are sorted by a fixed odd-even transposition network and merged in one pass; every
+    index is a compile-time constant, so the spans stay in registers."""
     y = float(v)
-    ls = vec22i()
-    rs = vec22i()
+    ls = vec11i()
+    rs = vec11i()
+    for s in range(NSEG):
+        sp = quad_span(quads, quad_y, p, c, s, y, width)
+        ls[s] = sp[0]
+        rs[s] = sp[1]
+    for rnd in range(6):
+        for i in range(5):
+            a0 = ls[2 * i]
+            a1 = ls[2 * i + 1]
+            b0 = rs[2 * i]
+            b1 = rs[2 * i + 1]
+            sw = a1 < a0
+            ls[2 * i] = wp.where(sw, a1, a0)
+            ls[2 * i + 1] = wp.where(sw, a0, a1)
+            rs[2 * i] = wp.where(sw, b1, b0)
+            rs[2 * i + 1] = wp.where(sw, b0, b1)
+        for i in range(5):
+            a0 = ls[2 * i + 1]
+            a1 = ls[2 * i + 2]
+            b0 = rs[2 * i + 1]
+            b1 = rs[2 * i + 2]
+            sw = a1 < a0
+            ls[2 * i + 1] = wp.where(sw, a1, a0)
+            ls[2 * i + 2] = wp.where(sw, a0, a1)
+            rs[2 * i + 1] = wp.where(sw, b1, b0)
+            rs[2 * i + 2] = wp.where(sw, b0, b1)
+    model = int(0)
+    overlap = int(0)
+    outline = int(0)
+    dsum = float(0.0)
+    cl = ls[0]
+    cr = rs[0]
+    for j in range(1, NSEG + 1):
+        lj = SPAN_EMPTY
+        rj = -SPAN_EMPTY
+        if j < NSEG:
+            lj = ls[j]
+            rj = rs[j]
+        if lj <= cr + 1 and lj <= rj:
+            cr = wp.max(cr, rj)
+        else:
+            if cl <= cr:
+                model += cr - cl + 1
+                overlap += pref[c, v, cr + 1] - pref[c, v, cl]
+                dsum += dist[c, v, cl]
+                outline += 1
+                if cr != cl:
+                    dsum += dist[c, v, cr]
+                    outline += 1
+            cl = lj
+            cr = rj
+    return wp.vec4(float(model), float(overlap), float(outline), dsum)
+
+
+@wp.func
+def raster_row_insertion(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
+               pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
+               p: int, c: int, v: int, width: int) -> wp.vec4:
+    """raster_row with the spans kept sorted by insertion (dynamic indices: local memory on GPUs)."""
+    y = float(v)
+    ls = vec11i()
+    rs = vec11i()
     n = int(0)
     for s in range(NSEG):
-        if quad_ok[p, c, s] != 0:
+        ext = quad_y[p, c, s]      # empty for a cone behind the camera
+        if y >= ext[0] and y <= ext[1]:
+            # the trapezoid is convex, so the union of its two triangles' spans on this row is the
+            # span of the quad: the crossings of its four edges (the shared diagonal is interior)
             q0 = quads[p, c, s, 0]
             q1 = quads[p, c, s, 1]
             q2 = quads[p, c, s, 2]
             q3 = quads[p, c, s, 3]
-            ymin = wp.min(wp.min(q0[1], q1[1]), wp.min(q2[1], q3[1]))
-            ymax = wp.max(wp.max(q0[1], q1[1]), wp.max(q2[1], q3[1]))
-            if y >= ymin and y <= ymax:
-                for tri in range(2):
-                    sp = wp.vec2()
-                    if tri == 0:
-                        sp = triangle_span(q0, q1, q2, y)
-                    else:
-                        sp = triangle_span(q0, q2, q3, y)
-                    if sp[1] >= sp[0]:
-                        l = int(wp.ceil(wp.max(sp[0], -1.0)))
-                        r = int(wp.floor(wp.min(sp[1], float(width))))
-                        l = wp.max(l, 0)
-                        r = wp.min(r, width - 1)
-                        if l <= r:
-                            # insertion into the sorted list of spans
-                            j = n
-                            while j > 0 and ls[j - 1] > l:
-                                ls[j] = ls[j - 1]
-                                rs[j] = rs[j - 1]
-                                j -= 1
-                            ls[j] = l
-                            rs[j] = r
-                            n += 1
+            sp = wp.vec2(1.0e30, -1.0e30)
+            sp = edge_cross(q0[1], q0[0], q1[1], q1[0], y, sp[0], sp[1])
+            sp = edge_cross(q1[1], q1[0], q2[1], q2[0], y, sp[0], sp[1])
+            sp = edge_cross(q2[1], q2[0], q3[1], q3[0], y, sp[0], sp[1])
+            sp = edge_cross(q3[1], q3[0], q0[1], q0[0], y, sp[0], sp[1])
+            if sp[1] >= sp[0]:
+                l = int(wp.ceil(wp.max(sp[0], -1.0)))
+                r = int(wp.floor(wp.min(sp[1], float(width))))
+                l = wp.max(l, 0)
+                r = wp.min(r, width - 1)
+                if l <= r:
+                    # insertion into the sorted list of spans
+                    j = n
+                    while j > 0 and ls[j - 1] > l:
+                        ls[j] = ls[j - 1]
+                        rs[j] = rs[j - 1]
+                        j -= 1
+                    ls[j] = l
+                    rs[j] = r
+                    n += 1
     model = int(0)
     overlap = int(0)
     outline = int(0)
@@ -161,7 +264,7 @@ def camera_fitness(model: float, overlap: float, outline: float, dsum: float, ar
 
 
 @wp.kernel
-def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_ok: wp.array3d(dtype=wp.int32),
+def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
                       pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
                       sil_area: wp.array(dtype=wp.int32), w1: float, w2: float,
                       counts: wp.array3d(dtype=wp.int32), cam_fit: wp.array2d(dtype=float),
@@ -170,13 +273,54 @@ def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_ok: wp.array3d(dtyp
     p, c, lane = wp.tid()
     height = dist.shape[1]
     width = dist.shape[2]
-    rows = model_rows(quads, quad_ok, p, c, height)
+    rows = model_rows(quad_y, p, c, height)
     model = int(0)
     overlap = int(0)
     outline = int(0)
     dsum = float(0.0)
     for v in range(rows[0] + lane, rows[1] + 1, wp.block_dim()):
-        r = raster_row(quads, quad_ok, pref, dist, p, c, v, width)
+        r = raster_row(quads, quad_y, pref, dist, p, c, v, width)
+        model += int(r[0])
+        overlap += int(r[1])
+        outline += int(r[2])
+        dsum += r[3]
+    t_model = wp.tile_sum(wp.tile(model))
+    t_overlap = wp.tile_sum(wp.tile(overlap))
+    t_outline = wp.tile_sum(wp.tile(outline))
+    t_dsum = wp.tile_sum(wp.tile(dsum))
+    if lane == 0:
+        m = t_model[0]
+        o = t_overlap[0]
+        e = t_outline[0]
+        area = sil_area[c]
+        counts[p, c, 0] = m
+        counts[p, c, 1] = o
+        counts[p, c, 2] = e
+        cam_fit[p, c] = camera_fitness(float(m), float(o), float(e), t_dsum[0], float(area), w1, w2)
+        union = m + area - o
+        iou = float(0.0)
+        if union > 0:
+            iou = float(o) / float(union)
+        cam_iou[p, c] = iou
+
+
+@wp.kernel
+def rasterize_fitness_insertion(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
+                      pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
+                      sil_area: wp.array(dtype=wp.int32), w1: float, w2: float,
+                      counts: wp.array3d(dtype=wp.int32), cam_fit: wp.array2d(dtype=float),
+                      cam_iou: wp.array2d(dtype=float)):
+    """rasterize_fitness with the insertion-sort row (kept for benchmarking the two on GPUs)."""
+    p, c, lane = wp.tid()
+    height = dist.shape[1]
+    width = dist.shape[2]
+    rows = model_rows(quad_y, p, c, height)
+    model = int(0)
+    overlap = int(0)
+    outline = int(0)
+    dsum = float(0.0)
+    for v in range(rows[0] + lane, rows[1] + 1, wp.block_dim()):
+        r = raster_row_insertion(quads, quad_y, pref, dist, p, c, v, width)
         model += int(r[0])
         overlap += int(r[1])
         outline += int(r[2])

@@ -11,7 +11,7 @@ from __future__ import annotations
 import warp as wp
 
 from ..body import DIM_FIELDS
-from .common import NJOINT, NSEG, rot_x, rot_y, rot_z
+from .common import rot_x, rot_y, rot_z
 
 # Indices of body dimensions in the `body` array (trackerd.body.BodyDims.as_vector order).
 _I = {n: i for i, n in enumerate(DIM_FIELDS)}
@@ -160,8 +160,10 @@ def project_trapezoids(cones_a: wp.array2d(dtype=wp.vec3), cones_b: wp.array2d(d
                        cam_t: wp.array(dtype=wp.vec3), cam_K: wp.array(dtype=wp.mat33),
                        cam_dist: wp.array2d(dtype=float), cam_center: wp.array(dtype=wp.vec3),
                        min_depth: float,
-                       quads: wp.array4d(dtype=wp.vec2), quad_ok: wp.array3d(dtype=wp.int32)):
-    """One thread per (particle, camera, cone): the four trapezoid corners in pixels."""
+                       quads: wp.array4d(dtype=wp.vec2), quad_ok: wp.array3d(dtype=wp.int32),
+                       quad_y: wp.array3d(dtype=wp.vec2)):
+    """One thread per (particle, camera, cone): the four trapezoid corners in pixels, whether they are
+    usable, and their vertical extent (empty where unusable) for the rasteriser's row tests."""
     p, c, s = wp.tid()
     A = cones_a[p, s]
     B = cones_b[p, s]
@@ -199,3 +201,8 @@ def project_trapezoids(cones_a: wp.array2d(dtype=wp.vec3), cones_b: wp.array2d(d
     quads[p, c, s, 2] = wp.vec2(q2[0], q2[1])
     quads[p, c, s, 3] = wp.vec2(q3[0], q3[1])
     quad_ok[p, c, s] = ok
+    ext = wp.vec2(1.0e30, -1.0e30)
+    if ok != 0:
+        ext = wp.vec2(wp.min(wp.min(q0[1], q1[1]), wp.min(q2[1], q3[1])),
+                      wp.max(wp.max(q0[1], q1[1]), wp.max(q2[1], q3[1])))
+    quad_y[p, c, s] = ext

@@ -25,34 +25,72 @@ def seed_rng(seed: int, rng: wp.array(dtype=wp.uint32)):
 def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype=float),
                 motion: wp.array(dtype=float), sigma: wp.array(dtype=float),
                 sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
+                wide_every: int, wide_scale: float, masks: wp.array2d(dtype=float),
                 rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float), v: wp.array2d(dtype=float),
                 pbest_f: wp.array(dtype=float)):
-    """x ~ N(c, diag(sigma^2)) around the motion-predicted last best c; particle 0 keeps c exactly."""
+    """x ~ N(c, diag(sigma^2)) around the motion-predicted last best c; particle 0 keeps c exactly.
+    Every ``wide_every``-th particle samples with ``wide_scale`` times the spread, so a limb the
+    track has lost can be found again (0 disables). Only the DOFs of the first stage's mask
+    (``masks[0]``) are sampled; the others stay at c."""
     p = wp.tid()
     state = rng[p]
+    scale = float(1.0)
+    if wide_every > 0:
+        if p % wide_every == 0:
+            scale = wide_scale
     for d in range(NDOF):
         c = center_prev[d] + motion[d] * (center_prev[d] - center_prev2[d])
         c = wp.clamp(c, lo[d], hi[d])
         # draw unconditionally: a random call inside a branch would not advance the stored state
         nx = wp.randn(state)
         nv = wp.randn(state)
+        m = masks[0, d]
         xd = c
         if p > 0:
-            xd = wp.clamp(c + sigma[d] * nx, lo[d], hi[d])
+            xd = wp.clamp(c + m * scale * sigma[d] * nx, lo[d], hi[d])
         x[p, d] = xd
-        v[p, d] = sigma_v[d] * nv
+        v[p, d] = m * scale * sigma_v[d] * nv
+    rng[p] = state
+    pbest_f[p] = 1.0e30
+
+
+@wp.kernel
+def restage(stage: int, masks: wp.array2d(dtype=float), sigma: wp.array(dtype=float),
+            sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
+            wide_every: int, wide_scale: float, best_key: wp.array(dtype=wp.uint64),
+            pbest: wp.array2d(dtype=float), rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float),
+            v: wp.array2d(dtype=float), pbest_f: wp.array(dtype=float)):
+    """Start a stage of a hierarchical schedule: the swarm re-diversifies around the global best on
+    the stage's DOFs (``masks[stage]``); the other DOFs take the global best's values."""
+    p = wp.tid()
+    g = best_index(best_key)
+    state = rng[p]
+    scale = float(1.0)
+    if wide_every > 0:
+        if p % wide_every == 0:
+            scale = wide_scale
+    for d in range(NDOF):
+        nx = wp.randn(state)
+        nv = wp.randn(state)
+        m = masks[stage, d]
+        c = pbest[g, d]
+        xd = c
+        if p > 0:
+            xd = wp.clamp(c + m * scale * sigma[d] * nx, lo[d], hi[d])
+        x[p, d] = xd
+        v[p, d] = m * scale * sigma_v[d] * nv
     rng[p] = state
     pbest_f[p] = 1.0e30
 
 
 @wp.kernel
 def draw_uniforms(rng: wp.array(dtype=wp.uint32), r: wp.array2d(dtype=float)):
-    """All r1, r2 of the frame's iterations at once: r[p] holds K x 2 x D uniforms (the paper)."""
-    p = wp.tid()
-    state = rng[p]
-    for i in range(r.shape[1]):
-        r[p, i] = wp.randf(state)
-    rng[p] = state
+    """All r1, r2 of the frame's iterations at once: r[p] holds K x 2 x D uniforms (the paper).
+    One thread per number, each from a stream keyed by the particle's state (advanced every frame by
+    the re-diversification) and the number's index."""
+    p, i = wp.tid()
+    state = wp.rand_init(int(rng[p]), i)
+    r[p, i] = wp.randf(state)
 
 
 @wp.kernel
@@ -120,18 +158,20 @@ def record_history(best_key: wp.array(dtype=wp.uint64), pbest_f: wp.array(dtype=
 
 
 @wp.kernel
-def update_swarm(k: int, w: float, c1: float, c2: float, vmax: wp.array(dtype=float),
+def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), w: float, c1: float, c2: float,
+                 vmax: wp.array(dtype=float),
                  lo: wp.array(dtype=float), hi: wp.array(dtype=float), r: wp.array2d(dtype=float),
                  best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=float),
                  x: wp.array2d(dtype=float), v: wp.array2d(dtype=float)):
-    """v <- w v + c1 r1 (pbest - x) + c2 r2 (gbest - x), clamped per DOF; x <- x + v within limits."""
+    """v <- w v + c1 r1 (pbest - x) + c2 r2 (gbest - x), clamped per DOF; x <- x + v within limits.
+    DOFs outside the stage's mask keep their values."""
     p = wp.tid()
     g = best_index(best_key)
     base = k * 2 * NDOF
     for d in range(NDOF):
         xd = x[p, d]
         vd = w * v[p, d] + c1 * r[p, base + d] * (pbest[p, d] - xd) + c2 * r[p, base + NDOF + d] * (pbest[g, d] - xd)
-        vd = wp.clamp(vd, -vmax[d], vmax[d])
+        vd = masks[stage, d] * wp.clamp(vd, -vmax[d], vmax[d])
         xd = xd + vd
         if xd < lo[d]:
             xd = lo[d]

@@ -1,0 +1,73 @@
+"""``trackerd track RECORDING --out poses.jsonl``: offline, frame by frame, with a progress bar."""
+from __future__ import annotations
+
+import argparse
+import json
+
+from ..errors import ConfigError
+
+
+def _size(s: str):
+    try:
+        w, h = s.lower().split("x")
+        return int(w), int(h)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, got {s!r}") from None
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("recording", help="recording folder (or its manifest.yaml)")
+    p.add_argument("--out", "-o", default="poses.jsonl", help="poses file to write (JSONL)")
+    p.add_argument("--particles", type=int, default=300)
+    p.add_argument("--iterations", type=int, default=10)
+    p.add_argument("--device", default="cpu", help="Warp device: cpu, cuda:0, ...")
+    p.add_argument("--body", default="auto", help="'auto' (the automatic start picks the preset and scale "
+                   "that fit best), a preset name (config/bodies), a YAML path, or 'recording' (the manifest's)")
+    p.add_argument("--size", type=_size, default=None, help="tracking resolution WxH (default: 480 px wide)")
+    p.add_argument("--background", default=None, choices=["plate", "median", "mog2", "knn"],
+                   help="background model (default: plate if the recording has plates, else median)")
+    p.add_argument("--start", type=int, default=0, help="first frame")
+    p.add_argument("--frames", type=int, default=None, help="number of frames")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--tracker", default=None, help="JSON object of extra TrackerConfig fields")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    try:
+        from ..viewer import add_rerun_argument
+        add_rerun_argument(p)
+    except ImportError:  # rerun-sdk missing: the option is simply not offered
+        pass
+
+
+def run(args) -> int:
+    from ..offline import default_tracking_size, track_recording
+    from ..processing import ProcessingConfig
+    from ..recording import Recording
+    from ..tracker import TrackerConfig
+    rec = Recording.open(args.recording)
+    extra = {}
+    if args.tracker:
+        try:
+            extra = json.loads(args.tracker)
+        except json.JSONDecodeError as e:
+            raise ConfigError("--tracker", "(json)", "a JSON object of TrackerConfig fields", str(e)) from None
+    cfg = TrackerConfig.from_dict({"particles": args.particles, "iterations": args.iterations, "seed": args.seed,
+                                   "fps": float(rec.fps), **extra}, source="command line")
+    has_plates = all(rec.background(i) is not None for i in range(len(rec.entries)))
+    method = args.background or ("plate" if has_plates else "median")
+    proc = ProcessingConfig(tracking_size=args.size or default_tracking_size(rec), background=method)
+    viewer = None
+    if getattr(args, "rerun", None):
+        from ..body import get_body
+        from ..offline import tracking_cameras
+        from ..viewer import viewer_from_args
+        vb = get_body("medium") if args.body in ("auto", "recording") else get_body(args.body)
+        viewer = viewer_from_args(args, tracking_cameras(rec, proc.tracking_size), vb)
+    try:
+        summary = track_recording(rec, args.out, cfg, proc, device=args.device, body=args.body,
+                                  start=args.start, frames=args.frames, viewer=viewer, progress=not args.quiet)
+    finally:
+        if viewer is not None:
+            viewer.close()
+    print(f"tracked {summary['frames']} frames in {summary['seconds']:.1f} s ({summary['fps']:.1f} fps), "
+          f"body {summary['body']}, states {summary['states']} -> {summary['output']}")
+    return 0

@@ -1,0 +1,175 @@
+"""Offline tracking of a recording folder (``trackerd track``) and accuracy against ground truth
+(``trackerd eval``). The daemon (trackerd.service) runs the same stages live; this is the plain
+frame-by-frame loop: read frames -> observations -> tracker -> poses.jsonl (one line per frame,
+flushed per line, so a killed run leaves only valid lines)."""
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .body import JOINTS
+from .processing import ProcessingConfig, build_observation, make_background
+from .recording import Recording
+from .tracker import Tracker, TrackerConfig
+
+log = logging.getLogger(__name__)
+
+
+def tracking_cameras(rec: Recording, size: tuple[int, int] | None):
+    """The recording's cameras at tracking resolution (aspect kept when only a width is wanted)."""
+    cams = rec.cameras
+    if size is None:
+        return cams
+    return [c.scaled(size[0], size[1]) for c in cams]
+
+
+def default_tracking_size(rec: Recording, width: int = 480) -> tuple[int, int]:
+    c = rec.cameras[0]
+    if c.width <= width:
+        return (c.width, c.height)
+    return (width, int(round(c.height * width / c.width)))
+
+
+class Progress:
+    """A one-line progress bar on stderr (silent when not a terminal, except every 10%)."""
+
+    def __init__(self, total: int | None, label: str = "track"):
+        self.total, self.label, self.t0, self.last = total, label, time.monotonic(), -1
+        self.tty = sys.stderr.isatty()
+
+    def update(self, done: int, extra: str = "") -> None:
+        el = time.monotonic() - self.t0
+        fps = done / el if el > 0 else 0.0
+        if self.total:
+            pct = int(100 * done / self.total)
+            if self.tty:
+                bar = "#" * (pct // 4)
+                sys.stderr.write(f"\r{self.label} [{bar:<25s}] {done}/{self.total} {fps:5.1f} fps {extra}")
+            elif pct // 10 != self.last // 10:
+                sys.stderr.write(f"{self.label}: {done}/{self.total} ({pct}%) {fps:.1f} fps {extra}\n")
+            self.last = pct
+        elif self.tty:
+            sys.stderr.write(f"\r{self.label}: {done} frames {fps:5.1f} fps {extra}")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.tty:
+            sys.stderr.write("\n")
+
+
+def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = None,
+                    processing: ProcessingConfig | None = None, device: str = "cpu", body="auto",
+                    start: int = 0, frames: int | None = None, viewer=None, progress: bool = True,
+                    observer=None) -> dict:
+    """Track ``recording`` frame by frame into ``out_path`` (JSONL). Returns a summary dict."""
+    rec = recording if isinstance(recording, Recording) else Recording.open(recording)
+    proc = processing or ProcessingConfig(tracking_size=default_tracking_size(rec))
+    size = proc.tracking_size or (rec.cameras[0].width, rec.cameras[0].height)
+    cams = tracking_cameras(rec, size)
+    cfg = tracker_cfg or TrackerConfig()
+    if cfg.fps != rec.fps:
+        cfg = TrackerConfig(**{**cfg.__dict__, "fps": float(rec.fps)})
+    if body == "recording":
+        if rec.body_dims is None:
+            from .errors import RecordingError
+            raise RecordingError(rec.manifest_path, "body", "body dimensions in the manifest for --body recording")
+        body = rec.body_dims
+    backgrounds = [make_background(proc, rec.background(i), source=e.media)
+                   for i, e in enumerate(rec.entries)]
+    tracker = Tracker(cams, body, cfg, device=device)
+    stop = None if frames is None else start + frames
+    total = rec.frames - start if rec.frames is not None else None
+    if stop is not None:
+        total = frames if total is None else min(total, frames)
+    bar = Progress(total) if progress else None
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    n, t_all, states = 0, time.perf_counter(), {}
+    with open(out_path, "w", encoding="utf-8") as fh:
+        for i, images in enumerate(rec.iter_frames(start, stop)):
+            idx = start + i
+            t0 = time.perf_counter()
+            obs = [build_observation(im, bg, proc) for im, bg in zip(images, backgrounds)]
+            t1 = time.perf_counter()
+            est = tracker.step(obs, idx)
+            t2 = time.perf_counter()
+            est.timings.update(processing=(t1 - t0) * 1e3, estimation=(t2 - t1) * 1e3)
+            rec_line = est.to_record()
+            rec_line["fps"] = float(rec.fps)
+            fh.write(json.dumps(rec_line) + "\n")
+            fh.flush()
+            states[est.tracking_state] = states.get(est.tracking_state, 0) + 1
+            if viewer is not None:
+                viewer.submit(est, observations=obs, images=images)
+            if observer is not None:
+                observer(idx, images, obs, est)
+            n += 1
+            if bar:
+                bar.update(n, f"fit {est.fitness:.3f} {est.tracking_state}")
+    if bar:
+        bar.close()
+    el = time.perf_counter() - t_all
+    return {"frames": n, "seconds": el, "fps": n / el if el > 0 else 0.0, "states": states,
+            "body": tracker.body.name, "output": str(out_path)}
+
+
+@dataclass
+class Accuracy:
+    frames: int
+    mean_mm: float
+    per_joint_mm: dict
+    frame_mm: np.ndarray          # mean joint error per evaluated frame
+    frames_over_100mm: float      # fraction
+    after_first_second_mean_mm: float
+    after_first_second_over_100mm: float
+    max_after_first_second_mm: float
+
+    def table(self) -> str:
+        lines = ["| joint | mean error (mm) |", "|---|---|"]
+        lines += [f"| {j} | {v:.1f} |" for j, v in self.per_joint_mm.items()]
+        lines.append(f"| **all** | **{self.mean_mm:.1f}** |")
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict:
+        return {"frames": self.frames, "mean_mm": self.mean_mm, "per_joint_mm": self.per_joint_mm,
+                "frames_over_100mm": self.frames_over_100mm,
+                "after_first_second_mean_mm": self.after_first_second_mean_mm,
+                "after_first_second_over_100mm": self.after_first_second_over_100mm,
+                "max_after_first_second_mm": self.max_after_first_second_mm}
+
+
+def evaluate(recording, poses_path) -> Accuracy:
+    """Mean joint position error of a poses file against the recording's ground truth."""
+    from .export import read_poses
+    from .errors import RecordingError
+    rec = recording if isinstance(recording, Recording) else Recording.open(recording, check_media=False)
+    if not rec.has_ground_truth:
+        raise RecordingError(rec.manifest_path, "ground_truth", "a recording with ground truth to evaluate against")
+    gt = rec.ground_truth_joints()
+    gt_frames = list(rec.ground_truth_frames())
+    index = {int(f): i for i, f in enumerate(gt_frames)}
+    pf = read_poses(poses_path)
+    est_j, gt_j, fr = [], [], []
+    for e in pf.estimates:
+        if e.frame in index:
+            est_j.append(e.joints)
+            gt_j.append(gt[index[e.frame]])
+            fr.append(e.frame)
+    if not fr:
+        raise RecordingError(poses_path, "frame", "frames that the recording's ground truth covers")
+    err = np.linalg.norm(np.asarray(est_j) - np.asarray(gt_j), axis=2) * 1000.0   # (F, J) mm
+    frame_err = err.mean(axis=1)
+    first = np.asarray(fr) >= int(round(rec.fps))
+    after = frame_err[first] if first.any() else frame_err
+    return Accuracy(frames=len(fr), mean_mm=float(err.mean()),
+                    per_joint_mm={j: float(err[:, i].mean()) for i, j in enumerate(JOINTS)},
+                    frame_mm=frame_err, frames_over_100mm=float((frame_err > 100).mean()),
+                    after_first_second_mean_mm=float(after.mean()),
+                    after_first_second_over_100mm=float((after > 100).mean()),
+                    max_after_first_second_mm=float(after.max()))
