@@ -66,7 +66,6 @@ def test_index_mode_all_cameras_same_frame(tmp_path):
     for fs in sets:
         assert fs.valid == [True] * 4 and fs.source == "replay"
         assert [frame_number(im) for im in fs.images] == [fs.index] * 4
-        assert fs.skew_ms == pytest.approx(0.0, abs=1e-3)    # one replay clock: same PTS, same time
         assert fs.timings["acquisition"] >= 0.0
     st = mgr.status()
     assert st["sets"] == st["complete"] == 30 and st["incomplete"] == 0

@@ -57,7 +57,7 @@ def test_minimal_defaults_and_relative_paths(tmp_path):
     assert cfg.publisher.allow_remote is False and cfg.publisher.poses_jsonl is None
     assert cfg.devices.use == ["cpu"] and cfg.devices.fallback_to_cpu is False
     assert cfg.rerun.mode == "off" and cfg.record_input.path is None
-    assert cfg.body.preset == "medium" and cfg.body.height is None
+    assert cfg.body.preset == "auto" and cfg.body.height is None
     assert cfg.timing.log is None and cfg.timing.fsync is False and cfg.timing.deadline_ms is None
     assert build_processing_config(cfg).tracking_size == (480, 270)
 

@@ -44,14 +44,17 @@ def test_video_file_max_pacing_frames_timestamps_and_eos(tmp_path):
     p = write_video(tmp_path / "cam0.avi")
     src = VideoFileSource(p, 0, pacing="max")
     t = time.monotonic()
+    wall0 = time.time()
     src.start()
     frames = drain(src)
+    wall1 = time.time()
     assert time.monotonic() - t < 2.0
     assert [f.index for f in frames] == list(range(30))
     assert [frame_number(f.image) for f in frames] == list(range(30))
     assert all(f.camera == 0 and f.image.shape == (H, W, 3) for f in frames)
-    dt = np.array([f.t_capture - src.epoch for f in frames])
-    np.testing.assert_allclose(dt, np.arange(30) / 30.0, atol=1e-3)      # epoch + PTS
+    # "max" pacing: a replayed frame is "captured" when it is decoded (wall clock)
+    ts = [f.t_capture for f in frames]
+    assert wall0 <= ts[0] and ts[-1] <= wall1 and ts == sorted(ts)
     assert all(b.t_received >= a.t_received for a, b in zip(frames, frames[1:]))
     st = src.stats()
     assert st["frames"] == 30 and st["read_errors"] == 0 and st["eos"] and st["error"] is None
@@ -72,11 +75,15 @@ def test_video_file_realtime_pacing(tmp_path):
     assert np.all(rel >= np.arange(20) / 50 - 1e-3)
     assert np.all(rel < np.arange(20) / 50 + 0.1)
     assert 40 < src.fps < 60
+    # realtime: t_capture = replay epoch + PTS / speed (when it is released, as if live)
+    np.testing.assert_allclose([f.t_capture - src.epoch for f in frames], np.arange(20) / 50, atol=1e-4)
     fast = VideoFileSource(p, 0, pacing="realtime", speed=4.0)
     t = time.monotonic()
     fast.start(t0=t)
-    assert len(drain(fast)) == 20
+    ff = drain(fast)
+    assert len(ff) == 20
     assert time.monotonic() - t < 19 / 50 / 2
+    np.testing.assert_allclose([f.t_capture - fast.epoch for f in ff], np.arange(20) / 200, atol=1e-4)
 
 
 def test_video_file_loop_reopens_and_keeps_counting(tmp_path):
@@ -133,7 +140,7 @@ def test_image_folder_source_with_corrupt_image(tmp_path):
     for i in range(8):
         cv2.imwrite(str(d / f"{i:06d}.png"), np.full((H, W, 3), 8 * i, np.uint8))
     (d / "000003.png").write_bytes(b"not a png")
-    src = ImageFolderSource(str(d / "%06d.png"), 1, fps=100.0, pacing="max")
+    src = ImageFolderSource(str(d / "%06d.png"), 1, fps=100.0, pacing="realtime")
     src.start()
     frames = drain(src)
     assert [f.index for f in frames] == list(range(8))

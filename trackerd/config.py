@@ -83,7 +83,8 @@ class CalibrationConfig:
 
 @dataclass
 class BodyConfig:
-    preset: str = "medium"                  # config/bodies/<preset>.yaml, a preset file, or "recording"
+    preset: str = "auto"                    # "auto" (the automatic start picks preset and scale),
+                                            # config/bodies/<preset>.yaml, a preset file, or "recording"
                                             # (the body in the recording's manifest)
     height: float | str | None = None       # metres, "auto" (the tracker estimates it) or None (preset's)
 

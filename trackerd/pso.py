@@ -202,7 +202,8 @@ class SwarmEngine:
     def _evaluate(self):
         """FK, projection, rasterisation/fitness and pbest for the current positions x."""
         P, C = self.P, self.C
-        self._launch(kproj.forward_kinematics, P, [self.x, self.body, self.cones_a, self.cones_b, self.joints])
+        self._launch(kproj.forward_kinematics_chains, (5, P), [self.x, self.body, self.cones_a, self.cones_b,
+                                                               self.joints])
         self._launch(kproj.project_trapezoids, (P, C, NSEG),
                      [self.cones_a, self.cones_b, self.body, self.cam_R, self.cam_t, self.cam_K, self.cam_dist,
                       self.cam_center, float(self.params.min_depth), self.quads, self.quad_ok, self.quad_y])

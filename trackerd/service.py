@@ -222,6 +222,8 @@ def resolve_body(cfg: Config, recording=None) -> tuple[str | BodyDims, BodyDims]
                 raise ConfigError(cfg.source, "body.preset", "a recording whose manifest has a body "
                                   "(synthetic recordings) for preset: recording", None)
             return dims, dims
+        if b.preset == "auto":              # the automatic start picks the preset and its scale
+            return "auto", get_body("medium")
         if b.height == "auto":
             dims = get_body(b.preset)
             return b.preset, dims

@@ -1,10 +1,13 @@
 """Frame sources: one acquisition thread per camera, each producing :class:`~trackerd.types.Frame`\\ s.
 
 * :class:`VideoFileSource` -- a recorded video replayed as if live (``pacing="realtime"``) or as fast
-  as it decodes (``"max"``). ``t_capture = replay_epoch + PTS / speed`` (the release time; decode time for max) (``CAP_PROP_POS_MSEC``; ``index / fps``
-  when the container gives none), and frame *i* is released on ``time.monotonic()`` at
-  ``t0 + pts_i / speed``. Looping reopens the file (seeking is slow and inexact for some codecs); the
-  frame index keeps counting up and the PTS carries on from the end of the previous pass.
+  as it decodes (``"max"``). Frame *i* is released on ``time.monotonic()`` at ``t0 + pts_i / speed``
+  (PTS from ``CAP_PROP_POS_MSEC``; ``index / fps`` when the container gives none), and
+  ``t_capture = replay_epoch + pts_i / speed`` -- the time it is released, as if captured live then;
+  with ``"max"`` pacing it is the wall time it was decoded. Either way capture-to-publish latency
+  means the same for a replay as for a live camera. Looping reopens the file (seeking is slow and
+  inexact for some codecs); the frame index keeps counting up and the PTS carries on from the end of
+  the previous pass.
 * :class:`ImageFolderSource` -- numbered images (``cam1/%06d.png`` or a folder), paced the same way.
 * :class:`OpenCVCameraSource` -- a V4L2 device (index or ``/dev/videoN``), a stream URL (RTSP/HTTP)
   or anything else ``cv2.VideoCapture`` opens. ``t_capture = time.time()`` just after ``grab()``.

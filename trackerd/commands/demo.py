@@ -16,8 +16,8 @@ log = logging.getLogger("trackerd.demo")
 
 BVH = Path(__file__).resolve().parent.parent / "data" / "cmu_131_01.bvh"
 
-# A swarm the CPU device runs at a few tens of ms per frame at 240x135 (the paper's 300 x 10 on a GPU).
-CPU_TRACKER = {"particles": 96, "iterations": 6, "init_particles": 128, "init_iterations": 8,
+# A swarm the 2-core CPU runs at about 100 ms per frame at 480x270 (the paper's 300 x 10 runs on a GPU).
+CPU_TRACKER = {"particles": 200, "iterations": 10, "init_particles": 200, "init_iterations": 10,
                "init_rounds": 2, "init_headings": 4}
 
 
@@ -33,7 +33,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--start", type=float, default=0.0, help="start time in the clip, seconds")
     parser.add_argument("--resynth", action="store_true", help="render the recording again even if it exists")
     add_replay_arguments(parser, recording=False)
-    parser._option_string_actions["--frames"].help = "frames to synthesize and track (default 50)"
+    parser._option_string_actions["--frames"].help = "frames to synthesize and track (default 75)"
 
 
 def _explain_start(poses_path: Path, period_ms: float) -> None:
@@ -60,7 +60,7 @@ def run(args) -> int:
 
     out = Path(args.out).absolute()
     rec_dir = out / "recording"
-    frames = args.frames or 50
+    frames = args.frames or 75
     w, h = (int(x) for x in args.size.lower().split("x"))
     if args.resynth or not (rec_dir / MANIFEST_NAME).exists():
         print(f"synthesizing {frames} frames x {args.cameras} cameras at {w}x{h} from {BVH.name} ...", flush=True)
@@ -76,8 +76,8 @@ def run(args) -> int:
         "ring_buffer": {"capacity": 8},
         "devices": {"use": ["cpu"]},
         "tracker": dict(CPU_TRACKER),
-        "body": {"preset": "medium", "height": "auto"},
-        "processing": {"tracking_size": [240, 135], "workers": 2},
+        "body": {"preset": "auto"},
+        "processing": {"tracking_size": [480, 270], "workers": 2},
         "publisher": {"endpoint": "tcp://127.0.0.1:*", "poses_jsonl": str(out / "poses.jsonl")},
         "timing": {"log": str(out / "timing.jsonl")},
     }

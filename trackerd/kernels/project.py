@@ -117,6 +117,78 @@ def forward_kinematics(x: wp.array2d(dtype=float), body: wp.array(dtype=float),
     joints[p, 15] = an_r
 
 
+@wp.kernel
+def forward_kinematics_chains(x: wp.array2d(dtype=float), body: wp.array(dtype=float),
+                              cones_a: wp.array2d(dtype=wp.vec3), cones_b: wp.array2d(dtype=wp.vec3),
+                              joints: wp.array2d(dtype=wp.vec3)):
+    """The same chain as :func:`forward_kinematics`, one thread per (branch, particle): branch 0 the
+    trunk (pelvis, torso, head), 1-2 the arms, 3-4 the legs. Each thread's serial chain is a third
+    as long; consecutive threads share the branch, so warps do not diverge."""
+    chain, p = wp.tid()
+    e3 = wp.vec3(0.0, 0.0, 1.0)
+    p0 = wp.vec3(x[p, 0], x[p, 1], x[p, 2])
+    R0 = rot_z(x[p, 3]) * rot_y(x[p, 4]) * rot_x(x[p, 5])
+    if chain >= 3:
+        side = float(1.0)
+        i0 = 18
+        cone = 7
+        jnt = 10
+        if chain == 4:
+            side = -1.0
+            i0 = 22
+            cone = 9
+            jnt = 13
+        hip = p0 + R0 * wp.vec3(0.0, side * body[B_HIP_HALF], 0.0)
+        Ru = R0 * rot_y(-x[p, i0]) * rot_x(side * x[p, i0 + 1]) * rot_z(side * x[p, i0 + 2])
+        kn = limb_mid(hip, Ru, body[B_ULEG])
+        an = limb_mid(kn, Ru * rot_y(x[p, i0 + 3]), body[B_LLEG])
+        cones_a[p, cone] = hip
+        cones_b[p, cone] = kn
+        cones_a[p, cone + 1] = kn
+        cones_b[p, cone + 1] = an
+        joints[p, jnt] = hip
+        joints[p, jnt + 1] = kn
+        joints[p, jnt + 2] = an
+    else:
+        lumbar = p0 + R0 * (e3 * body[B_PELVIS_LEN])
+        Rt = R0 * rot_y(x[p, 6]) * rot_x(x[p, 7]) * rot_z(x[p, 8])
+        tl = body[B_TORSO_LEN]
+        if chain == 0:
+            neck = lumbar + Rt * (e3 * tl)
+            head = neck + (Rt * rot_y(x[p, 9])) * (e3 * body[B_HEAD_LEN])
+            cones_a[p, 0] = p0 - R0 * (e3 * body[B_PELVIS_BELOW])
+            cones_b[p, 0] = lumbar
+            cones_a[p, 1] = lumbar
+            cones_b[p, 1] = neck
+            cones_a[p, 2] = neck
+            cones_b[p, 2] = head
+            joints[p, 0] = p0
+            joints[p, 1] = lumbar
+            joints[p, 2] = neck
+            joints[p, 3] = head
+        else:
+            side = float(1.0)
+            i0 = 10
+            cone = 3
+            jnt = 4
+            if chain == 2:
+                side = -1.0
+                i0 = 14
+                cone = 5
+                jnt = 7
+            sh = lumbar + Rt * wp.vec3(0.0, side * body[B_SHOULDER_HALF], tl - body[B_SHOULDER_DROP])
+            Ru = Rt * rot_y(-x[p, i0]) * rot_x(side * x[p, i0 + 1]) * rot_z(side * x[p, i0 + 2])
+            el = limb_mid(sh, Ru, body[B_UARM])
+            wr = limb_mid(el, Ru * rot_y(-x[p, i0 + 3]), body[B_LARM])
+            cones_a[p, cone] = sh
+            cones_b[p, cone] = el
+            cones_a[p, cone + 1] = el
+            cones_b[p, cone + 1] = wr
+            joints[p, jnt] = sh
+            joints[p, jnt + 1] = el
+            joints[p, jnt + 2] = wr
+
+
 @wp.func
 def cone_radius(body: wp.array(dtype=float), s: int, end: int) -> float:
     # radii pairs (r1, r2) in trackerd.body.SEGMENTS order; left/right limbs share dimensions
