@@ -75,7 +75,7 @@ for P in (300, 1000, 10000):
 # rasteriser variant x block_dim tuning (median of 20 frames after 3 warm-up)
 tune = {}
 for raster in ("network", "insertion"):
-    for bd in (16, 32, 64, 128):
+    for bd in (32, 64):
         for P in (300, 1000, 10000):
             eng = SwarmEngine(cams, body, P, 10, PSOParams(raster=raster), device=a.device, block_dim=bd)
             eng.set_observations(sils, dists)
@@ -88,7 +88,7 @@ for raster in ("network", "insertion"):
             key = f"{raster}_bd{bd}_p{P}"
             tune[key] = float(np.median(ts[3:]))
             print(f"{raster:9s} block_dim {bd:3d} particles {P:5d}: {tune[key]:.3f} ms/frame (median of 20)")
-best = min(((r, bd) for r in ("network", "insertion") for bd in (16, 32, 64, 128)),
+best = min(((r, bd) for r in ("network", "insertion") for bd in (32, 64)),
            key=lambda k: tune[f"{k[0]}_bd{k[1]}_p1000"] + 0.1 * tune[f"{k[0]}_bd{k[1]}_p10000"])
 res["best_raster"], res["best_block_dim"] = best
 print("best:", best)

@@ -1,0 +1,422 @@
+#!/usr/bin/env python
+"""Track the Pose2Sim demo (Demo_SinglePerson: four real cameras, 100 frames at 60 fps) end to end.
+
+    python scripts/pose2sim_demo.py --out runs/pose2sim
+
+Steps: fetch the ``pose2sim==0.10.49`` wheel from PyPI (``pip download --no-deps``, cached in
+``~/.cache/trackerd/pose2sim`` or ``$TRACKERD_CACHE/pose2sim``), unpack the demo's videos, Qualisys
+calibration and calibration stills, write a recording folder for it (``OUT/recording/manifest.yaml``,
+docs/recordings.md), build a background model per camera without any clean plate
+(:mod:`trackerd.realscene`), track every frame with the automatic start (``body="auto"``) and write into
+OUT:
+
+* ``poses.jsonl``     -- one PoseEstimate record per frame (the tracker's format, docs/outputs.md)
+* ``overlay.png``     -- the projected model on all four views at several frames
+* ``silhouettes.png`` -- the silhouettes the tracker saw at the same frames (ROI outline in red)
+* ``plates.png``      -- the composed background plates and where they came from
+* ``track.rrd``       -- the rerun recording (``rerun OUT/track.rrd``)
+* ``figures.json``    -- IoU of the projected model and the silhouette per camera, smoothness, timings
+
+``--compare m1,m2,...`` tracks once per method into ``OUT/<method>/`` and writes a table of all of them
+(``OUT/comparison.json`` and ``comparison.md``). Methods: ``consensus`` (default: plate from segment
+medians + confirmed calibration stills, inside the capture-volume ROI), ``median`` (per-pixel median of
+all frames + ROI), ``mog2`` / ``knn`` (OpenCV adaptive models learnt over all frames, then frozen, + ROI);
+``-noroi`` after a name drops the ROI (``median-noroi``). Nothing is written inside the repository
+unless OUT is there (``runs/`` and ``out/`` are git-ignored).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from trackerd.body import BONES, JOINTS, forward_kinematics
+from trackerd.errors import InputError, RecordingError
+from trackerd.processing import (AdaptiveBackground, ProcessingConfig, StaticPlate, build_observation,
+                                 resize_to_tracking)
+from trackerd.realscene import CaptureVolume, MaskedBackground, RealScenePlate, TrainedAdaptive, compose_plate
+from trackerd.recording import Recording, write_manifest
+from trackerd.tracker import Tracker, TrackerConfig
+from trackerd.viewer import RerunViewer, cone_outlines, fitness_color
+
+log = logging.getLogger("pose2sim_demo")
+
+P2S_VERSION = "0.10.49"
+DEMO = "Pose2Sim/Demo_SinglePerson"
+CAMERAS = ("cam01", "cam02", "cam03", "cam04")
+FPS = 60.0
+#: Tracking resolution: the daemon's default budget of 480x270 = 129,600 pixels per camera, turned
+#: portrait. 1080x1920 (cam01, cam02) is exactly 1/4; 1088x1920 (cam03, cam04) is squeezed by 0.8 %
+#: horizontally, which Camera.scaled models exactly (separate x and y scales).
+TRACKING_SIZE = (270, 480)
+#: The capture volume (world metres, z up): the treadmill the subject balances on plus arm reach.
+#: Found by triangulating the subject's rough silhouette centroids over the clip
+#: (x -1.3..-0.6, y -0.3..0.1, centre height 0.7..1.2 m) and widening by the arm span.
+VOLUME = CaptureVolume(lo=(-2.3, -1.0, -0.05), hi=(0.1, 0.8, 2.2))
+METHODS = ("consensus", "median", "mog2", "knn")
+
+
+# ----------------------------------------------------------------------------- data
+def cache_dir() -> Path:
+    return Path(os.environ.get("TRACKERD_CACHE", Path.home() / ".cache" / "trackerd")) / "pose2sim"
+
+
+def fetch_wheel(cache: Path | None = None) -> Path:
+    """The pose2sim wheel, downloaded once with pip into the cache."""
+    cache = cache or cache_dir()
+    cache.mkdir(parents=True, exist_ok=True)
+    wheels = sorted(cache.glob(f"pose2sim-{P2S_VERSION}-*.whl"))
+    if not wheels:
+        log.info("downloading pose2sim==%s into %s", P2S_VERSION, cache)
+        r = subprocess.run([sys.executable, "-m", "pip", "download", "--no-deps", f"pose2sim=={P2S_VERSION}",
+                            "-d", str(cache)], capture_output=True, text=True)
+        wheels = sorted(cache.glob(f"pose2sim-{P2S_VERSION}-*.whl"))
+        if r.returncode != 0 or not wheels:
+            raise RecordingError(cache, f"pose2sim=={P2S_VERSION}", "a downloadable wheel (network access to PyPI)",
+                                 r.stderr.strip()[-300:])
+    return wheels[0]
+
+
+def extract_demo(wheel: Path, dest: Path) -> Path:
+    """Unpack the demo's videos, calibration and calibration stills into ``dest`` (once)."""
+    want = [f"{DEMO}/calibration/Calib.qca.txt"] + [f"{DEMO}/videos/{c}.mp4" for c in CAMERAS] + \
+           [f"{DEMO}/calibration/extrinsics/{c}_ext.png" for c in CAMERAS]
+    root = dest / "Demo_SinglePerson"
+    if all((root / Path(w).relative_to(DEMO)).is_file() for w in want):
+        return root
+    try:
+        with zipfile.ZipFile(wheel) as z:
+            names = set(z.namelist())
+            missing = [w for w in want if w not in names]
+            if missing:
+                raise RecordingError(wheel, missing[0], "the Pose2Sim demo file in the wheel", "missing")
+            for w in want:
+                out = root / Path(w).relative_to(DEMO)
+                out.parent.mkdir(parents=True, exist_ok=True)
+                tmp = out.with_name(out.name + ".part")
+                with z.open(w) as src, open(tmp, "wb") as dst:
+                    shutil.copyfileobj(src, dst)
+                os.replace(tmp, out)
+    except zipfile.BadZipFile as e:
+        raise RecordingError(wheel, "(file)", "a readable wheel (zip) file", str(e)) from None
+    return root
+
+
+def write_recording(demo: Path, folder: Path, frames: int | None) -> Path:
+    """A trackerd recording folder for the demo (files copied: the manifest's paths stay inside)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(demo / "calibration" / "Calib.qca.txt", folder / "Calib.qca.txt")
+    (folder / "stills").mkdir(exist_ok=True)
+    for c in CAMERAS:
+        shutil.copy2(demo / "videos" / f"{c}.mp4", folder / f"{c}.mp4")
+        shutil.copy2(demo / "calibration" / "extrinsics" / f"{c}_ext.png", folder / "stills" / f"{c}_ext.png")
+    man = {"fps": FPS, "calibration": "Calib.qca.txt",
+           "cameras": [{"name": c, "video": f"{c}.mp4"} for c in CAMERAS],
+           "source": "real",
+           "info": {"origin": f"pose2sim=={P2S_VERSION} {DEMO} (PyPI wheel)",
+                    "stills": "stills/<camera>_ext.png: Pose2Sim's extrinsic calibration images (other people, "
+                              "drawn overlays); no clean background plates",
+                    "notes": "cam01/cam02 videos are 1080 px wide, the calibration says 1088 (right edge cropped)"}}
+    if frames is not None:
+        man["frames"] = int(frames)
+    return write_manifest(folder, man)
+
+
+def read_small_frames(rec: Recording, size, n: int | None, keep: set[int]):
+    """All frames at tracking resolution, (N, H, W, 3) per camera, plus full-size frames at ``keep``."""
+    small = [[] for _ in rec.entries]
+    full = {}
+    for i, imgs in enumerate(rec.iter_frames(0, n)):
+        for c, im in enumerate(imgs):
+            small[c].append(resize_to_tracking(im, size))
+        if i in keep:
+            full[i] = [im.copy() for im in imgs]
+    return [np.stack(s) for s in small], full
+
+
+# ----------------------------------------------------------------------------- background models
+def make_models(method: str, frames: list[np.ndarray], stills: list[np.ndarray], rois: list[np.ndarray]):
+    """One background model per camera for ``method`` (see the module docstring)."""
+    base, _, flag = method.partition("-")
+    if base not in METHODS or flag not in ("", "noroi"):
+        raise InputError("--method", "method", f"one of {', '.join(METHODS)}, optionally with -noroi", method)
+    use_roi = flag != "noroi"
+    models, plates = [], []
+    for c, F in enumerate(frames):
+        roi = rois[c] if use_roi else None
+        if base == "consensus":
+            m = RealScenePlate.build(F, [stills[c]], roi, source=CAMERAS[c])
+            plates.append((m.plate, m.info))
+        elif base == "median":
+            plate = np.median(F, axis=0).round().astype(np.uint8)
+            m = MaskedBackground(StaticPlate(plate), roi)
+            plates.append((plate, None))
+        else:
+            m = MaskedBackground(TrainedAdaptive(F, base), roi)
+            plates.append((None, None))
+        models.append(m)
+    return models, plates
+
+
+# ----------------------------------------------------------------------------- drawing
+def model_mask(cam, fk) -> np.ndarray:
+    """The body model's silhouette in ``cam`` (each cone: convex hull of its projected end circles)."""
+    sil = np.zeros((cam.height, cam.width), np.uint8)
+    rings, _ = cone_outlines(fk.A, fk.B, fk.radii, cam.center, n=24)
+    for k in range(rings.shape[0]):
+        uv, z = cam.project(rings[k].reshape(-1, 3), return_depth=True)
+        if np.all(z > 0.05) and np.all(np.isfinite(uv)):
+            cv2.fillConvexPoly(sil, cv2.convexHull(np.round(uv * 4).astype(np.int32)), 1, shift=2)
+    return sil
+
+
+def draw_model(img: np.ndarray, cam, fk, joints, fitness: float) -> np.ndarray:
+    """BGR ``img`` (camera ``cam``'s size) with the cone outlines and the skeleton drawn on it."""
+    out = img.copy()
+    col = tuple(int(v) for v in fitness_color(fitness)[:3][::-1])
+    rings, gens = cone_outlines(fk.A, fk.B, fk.radii, cam.center, n=24)
+    for poly in list(rings.reshape(-1, rings.shape[2], 3)) + list(gens.reshape(-1, 2, 3)):
+        uv, z = cam.project(poly, return_depth=True)
+        if np.all(z > 0.05):
+            cv2.polylines(out, [np.round(uv * 4).astype(np.int32)], False, col, 2, cv2.LINE_AA, shift=2)
+    juv = cam.project(joints)
+    for a, b in BONES:
+        cv2.line(out, tuple(int(v) for v in np.round(juv[a] * 4)), tuple(int(v) for v in np.round(juv[b] * 4)),
+                 (255, 255, 255), 1, cv2.LINE_AA, shift=2)
+    for p in juv:
+        cv2.circle(out, tuple(int(v) for v in np.round(p * 4)), 12, col, -1, cv2.LINE_AA, shift=2)
+    return out
+
+
+def label(img: np.ndarray, text: str) -> np.ndarray:
+    cv2.putText(img, text, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, text, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
+
+
+# ----------------------------------------------------------------------------- metrics
+def smoothness(joints: np.ndarray, tracking: np.ndarray, fps: float) -> dict:
+    """Mean joint acceleration (m/s^2) and jitter (mean |second difference|, mm) over runs of tracked frames."""
+    ok = tracking[2:] & tracking[1:-1] & tracking[:-2]
+    if joints.shape[0] < 3 or not ok.any():
+        return {"mean_accel_ms2": None, "jitter_mm": None, "frames": 0}
+    d2 = joints[2:] - 2 * joints[1:-1] + joints[:-2]          # (F-2, J, 3) metres per frame^2
+    mag = np.linalg.norm(d2, axis=2)[ok]                      # (K, J)
+    return {"mean_accel_ms2": float(mag.mean() * fps * fps), "jitter_mm": float(mag.mean() * 1000.0),
+            "p95_jitter_mm": float(np.percentile(mag, 95) * 1000.0),
+            "per_joint_jitter_mm": {j: float(mag[:, i].mean() * 1000.0) for i, j in enumerate(JOINTS)},
+            "frames": int(ok.sum())}
+
+
+# ----------------------------------------------------------------------------- one run
+def track(rec: Recording, method: str, out: Path, frames: list[np.ndarray], full: dict, stills, args,
+          picture_frames: list[int], rrd: bool = True) -> dict:
+    out.mkdir(parents=True, exist_ok=True)
+    size = TRACKING_SIZE
+    cams = [c.scaled(*size) for c in rec.cameras]
+    rois = [VOLUME.mask(c, margin_px=4) for c in cams]
+    proc = ProcessingConfig(tracking_size=size, background="plate", threshold=args.threshold,
+                            open_size=3, close_size=7, max_components=args.components, keep_fraction=0.15,
+                            fill_holes_max=0.05, min_component_area=40)
+    t0 = time.perf_counter()
+    models, plates = make_models(method, frames, stills, rois)
+    t_model = time.perf_counter() - t0
+    cfg = TrackerConfig(particles=args.particles, iterations=args.iterations, seed=args.seed, fps=FPS)
+    tracker = Tracker(cams, "auto", cfg, device=args.device)
+    viewer = None
+    n = min(frames[0].shape[0], args.frames)
+    ests, obs_at, t_proc, t_est, bodies = [], {}, [], [], {}
+    with open(out / "poses.jsonl", "w", encoding="utf-8") as fh:
+        for i in range(n):
+            t1 = time.perf_counter()
+            obs = [build_observation(frames[c][i], models[c], proc) for c in range(len(cams))]
+            t2 = time.perf_counter()
+            est = tracker.step(obs, i)
+            t3 = time.perf_counter()
+            est.timings.update(processing=(t2 - t1) * 1e3, estimation=(t3 - t2) * 1e3)
+            line = est.to_record()
+            line["fps"] = FPS
+            fh.write(json.dumps(line) + "\n")
+            fh.flush()
+            if i > 0 or est.tracking_state == "tracking":
+                t_proc.append((t2 - t1) * 1e3)
+            (t_est if tracker.initialized and est.tracking_state == "tracking" else []).append((t3 - t2) * 1e3)
+            ests.append(est)
+            bodies[est.body] = tracker.body
+            if i in picture_frames:
+                obs_at[i] = obs
+            if rrd and viewer is None and tracker.initialized:
+                viewer = RerunViewer(cams, tracker.body, sink="save", target=out / "track.rrd", image_every=2,
+                                     jpeg_quality=80, image_scale=1.0, queue_size=256,
+                                     application_id="trackerd-pose2sim")
+            if viewer is not None:
+                viewer.submit(est, observations=obs, images=[frames[c][i] for c in range(len(cams))])
+            if args.verbose or i % 10 == 0:
+                log.info("%s frame %3d: %s fitness %.3f IoU %s (%.0f ms)", method, i, est.tracking_state,
+                         est.fitness, " ".join(f"{v:.2f}" for v in est.camera_overlap), (t3 - t2) * 1e3)
+    if viewer is not None:
+        viewer.close(timeout=60.0)
+    t_all = time.perf_counter() - t0
+    fig = figures(method, ests, cams, rec, t_model, t_proc, t_est, t_all, args)
+    if viewer is not None:
+        fig["rrd"] = {"file": "track.rrd", "logged": viewer.stats().get("logged"),
+                      "dropped": viewer.stats().get("dropped")}
+    (out / "figures.json").write_text(json.dumps(fig, indent=2) + "\n", encoding="utf-8")
+    pictures(out, ests, bodies, cams, rec, full, obs_at, frames, picture_frames, plates, rois)
+    return fig
+
+
+def figures(method, ests, cams, rec, t_model, t_proc, t_est, t_all, args) -> dict:
+    states = [e.tracking_state for e in ests]
+    tracking = np.array([s == "tracking" for s in states])
+    iou = np.array([[np.nan if v is None else v for v in e.camera_overlap] for e in ests], float)
+    fit = np.array([e.fitness for e in ests])
+    J = np.array([e.joints for e in ests])
+    per_cam = {}
+    for c, cam in enumerate(rec.camera_names):
+        v = iou[tracking, c]
+        v = v[np.isfinite(v)]
+        per_cam[cam] = {"mean": float(v.mean()) if v.size else None, "median": float(np.median(v)) if v.size else None,
+                        "min": float(v.min()) if v.size else None,
+                        "frames_over_0.5": float((v > 0.5).mean()) if v.size else None}
+    allv = iou[tracking][np.isfinite(iou[tracking])]
+    return {
+        "method": method, "frames": len(ests), "tracking_frames": int(tracking.sum()),
+        "states": {s: states.count(s) for s in sorted(set(states))},
+        "first_tracking_frame": int(np.argmax(tracking)) if tracking.any() else None,
+        "body": ests[-1].body if ests else None,
+        "iou_per_camera": per_cam, "iou_mean": float(allv.mean()) if allv.size else None,
+        "fitness_mean": float(fit[tracking].mean()) if tracking.any() else None,
+        "smoothness": smoothness(J, tracking, FPS),
+        "timing": {"device": args.device, "particles": args.particles, "iterations": args.iterations,
+                   "tracking_size": list(TRACKING_SIZE), "background_build_s": round(t_model, 2),
+                   "processing_ms_per_frame": float(np.mean(t_proc)) if t_proc else None,
+                   "estimation_ms_per_frame": float(np.mean(t_est)) if t_est else None,
+                   "init_s": float(ests[0].timings.get("estimation", 0.0) / 1e3) if ests else None,
+                   "total_s": round(t_all, 1)},
+    }
+
+
+def pictures(out: Path, ests, bodies, cams, rec, full, obs_at, frames, picture_frames, plates, rois):
+    """overlay.png (model on the images), silhouettes.png, plates.png."""
+    scale = 2  # draw at 540x960 per view
+    big = [c.scaled(c.width * scale, c.height * scale) for c in cams]
+    rows_o, rows_s = [], []
+    for i in picture_frames:
+        if i >= len(ests):
+            continue
+        e = ests[i]
+        fk = forward_kinematics(e.state, bodies[e.body])
+        row_o, row_s = [], []
+        for c, cam in enumerate(big):
+            img = cv2.resize(full[i][c], (cam.width, cam.height), interpolation=cv2.INTER_AREA) \
+                if i in full else cv2.resize(frames[c][i], (cam.width, cam.height))
+            o = draw_model(img, cam, fk, e.joints, e.fitness)
+            iou = e.camera_overlap[c]
+            row_o.append(label(o, f"{rec.camera_names[c]} f{i} IoU {iou:.2f}" if np.isfinite(iou)
+                               else f"{rec.camera_names[c]} f{i} {e.tracking_state}"))
+            # silhouette: white = silhouette, blue = model only, ROI outline in red
+            sil = obs_at[i][c].silhouette
+            mm = model_mask(cams[c], fk)
+            v = np.zeros(sil.shape + (3,), np.uint8)
+            v[sil > 0] = (255, 255, 255)
+            v[(mm > 0) & (sil > 0)] = (120, 220, 120)
+            v[(mm > 0) & (sil == 0)] = (220, 120, 40)
+            cnt, _ = cv2.findContours(rois[c], cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            cv2.drawContours(v, cnt, -1, (0, 0, 255), 1)
+            row_s.append(label(v, f"{rec.camera_names[c]} f{i}"))
+        rows_o.append(np.hstack(row_o))
+        rows_s.append(np.hstack(row_s))
+    if rows_o:
+        o = np.vstack(rows_o)
+        # keep the file small: at most 2160 px wide
+        f = min(1.0, 2160 / o.shape[1])
+        cv2.imwrite(str(out / "overlay.png"), cv2.resize(o, None, fx=f, fy=f, interpolation=cv2.INTER_AREA))
+        cv2.imwrite(str(out / "silhouettes.png"), np.vstack(rows_s))
+    row = []
+    for c, (p, info) in enumerate(plates):
+        if p is None:
+            continue
+        tile = p.copy()
+        if info is not None:
+            src = np.zeros_like(p)
+            src[info.source > 0] = (60, 200, 60)
+            tile = np.hstack([p, cv2.addWeighted(p, 0.5, src, 0.5, 0)])
+        row.append(label(tile, f"{rec.camera_names[c]}"))
+    if row:
+        cv2.imwrite(str(out / "plates.png"), np.hstack(row))
+
+
+# ----------------------------------------------------------------------------- main
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, help="output folder (outside the repository, or under runs/ or out/)")
+    ap.add_argument("--frames", type=int, default=100, help="number of frames tracked (the demo has 100; the "
+                    "background models always learn from all of them)")
+    ap.add_argument("--particles", type=int, default=300)
+    ap.add_argument("--iterations", type=int, default=10)
+    ap.add_argument("--device", default="cpu", help="Warp device: cpu, cuda:0")
+    ap.add_argument("--method", default="consensus", help="background method (see the module docstring)")
+    ap.add_argument("--compare", default=None, help="comma-separated methods to compare, each into OUT/<method>/")
+    ap.add_argument("--threshold", type=float, default=30.0, help="plate difference threshold (0..255)")
+    ap.add_argument("--components", type=int, default=3, help="largest silhouette components kept")
+    ap.add_argument("--pictures", default="0,33,66,99", help="frames shown in the pictures")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-rrd", action="store_true", help="do not write track.rrd")
+    ap.add_argument("--verbose", "-v", action="store_true")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    for name in ("trackerd.calibration", "trackerd.recording"):
+        logging.getLogger(name).setLevel(logging.ERROR)   # the known 1080 vs 1088 px note, once per open
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    demo = extract_demo(fetch_wheel(), cache_dir() / P2S_VERSION)
+    write_recording(demo, out / "recording", None)
+    rec = Recording.open(out / "recording")
+    pics = [int(s) for s in args.pictures.split(",") if s.strip()]
+    pics = sorted({min(max(p, 0), args.frames - 1) for p in pics})
+    # the background models learn from the whole clip (a second pass, as offline analysis allows),
+    # however many frames are tracked
+    frames, full = read_small_frames(rec, TRACKING_SIZE, None, set(pics))
+    stills = [cv2.imread(str(out / "recording" / "stills" / f"{c}_ext.png"), cv2.IMREAD_COLOR) for c in CAMERAS]
+    stills = [resize_to_tracking(s, TRACKING_SIZE) for s in stills]
+    log.info("read %d frames x %d cameras in %.1f s", frames[0].shape[0], len(frames), time.perf_counter() - t0)
+    methods = [m.strip() for m in args.compare.split(",")] if args.compare else [args.method]
+    results = {}
+    for m in methods:
+        dest = out / m if args.compare else out
+        results[m] = track(rec, m, dest, frames, full, stills, args, pics, rrd=not args.no_rrd)
+        f = results[m]
+        log.info("%s: IoU %s, jitter %.1f mm, states %s, %.1f s", m,
+                 {k: round(v["mean"], 3) if v["mean"] is not None else None for k, v in f["iou_per_camera"].items()},
+                 f["smoothness"]["jitter_mm"] or float("nan"), f["states"], f["timing"]["total_s"])
+    if args.compare:
+        (out / "comparison.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+        lines = ["| method | " + " | ".join(f"IoU {c}" for c in CAMERAS) + " | IoU mean | jitter (mm) | "
+                 "accel (m/s²) | tracking frames | states |",
+                 "|---" * (len(CAMERAS) + 6) + "|"]
+        for m, f in results.items():
+            ious = [f["iou_per_camera"][c]["mean"] for c in CAMERAS]
+            sm = f["smoothness"]
+            lines.append(f"| {m} | " + " | ".join("-" if v is None else f"{v:.3f}" for v in ious)
+                         + f" | {f['iou_mean'] or float('nan'):.3f} | {sm['jitter_mm'] or float('nan'):.1f} | "
+                           f"{sm['mean_accel_ms2'] or float('nan'):.1f} | {f['tracking_frames']} | {f['states']} |")
+        (out / "comparison.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+        print("\n".join(lines))
+    print(f"done in {time.perf_counter() - t0:.1f} s -> {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
