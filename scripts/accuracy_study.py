@@ -281,7 +281,7 @@ def plot(rows: list[dict], results: list[dict], plot_dir: Path, frame_groups: li
             ax.set_ylabel("mean joint error (mm)")
             ax.set_ylim(bottom=0)
             ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
+            ax.legend(fontsize=7, loc="upper right")
         nfr = sorted({r["frames"] for r in grid})
         seeds = sorted({s for r in grid for s in r["seeds"]})
         fig.suptitle(f"Joint error vs PSO budget (synthetic CMU 131_01, 4 cameras, 480x270; frames {nfr}, "
@@ -291,20 +291,23 @@ def plot(rows: list[dict], results: list[dict], plot_dir: Path, frame_groups: li
         fig.savefig(p, dpi=110)
         plt.close(fig)
         written.append(p)
-    sel = [r for r in results if r["group"] in frame_groups and r.get("seed", 0) == min(
-        (x.get("seed", 0) for x in results if x["group"] == r["group"]), default=0)]
+    sel = sorted((r for r in results if r["group"] in frame_groups),
+                 key=lambda r: (frame_groups.index(r["group"]), r["seed"]))
     if sel:
-        fig, ax = plt.subplots(figsize=(11, 3.8))
-        for i, r in enumerate(sorted(sel, key=lambda r: frame_groups.index(r["group"]))):
-            ax.plot(r["frame_mm"], label=f"{r['group']} ({r['particles']}x{r['iterations']}, seed {r['seed']}): "
-                    f"mean {r['mean_mm']:.0f} mm", color=f"C{i}", lw=1.2)
+        fig, ax = plt.subplots(figsize=(11, 4.2))
+        styles = ("-", "--", ":", "-.")
+        seeds = sorted({r["seed"] for r in sel})
+        for r in sel:
+            ax.plot(r["frame_mm"], color=f"C{frame_groups.index(r['group'])}", lw=1.1,
+                    ls=styles[seeds.index(r["seed"]) % len(styles)],
+                    label=f"{r['group']} {r['particles']}x{r['iterations']} seed {r['seed']}: mean {r['mean_mm']:.0f} mm")
         ax.axhline(100, color="k", lw=0.8, ls=":", label="100 mm")
         ax.axvline(25, color="grey", lw=0.8, ls="--", label="end of first second")
         ax.set_xlabel("frame (25 fps)")
         ax.set_ylabel("mean joint error (mm)")
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, ncol=2, loc="upper left")
         fig.tight_layout()
         p = plot_dir / "accuracy_frames.png"
         fig.savefig(p, dpi=110)

@@ -12,7 +12,7 @@ if [ "$PART" = gpu ]; then
   python3 scripts/gpu_check.py --out $OUT 2>&1 | grep -v "$F" | tee $OUT/gpu_check.log
   RASTER=$(python3 -c "import json; print(json.load(open('$OUT/gpu_check.json'))['best_raster'])")
   BD=$(python3 -c "import json; print(json.load(open('$OUT/gpu_check.json'))['best_block_dim'])")
-  echo "$RASTER $BD" > $OUT/best.txt
+  echo "$RASTER $BD" | tee $OUT/best.txt > /tmp/trackerd_best.txt
   TRACKERD_RASTER=$RASTER TRACKERD_BLOCK_DIM=$BD python3 scripts/bench.py --devices cuda:0 --frames 100 \
     --json $OUT/bench_gpu.json 2>&1 | grep -v "$F" | tee $OUT/bench_gpu.log
   if [ -n "$REC" ]; then
@@ -24,7 +24,7 @@ if [ "$PART" = gpu ]; then
     done
   fi
 else
-  read RASTER BD < $OUT/../best.txt 2>/dev/null || { RASTER=network; BD=32; }
+  read RASTER BD < /tmp/trackerd_best.txt 2>/dev/null || { RASTER=network; BD=32; }
   TRACKERD_RASTER=$RASTER TRACKERD_BLOCK_DIM=$BD python3 scripts/bench.py --devices cpu,cuda:0 --frames 100 --cpu-frames 100 \
     --sweep-particles '' --sweep-sizes '' --json $OUT/bench.json 2>&1 | grep -v "$F" | tee $OUT/bench.log
 fi

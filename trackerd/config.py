@@ -203,6 +203,9 @@ def read_config_doc(path) -> dict:
         where = f"line {mark.line + 1}" if mark is not None else "(syntax)"
         problem = getattr(e, "problem", None) or str(e).splitlines()[0]
         raise ConfigError(path, where, "plain YAML (safe subset: no python/* tags)", str(problem)) from None
+    except (ValueError, TypeError, IndexError, OverflowError, RecursionError) as e:
+        # PyYAML's safe constructors raise these for bad typed scalars (`!!int 1e`, `!!float ''`)
+        raise ConfigError(path, "(syntax)", "plain YAML with valid scalar values", f"{type(e).__name__}: {e}") from None
     if doc is None:
         doc = {}
     if not isinstance(doc, dict):

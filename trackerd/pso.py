@@ -72,9 +72,9 @@ class PSOParams:
     # hierarchical schedule: (iterations, DOF mask) per stage; None = the paper's flat PSO, one stage
     # of all iterations over all DOFs. Each later stage re-diversifies around the global best.
     stages: list | None = None
-    raster: str = "auto"       # span sorting in the rasteriser: "network" (a fixed sorting network,
-                               # registers only), "insertion" (fewer operations, local memory), or
-                               # "auto": insertion on the CPU device, network on CUDA (docs/benchmarks.md)
+    raster: str = "auto"       # span sorting in the rasteriser: "insertion" (fewer operations) or
+                               # "network" (a fixed sorting network, registers only); "auto" is
+                               # insertion, the faster on both devices (docs/benchmarks.md)
 
     def stage_plan(self, iterations: int) -> list[tuple[int, np.ndarray]]:
         if not self.stages:
@@ -118,7 +118,7 @@ class SwarmEngine:
         self.gb_block = 256 if self.is_cuda else 1
         raster = self.params.raster
         if raster == "auto":
-            raster = os.environ.get("TRACKERD_RASTER") or ("network" if self.is_cuda else "insertion")
+            raster = os.environ.get("TRACKERD_RASTER") or "insertion"
         if raster not in ("network", "insertion"):
             raise ValueError(f"rasteriser must be network or insertion, got {raster!r}")
         self.raster = raster
@@ -194,7 +194,7 @@ class SwarmEngine:
         wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=self.stream)
 
     def _prepare_observation(self):
-        self.sil_area.zero_()
+        self._launch(kfit.clear_counts, self.C, [self.sil_area])
         dim = (self.C, self.height, kfit.PREFIX_CHUNKS)
         self._launch(kfit.row_chunk_sums, dim, [self.sil, self.chunk_sum, self.sil_area])
         self._launch(kfit.row_prefix, dim, [self.sil, self.chunk_sum, self.pref])

@@ -93,6 +93,9 @@ class _V:
         if "\0" in s:
             raise self.err(key, what, s)
         p = Path(s)
+        if len(s) > 4000 or any(len(part.encode("utf-8", "surrogatepass")) > 255 for part in p.parts):
+            # the OS would refuse it with ENAMETOOLONG (an OSError from is_file(), not a clear error)
+            raise self.err(key, f"{what}, each name at most 255 bytes", s)
         if p.is_absolute():
             log.info("%s: %s is an absolute path (%s)", self.m, key, s)
             return Path(os.path.normpath(p))
@@ -115,7 +118,7 @@ def validate_manifest(doc: Any, manifest: Path) -> dict:
         raise v.err("(top level)", "a mapping with fps, calibration, cameras", type(doc).__name__)
     unknown = sorted(set(map(str, doc)) - TOP_KEYS)
     if unknown:
-        raise v.err(unknown[0], f"one of {', '.join(sorted(TOP_KEYS))}")
+        raise v.err(unknown[0] or "(top level)", f"one of {', '.join(sorted(TOP_KEYS))}", unknown[0])
     for k in ("fps", "calibration", "cameras"):
         if k not in doc:
             raise v.err(k, {"fps": "the frame rate (frames per second)",
@@ -256,6 +259,9 @@ class Recording:
             doc = yaml.safe_load(text)
         except yaml.YAMLError as e:
             raise RecordingError(manifest, "(syntax)", "valid YAML (safe subset)", str(e).splitlines()[0]) from None
+        except (ValueError, TypeError, IndexError, OverflowError, RecursionError) as e:   # `!!int 1e` etc.
+            raise RecordingError(manifest, "(syntax)", "valid YAML with valid scalar values",
+                                 f"{type(e).__name__}: {e}") from None
         m = validate_manifest(doc, manifest)
         v = _V(manifest)
         cal = m["calibration"]

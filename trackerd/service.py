@@ -192,6 +192,7 @@ def build_rig(cfg: Config) -> Rig:
                                                  (cameras[c].width, cameras[c].height))[1]
         rig = Rig(cameras, names, sources, plates, min(fps_seen) if fps_seen else None,
                   "replay" if kinds == {"replay"} else "live", None, cfg.calibration.path)
+    _check_file_names(cfg, rig)
     if cfg.processing.plates is not None:
         folder = cfg.processing.plates
         if not folder.is_dir():       # not made yet (trackerd plate writes it): plates stay unknown
@@ -204,6 +205,18 @@ def build_rig(cfg: Config) -> Rig:
                     raise ConfigError(p, "(file)", "a readable PNG background plate", "unreadable")
                 rig.plates[c] = img
     return rig
+
+
+def _check_file_names(cfg: Config, rig: Rig) -> None:
+    """Camera names become file names (plates, input recordings: ``<folder>/<name>.png``): a name
+    with a path separator, NUL or '.'/'..' would read or write outside that folder. Refused, naming
+    the file the name came from (manifest or calibration)."""
+    for c, name in enumerate(rig.names):
+        if "/" in name or "\\" in name or "\0" in name or name.strip() in ("", ".", ".."):
+            src = rig.recording.manifest_path if rig.recording is not None else cfg.source
+            key = f"cameras[{c}].name" if rig.recording is not None else f"sources.cameras[{c}].name"
+            raise ConfigError(src, key, "a camera name usable as a file name (no '/', '\\', NUL, '.' or '..')",
+                              name)
 
 
 def sync_mode(cfg: Config, rig: Rig) -> str:
@@ -952,14 +965,15 @@ class Pipeline:
                 t0 = time.monotonic()
                 try:
                     est = ev.step(obs, self._abort)
-                except Exception:
+                except Exception as e:
                     self._count_error("estimation")
                     log.error("estimation of frame %d failed", obs.index, exc_info=True)
                     with self._lock:
                         self._consecutive_errors += 1
-                        if self._consecutive_errors >= _MAX_CONSECUTIVE_ERRORS:
-                            self._fail(f"{self._consecutive_errors} estimations in a row failed")
-                            break
+                        n_failed = self._consecutive_errors
+                    if n_failed >= _MAX_CONSECUTIVE_ERRORS:   # _fail takes self._lock: call it outside
+                        self._fail(f"{n_failed} estimations in a row failed (last: {type(e).__name__}: {e})")
+                        break
                     continue
                 t1 = time.monotonic()
                 with self._lock:

@@ -33,6 +33,12 @@ PREFIX_CHUNKS = wp.constant(16)
 
 
 @wp.kernel
+def clear_counts(a: wp.array(dtype=wp.int32)):
+    """A kernel, not array.zero_(): it is a node of the captured graph on every device."""
+    a[wp.tid()] = 0
+
+
+@wp.kernel
 def row_chunk_sums(sil: wp.array3d(dtype=wp.uint8), chunk_sum: wp.array3d(dtype=wp.int32),
                    sil_area: wp.array(dtype=wp.int32)):
     """Per-row prefix sums, pass 1: one thread per (camera, row, chunk of the row) sums its chunk."""
