@@ -114,6 +114,16 @@ def test_fitness_kernel_matches_reference_exact_counts(w1, w2):
     alt.set_observations(sils, dists, valid)
     F2, cf2, counts2, _ = alt.evaluate_states(states)
     assert np.array_equal(counts2, counts) and np.abs(F2 - F).max() < 1e-6
+    # outline sampled along rows only (the edge term without the column pass)
+    rows = SwarmEngine(cams, body, len(states), 1, params=PSOParams(w1=w1, w2=w2, outline="rows"), device=DEV,
+                       use_graph=False)
+    rows.set_observations(sils, dists, valid)
+    _, cf3, counts3, _ = rows.evaluate_states(states)
+    for p in range(0, n, 5):
+        for c in range(3):
+            m, o, e, ds = ref.rasterize_counts(quads[p, c], ok[p, c], sils[c], dists[c], columns=False)
+            assert tuple(counts3[p, c]) == (m, o, e)
+            assert cf3[p, c] == pytest.approx(ref.camera_fitness(m, o, e, ds, int(sils[c].sum()), w1, w2), abs=1e-5)
     # and the end-to-end reference (float64 projection) agrees on fitness
     Fr, cfr, countsr, iour = ref.fitness(states, body, cams, sils, dists, w1, w2)
     assert np.abs(F - Fr).max() < 1e-3

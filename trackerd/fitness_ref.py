@@ -91,13 +91,27 @@ def model_mask(quads: np.ndarray, ok: np.ndarray, width: int, height: int):
     return mask, left | right
 
 
-def rasterize_counts(quads, ok, silhouette, distance):
-    """(model, overlap, outline, distance sum) for one particle in one camera."""
+def column_outline(quads: np.ndarray, ok: np.ndarray, width: int, height: int) -> np.ndarray:
+    """HxW bool: the first and last pixel of every vertical run of model pixels, rasterised along
+    columns (the same span rule with x and y exchanged, as the kernel does)."""
+    return model_mask(quads[..., ::-1], ok, height, width)[1].T
+
+
+def rasterize_counts(quads, ok, silhouette, distance, columns: bool = True):
+    """(model, overlap, outline, distance sum) for one particle in one camera.
+
+    The outline samples are the run ends along rows, plus (``columns``) along columns; a pixel that
+    ends a run both ways is sampled twice, as in the kernel."""
     h, w = silhouette.shape
     mask, outline = model_mask(quads, ok, w, h)
     sil = silhouette != 0
-    return (int(mask.sum()), int((mask & sil).sum()), int(outline.sum()),
-            float(distance.astype(np.float64)[outline].sum()))
+    d = distance.astype(np.float64)
+    n_out, dsum = int(outline.sum()), float(d[outline].sum())
+    if columns:
+        col = column_outline(quads, ok, w, h)
+        n_out += int(col.sum())
+        dsum += float(d[col].sum())
+    return int(mask.sum()), int((mask & sil).sum()), n_out, dsum
 
 
 def camera_fitness(model, overlap, outline, dsum, area, w1, w2):
@@ -107,7 +121,7 @@ def camera_fitness(model, overlap, outline, dsum, area, w1, w2):
 
 
 def fitness(state, body: BodyDims, cameras: list[Camera], silhouettes, distances, w1=1.0, w2=1.0,
-            valid=None, min_depth: float = 0.05):
+            valid=None, min_depth: float = 0.05, columns: bool = True):
     """Swarm fitness F (N,) = mean over valid cameras of 1 - f1^w1 f2^w2, plus per-camera details."""
     quads, oks = project_trapezoids(state, body, cameras, min_depth)
     n, ncam = quads.shape[:2]
@@ -118,7 +132,7 @@ def fitness(state, body: BodyDims, cameras: list[Camera], silhouettes, distances
     for c in range(ncam):
         area = int((silhouettes[c] != 0).sum())
         for p in range(n):
-            m, o, e, ds = rasterize_counts(quads[p, c], oks[p, c], silhouettes[c], distances[c])
+            m, o, e, ds = rasterize_counts(quads[p, c], oks[p, c], silhouettes[c], distances[c], columns)
             counts[p, c] = (m, o, e)
             cam_fit[p, c] = camera_fitness(m, o, e, ds, area, w1, w2)
             union = m + area - o

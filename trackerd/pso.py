@@ -72,6 +72,8 @@ class PSOParams:
     # hierarchical schedule: (iterations, DOF mask) per stage; None = the paper's flat PSO, one stage
     # of all iterations over all DOFs. Each later stage re-diversifies around the global best.
     stages: list | None = None
+    outline: str = "rows+columns"  # where the edge term samples the model outline: run ends along
+                               # rows and columns, or along rows only ("rows")
     raster: str = "auto"       # span sorting in the rasteriser: "insertion" (fewer operations) or
                                # "network" (a fixed sorting network, registers only); "auto" is
                                # insertion, the faster on both devices (docs/benchmarks.md)
@@ -175,6 +177,7 @@ class SwarmEngine:
         self.quads = wp.zeros((P, C, NSEG, 4), dtype=wp.vec2, device=d)
         self.quad_ok = wp.zeros((P, C, NSEG), dtype=wp.int32, device=d)
         self.quad_y = wp.zeros((P, C, NSEG), dtype=wp.vec2, device=d)
+        self.quad_x = wp.zeros((P, C, NSEG), dtype=wp.vec2, device=d)
         self.counts = wp.zeros((P, C, 3), dtype=wp.int32, device=d)
         self.cam_fit = wp.zeros((P, C), dtype=float, device=d)
         self.cam_iou = wp.zeros((P, C), dtype=float, device=d)
@@ -206,11 +209,13 @@ class SwarmEngine:
                                                                self.joints])
         self._launch(kproj.project_trapezoids, (P, C, NSEG),
                      [self.cones_a, self.cones_b, self.body, self.cam_R, self.cam_t, self.cam_K, self.cam_dist,
-                      self.cam_center, float(self.params.min_depth), self.quads, self.quad_ok, self.quad_y])
+                      self.cam_center, float(self.params.min_depth), self.quads, self.quad_ok, self.quad_y,
+                      self.quad_x])
         kernel = kfit.rasterize_fitness if self.raster == "network" else kfit.rasterize_fitness_insertion
         wp.launch_tiled(kernel, dim=[P, C],
-                        inputs=[self.quads, self.quad_y, self.pref, self.dist, self.sil_area,
-                                float(self.params.w1), float(self.params.w2), self.counts, self.cam_fit,
+                        inputs=[self.quads, self.quad_y, self.quad_x, self.pref, self.dist, self.sil_area,
+                                float(self.params.w1), float(self.params.w2),
+                                int(self.params.outline == "rows+columns"), self.counts, self.cam_fit,
                                 self.cam_iou],
                         block_dim=self.block_dim, device=self.device, stream=self.stream)
         self._launch(kswarm.update_pbest, P, [self.cam_fit, self.cam_iou, self.cam_valid, self.x, self.fit,

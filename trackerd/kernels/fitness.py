@@ -258,6 +258,80 @@ def raster_row_insertion(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dt
 
 
 @wp.func
+def col_outline(quads: wp.array4d(dtype=wp.vec2), quad_x: wp.array3d(dtype=wp.vec2),
+                dist: wp.array3d(dtype=float), p: int, c: int, u: int, height: int) -> wp.vec2:
+    """(outline pixels, summed distance) of column u: the first and last pixel of every vertical run
+    of model pixels, so horizontal parts of the model's outline (a raised arm, the head, the feet)
+    are sampled too. Same spans as the rows with x and y exchanged."""
+    x = float(u)
+    ls = vec11i()
+    rs = vec11i()
+    n = int(0)
+    for s in range(NSEG):
+        ext = quad_x[p, c, s]
+        if x >= ext[0] and x <= ext[1]:
+            q0 = quads[p, c, s, 0]
+            q1 = quads[p, c, s, 1]
+            q2 = quads[p, c, s, 2]
+            q3 = quads[p, c, s, 3]
+            sp = wp.vec2(1.0e30, -1.0e30)
+            sp = edge_cross(q0[0], q0[1], q1[0], q1[1], x, sp[0], sp[1])
+            sp = edge_cross(q1[0], q1[1], q2[0], q2[1], x, sp[0], sp[1])
+            sp = edge_cross(q2[0], q2[1], q3[0], q3[1], x, sp[0], sp[1])
+            sp = edge_cross(q3[0], q3[1], q0[0], q0[1], x, sp[0], sp[1])
+            if sp[1] >= sp[0]:
+                l = wp.max(int(wp.ceil(wp.max(sp[0], -1.0))), 0)
+                r = wp.min(int(wp.floor(wp.min(sp[1], float(height)))), height - 1)
+                if l <= r:
+                    j = n
+                    while j > 0 and ls[j - 1] > l:
+                        ls[j] = ls[j - 1]
+                        rs[j] = rs[j - 1]
+                        j -= 1
+                    ls[j] = l
+                    rs[j] = r
+                    n += 1
+    outline = int(0)
+    dsum = float(0.0)
+    if n > 0:
+        cl = ls[0]
+        cr = rs[0]
+        for j in range(1, n + 1):
+            merge = False
+            if j < n:
+                if ls[j] <= cr + 1:
+                    merge = True
+            if merge:
+                cr = wp.max(cr, rs[j])
+            else:
+                dsum += dist[c, cl, u]
+                outline += 1
+                if cr != cl:
+                    dsum += dist[c, cr, u]
+                    outline += 1
+                if j < n:
+                    cl = ls[j]
+                    cr = rs[j]
+    return wp.vec2(float(outline), dsum)
+
+
+@wp.func
+def model_cols(quad_x: wp.array3d(dtype=wp.vec2), p: int, c: int, width: int) -> wp.vec2i:
+    xmin = float(1.0e30)
+    xmax = float(-1.0e30)
+    for s in range(NSEG):
+        e = quad_x[p, c, s]
+        xmin = wp.min(xmin, e[0])
+        xmax = wp.max(xmax, e[1])
+    r0 = int(0)
+    r1 = int(-1)
+    if xmax >= xmin:
+        r0 = wp.max(int(wp.ceil(wp.max(xmin, -1.0))), 0)
+        r1 = wp.min(int(wp.floor(wp.min(xmax, float(width)))), width - 1)
+    return wp.vec2i(r0, r1)
+
+
+@wp.func
 def camera_fitness(model: float, overlap: float, outline: float, dsum: float, area: float,
                    w1: float, w2: float) -> float:
     f1 = float(0.0)
@@ -271,11 +345,13 @@ def camera_fitness(model: float, overlap: float, outline: float, dsum: float, ar
 
 @wp.kernel
 def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
+                      quad_x: wp.array3d(dtype=wp.vec2),
                       pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
-                      sil_area: wp.array(dtype=wp.int32), w1: float, w2: float,
+                      sil_area: wp.array(dtype=wp.int32), w1: float, w2: float, columns: int,
                       counts: wp.array3d(dtype=wp.int32), cam_fit: wp.array2d(dtype=float),
                       cam_iou: wp.array2d(dtype=float)):
-    """A block per (particle, camera) (launch_tiled); its threads stride over the model's rows."""
+    """A block per (particle, camera) (launch_tiled); its threads stride over the model's rows (and,
+    with ``columns``, its columns for the outline samples of the edge term)."""
     p, c, lane = wp.tid()
     height = dist.shape[1]
     width = dist.shape[2]
@@ -290,6 +366,12 @@ def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype
         overlap += int(r[1])
         outline += int(r[2])
         dsum += r[3]
+    if columns != 0:
+        cols = model_cols(quad_x, p, c, width)
+        for u in range(cols[0] + lane, cols[1] + 1, wp.block_dim()):
+            q = col_outline(quads, quad_x, dist, p, c, u, height)
+            outline += int(q[0])
+            dsum += q[1]
     t_model = wp.tile_sum(wp.tile(model))
     t_overlap = wp.tile_sum(wp.tile(overlap))
     t_outline = wp.tile_sum(wp.tile(outline))
@@ -312,8 +394,9 @@ def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype
 
 @wp.kernel
 def rasterize_fitness_insertion(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
+                      quad_x: wp.array3d(dtype=wp.vec2),
                       pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
-                      sil_area: wp.array(dtype=wp.int32), w1: float, w2: float,
+                      sil_area: wp.array(dtype=wp.int32), w1: float, w2: float, columns: int,
                       counts: wp.array3d(dtype=wp.int32), cam_fit: wp.array2d(dtype=float),
                       cam_iou: wp.array2d(dtype=float)):
     """rasterize_fitness with the insertion-sort row (kept for benchmarking the two on GPUs)."""
@@ -331,6 +414,12 @@ def rasterize_fitness_insertion(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.arr
         overlap += int(r[1])
         outline += int(r[2])
         dsum += r[3]
+    if columns != 0:
+        cols = model_cols(quad_x, p, c, width)
+        for u in range(cols[0] + lane, cols[1] + 1, wp.block_dim()):
+            q = col_outline(quads, quad_x, dist, p, c, u, height)
+            outline += int(q[0])
+            dsum += q[1]
     t_model = wp.tile_sum(wp.tile(model))
     t_overlap = wp.tile_sum(wp.tile(overlap))
     t_outline = wp.tile_sum(wp.tile(outline))
