@@ -9,6 +9,7 @@ same chain and is tested against :func:`forward_kinematics`.
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
@@ -190,8 +191,14 @@ def list_presets() -> dict[str, Path]:
 
 
 def get_body(name_or_path: str = "medium", height: float | None = None) -> BodyDims:
-    """A preset by name (config/bodies/NAME.yaml) or path, optionally scaled to ``height`` metres."""
+    """A preset by name (config/bodies/NAME.yaml), a scaled preset ("NAMExSCALE", as the automatic
+    start names the body it picked) or a path, optionally scaled to ``height`` metres."""
     p = Path(name_or_path)
+    scaled = re.fullmatch(r"(.+)x(\d+(?:\.\d+)?)", str(name_or_path))
+    if scaled and scaled.group(1) in list_presets():
+        # "mediumx1.03": a preset scaled by the automatic start (the name the tracker reports)
+        body = get_body(scaled.group(1)).scaled(float(scaled.group(2)), name=name_or_path)
+        return body if height is None else replace(body.scaled_to_height(height), name=body.name)
     if not p.suffix:
         presets = list_presets()
         if name_or_path not in presets:
