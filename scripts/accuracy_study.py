@@ -144,7 +144,7 @@ def build_specs(args) -> list[dict]:
     return specs
 
 
-def run_study(specs: list[dict], workers: int, force: bool) -> list[dict]:
+def run_study(specs: list[dict], workers: int, force: bool, cached_only: bool = False) -> list[dict]:
     out = Path(specs[0]["out"]) if specs else None
     results, todo, twins = [], [], {}
     for s in specs:
@@ -158,6 +158,10 @@ def run_study(specs: list[dict], workers: int, force: bool) -> list[dict]:
         else:
             twins[key] = []
             todo.append(s)
+    if cached_only and todo:
+        print(f"--cached-only: skipping {len(todo)} cells not computed yet: "
+              + ", ".join(s["label"] for s in todo), flush=True)
+        todo = []
     # longest first: with few workers this keeps the last cell from running alone
     todo.sort(key=lambda s: -s["config"]["particles"] * s["config"]["iterations"] * (s["frames"] or 10 ** 6))
     print(f"{len(results)} cells cached, {len(todo)} to run with {workers} worker(s)", flush=True)
@@ -235,7 +239,11 @@ def markdown(rows: list[dict]) -> str:
 
 
 def per_joint_markdown(rows: list[dict], groups: list[str]) -> str:
-    sel = [r for r in rows if r["group"] in groups]
+    """Per-joint mean error of the rows named in ``groups``: "LABEL" or "LABEL:PxK" (e.g. grid:1000x20)."""
+    sel = []
+    for g in groups:
+        name, _, pk = g.partition(":")
+        sel += [r for r in rows if r["group"] == name and (not pk or f"{r['particles']}x{r['iterations']}" == pk)]
     if not sel:
         return ""
     joints = list(sel[0]["per_joint_mm"])
@@ -336,12 +344,14 @@ def main(argv=None) -> int:
     ap.add_argument("--body", default="auto", help="as trackerd track --body (default: automatic start)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--force", action="store_true", help="recompute cached cells")
+    ap.add_argument("--cached-only", action="store_true",
+                    help="run nothing: report (tables, JSON, plots) from the cells already in --out")
     ap.add_argument("--json", default=None, help="all results as one JSON (default: OUT/accuracy_study.json)")
     ap.add_argument("--plot-dir", default=None, help="write accuracy_grid.png / accuracy_frames.png here")
     ap.add_argument("--frame-plot", nargs="*", default=None,
                     help="--run labels drawn per frame in accuracy_frames.png (default: all --run labels)")
     ap.add_argument("--per-joint", nargs="*", default=None,
-                    help="groups in the per-joint table (default: the --run labels)")
+                    help="rows of the per-joint table: LABEL or LABEL:PxK, e.g. grid:1000x20 (default: the --run labels)")
     args = ap.parse_args(argv)
     if args.workers < 1:
         ap.error("--workers must be >= 1")
@@ -351,7 +361,10 @@ def main(argv=None) -> int:
     if not specs:
         ap.error("nothing to run: give --particles/--iterations or --run")
     t0 = time.monotonic()
-    results = run_study(specs, args.workers, args.force)
+    results = run_study(specs, args.workers, args.force, args.cached_only)
+    if not results:
+        print("no results")
+        return 1
     rows = aggregate(results)
     run_labels = [item.partition("=")[0] for item in args.run]
     tables = markdown(rows)

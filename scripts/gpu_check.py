@@ -12,7 +12,7 @@ import warp as wp
 
 from trackerd.bench import bench_observations, bench_pose, bench_rig
 from trackerd.body import DOF_LOWER, DOF_UPPER, NDOF, BodyDims
-from trackerd.pso import PSOParams, SwarmEngine
+from trackerd.pso import SwarmEngine
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--out", default=".")
@@ -29,14 +29,14 @@ for trial in range(3):
     sils, dists = bench_observations(cams, body, pose)
     states = np.clip(pose + rng.normal(0, 0.15, (256, NDOF)), DOF_LOWER, DOF_UPPER)
     out = []
-    for dev, raster in (("cpu", "insertion"), (a.device, "network"), (a.device, "insertion")):
-        eng = SwarmEngine(cams, body, 256, 1, PSOParams(raster=raster), device=dev, use_graph=False)
+    for dev in ("cpu", a.device):
+        eng = SwarmEngine(cams, body, 256, 1, device=dev, use_graph=False)
         eng.set_observations(sils, dists)
         out.append(eng.evaluate_states(states))
     for o in out[1:]:
         worst_f = max(worst_f, float(np.abs(out[0][0] - o[0]).max()))
         count_mismatch += int((out[0][2] != o[2]).any(axis=-1).sum())
-    n_total += 2 * out[0][2].shape[0] * out[0][2].shape[1]
+    n_total += out[0][2].shape[0] * out[0][2].shape[1]
 res["cuda_vs_cpu"] = {"max_abs_fitness_diff": worst_f, "count_mismatches": count_mismatch, "pairs": n_total}
 print("CUDA vs CPU:", res["cuda_vs_cpu"])
 
@@ -54,7 +54,7 @@ print("graph == direct:", res["graph_equals_direct"])
 
 # per-kernel profile of one frame, 4 cameras, 1000 particles
 for P in (300, 1000, 10000):
-    eng = SwarmEngine(cams, body, P, 10, device=a.device, use_graph=False)   # network rasteriser
+    eng = SwarmEngine(cams, body, P, 10, device=a.device, use_graph=False)
     eng.set_observations(sils, dists)
     eng.set_center(pose + 0.02)
     eng.run_frame()
@@ -72,25 +72,23 @@ for P in (300, 1000, 10000):
     print(f"profile, 4 cameras, {P} particles, 10 iterations: total {total:.3f} ms of device activity")
     for k, v in sorted(agg.items(), key=lambda kv: -kv[1][0])[:8]:
         print(f"  {v[0]:8.3f} ms  x{v[1]:3d}  {k}")
-# rasteriser variant x block_dim tuning (median of 20 frames after 3 warm-up)
+# block_dim tuning of the rasteriser (median of 20 frames after 3 warm-up)
 tune = {}
-for raster in ("network", "insertion"):
-    for bd in (32, 64):
-        for P in (300, 1000, 10000):
-            eng = SwarmEngine(cams, body, P, 10, PSOParams(raster=raster), device=a.device, block_dim=bd)
-            eng.set_observations(sils, dists)
-            ts = []
-            for i in range(23):
-                eng.set_center(pose + 0.02)
-                t0 = time.perf_counter()
-                eng.run_frame()
-                ts.append((time.perf_counter() - t0) * 1e3)
-            key = f"{raster}_bd{bd}_p{P}"
-            tune[key] = float(np.median(ts[3:]))
-            print(f"{raster:9s} block_dim {bd:3d} particles {P:5d}: {tune[key]:.3f} ms/frame (median of 20)")
-best = min(((r, bd) for r in ("network", "insertion") for bd in (32, 64)),
-           key=lambda k: tune[f"{k[0]}_bd{k[1]}_p1000"] + 0.1 * tune[f"{k[0]}_bd{k[1]}_p10000"])
-res["best_raster"], res["best_block_dim"] = best
+for bd in (16, 32, 64, 128):
+    for P in (300, 1000, 10000):
+        eng = SwarmEngine(cams, body, P, 10, device=a.device, block_dim=bd)
+        eng.set_observations(sils, dists)
+        ts = []
+        for i in range(23):
+            eng.set_center(pose + 0.02)
+            t0 = time.perf_counter()
+            eng.run_frame()
+            ts.append((time.perf_counter() - t0) * 1e3)
+        key = f"bd{bd}_p{P}"
+        tune[key] = float(np.median(ts[3:]))
+        print(f"block_dim {bd:3d} particles {P:5d}: {tune[key]:.3f} ms/frame (median of 20)")
+best = min((16, 32, 64, 128), key=lambda bd: tune[f"bd{bd}_p1000"] + 0.1 * tune[f"bd{bd}_p10000"])
+res["best_block_dim"] = best
 print("best:", best)
 res["block_dim"] = tune
 with open(os.path.join(a.out, "gpu_check.json"), "w") as f:

@@ -108,12 +108,6 @@ def test_fitness_kernel_matches_reference_exact_counts(w1, w2):
             assert tuple(counts[p, c]) == (m, o, e), (p, c)
             area = int(sils[c].sum())
             assert cf[p, c] == pytest.approx(ref.camera_fitness(m, o, e, ds, area, w1, w2), abs=1e-5)
-    # the insertion-sort rasteriser (kept for GPU benchmarking) computes the same counts
-    alt = SwarmEngine(cams, body, len(states), 1, params=PSOParams(w1=w1, w2=w2, raster="insertion"), device=DEV,
-                      use_graph=False)
-    alt.set_observations(sils, dists, valid)
-    F2, cf2, counts2, _ = alt.evaluate_states(states)
-    assert np.array_equal(counts2, counts) and np.abs(F2 - F).max() < 1e-6
     # outline sampled along rows only (the edge term without the column pass)
     rows = SwarmEngine(cams, body, len(states), 1, params=PSOParams(w1=w1, w2=w2, outline="rows"), device=DEV,
                        use_graph=False)

@@ -74,9 +74,6 @@ class PSOParams:
     stages: list | None = None
     outline: str = "rows+columns"  # where the edge term samples the model outline: run ends along
                                # rows and columns, or along rows only ("rows")
-    raster: str = "auto"       # span sorting in the rasteriser: "insertion" (fewer operations) or
-                               # "network" (a fixed sorting network, registers only); "auto" is
-                               # insertion, the faster on both devices (docs/benchmarks.md)
 
     def stage_plan(self, iterations: int) -> list[tuple[int, np.ndarray]]:
         if not self.stages:
@@ -114,16 +111,10 @@ class SwarmEngine:
         self.device = resolve_device(device)
         self.is_cuda = self.device.is_cuda
         self.stream = wp.Stream(self.device) if self.is_cuda else None
-        # tuning overrides for benchmarks: TRACKERD_BLOCK_DIM, TRACKERD_RASTER (docs/benchmarks.md)
+        # tuning override for benchmarks: TRACKERD_BLOCK_DIM (docs/benchmarks.md)
         env_bd = os.environ.get("TRACKERD_BLOCK_DIM")
         self.block_dim = block_dim or (int(env_bd) if env_bd and self.is_cuda else 32 if self.is_cuda else 1)
         self.gb_block = 256 if self.is_cuda else 1
-        raster = self.params.raster
-        if raster == "auto":
-            raster = os.environ.get("TRACKERD_RASTER") or "insertion"
-        if raster not in ("network", "insertion"):
-            raise ValueError(f"rasteriser must be network or insertion, got {raster!r}")
-        self.raster = raster
         load_kernels(self.device)
         self._alloc(body, seed)
         self.graph = None
@@ -211,8 +202,7 @@ class SwarmEngine:
                      [self.cones_a, self.cones_b, self.body, self.cam_R, self.cam_t, self.cam_K, self.cam_dist,
                       self.cam_center, float(self.params.min_depth), self.quads, self.quad_ok, self.quad_y,
                       self.quad_x])
-        kernel = kfit.rasterize_fitness if self.raster == "network" else kfit.rasterize_fitness_insertion
-        wp.launch_tiled(kernel, dim=[P, C],
+        wp.launch_tiled(kfit.rasterize_fitness, dim=[P, C],
                         inputs=[self.quads, self.quad_y, self.quad_x, self.pref, self.dist, self.sil_area,
                                 float(self.params.w1), float(self.params.w2),
                                 int(self.params.outline == "rows+columns"), self.counts, self.cam_fit,

@@ -26,7 +26,6 @@ import warp as wp
 
 from .common import NSEG, vec11i
 
-SPAN_EMPTY = wp.constant(1 << 30)
 
 
 PREFIX_CHUNKS = wp.constant(16)
@@ -101,101 +100,13 @@ def model_rows(quad_y: wp.array3d(dtype=wp.vec2), p: int, c: int, height: int) -
 
 
 @wp.func
-def quad_span(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2), p: int, c: int, s: int,
-              y: float, width: int) -> wp.vec2i:
-    """Pixel span [l, r] of trapezoid s on row y; l > r when the row misses it.
-
-    The trapezoid is convex, so the union of its two triangles' spans on a row is the span between
-    the crossings of its four edges (the shared diagonal is interior)."""
-    out = wp.vec2i(SPAN_EMPTY, -SPAN_EMPTY)
-    ext = quad_y[p, c, s]      # empty for a cone behind the camera
-    if y >= ext[0] and y <= ext[1]:
-        q0 = quads[p, c, s, 0]
-        q1 = quads[p, c, s, 1]
-        q2 = quads[p, c, s, 2]
-        q3 = quads[p, c, s, 3]
-        sp = wp.vec2(1.0e30, -1.0e30)
-        sp = edge_cross(q0[1], q0[0], q1[1], q1[0], y, sp[0], sp[1])
-        sp = edge_cross(q1[1], q1[0], q2[1], q2[0], y, sp[0], sp[1])
-        sp = edge_cross(q2[1], q2[0], q3[1], q3[0], y, sp[0], sp[1])
-        sp = edge_cross(q3[1], q3[0], q0[1], q0[0], y, sp[0], sp[1])
-        if sp[1] >= sp[0]:
-            l = wp.max(int(wp.ceil(wp.max(sp[0], -1.0))), 0)
-            r = wp.min(int(wp.floor(wp.min(sp[1], float(width)))), width - 1)
-            if l <= r:
-                out = wp.vec2i(l, r)
-    return out
-
-
-@wp.func
 def raster_row(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
                pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
                p: int, c: int, v: int, width: int) -> wp.vec4:
     """(model pixels, overlap pixels, outline pixels, summed distance at the outline) for one row.
 
-    The 11 spans are sorted by a fixed odd-even transposition network and merged in one pass; every
-    index is a compile-time constant, so the spans stay in registers."""
-    y = float(v)
-    ls = vec11i()
-    rs = vec11i()
-    for s in range(NSEG):
-        sp = quad_span(quads, quad_y, p, c, s, y, width)
-        ls[s] = sp[0]
-        rs[s] = sp[1]
-    for rnd in range(6):
-        for i in range(5):
-            a0 = ls[2 * i]
-            a1 = ls[2 * i + 1]
-            b0 = rs[2 * i]
-            b1 = rs[2 * i + 1]
-            sw = a1 < a0
-            ls[2 * i] = wp.where(sw, a1, a0)
-            ls[2 * i + 1] = wp.where(sw, a0, a1)
-            rs[2 * i] = wp.where(sw, b1, b0)
-            rs[2 * i + 1] = wp.where(sw, b0, b1)
-        for i in range(5):
-            a0 = ls[2 * i + 1]
-            a1 = ls[2 * i + 2]
-            b0 = rs[2 * i + 1]
-            b1 = rs[2 * i + 2]
-            sw = a1 < a0
-            ls[2 * i + 1] = wp.where(sw, a1, a0)
-            ls[2 * i + 2] = wp.where(sw, a0, a1)
-            rs[2 * i + 1] = wp.where(sw, b1, b0)
-            rs[2 * i + 2] = wp.where(sw, b0, b1)
-    model = int(0)
-    overlap = int(0)
-    outline = int(0)
-    dsum = float(0.0)
-    cl = ls[0]
-    cr = rs[0]
-    for j in range(1, NSEG + 1):
-        lj = SPAN_EMPTY
-        rj = -SPAN_EMPTY
-        if j < NSEG:
-            lj = ls[j]
-            rj = rs[j]
-        if lj <= cr + 1 and lj <= rj:
-            cr = wp.max(cr, rj)
-        else:
-            if cl <= cr:
-                model += cr - cl + 1
-                overlap += pref[c, v, cr + 1] - pref[c, v, cl]
-                dsum += dist[c, v, cl]
-                outline += 1
-                if cr != cl:
-                    dsum += dist[c, v, cr]
-                    outline += 1
-            cl = lj
-            cr = rj
-    return wp.vec4(float(model), float(overlap), float(outline), dsum)
-
-
-@wp.func
-def raster_row_insertion(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
-               pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
-               p: int, c: int, v: int, width: int) -> wp.vec4:
-    """raster_row with the spans kept sorted by insertion (dynamic indices: local memory on GPUs)."""
+    The spans are kept sorted by insertion (a sorting network with constant indices, all in
+    registers, was measured slower on the H200 at 1000 and 10,000 particles: docs/benchmarks.md)."""
     y = float(v)
     ls = vec11i()
     rs = vec11i()
@@ -362,54 +273,6 @@ def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype
     dsum = float(0.0)
     for v in range(rows[0] + lane, rows[1] + 1, wp.block_dim()):
         r = raster_row(quads, quad_y, pref, dist, p, c, v, width)
-        model += int(r[0])
-        overlap += int(r[1])
-        outline += int(r[2])
-        dsum += r[3]
-    if columns != 0:
-        cols = model_cols(quad_x, p, c, width)
-        for u in range(cols[0] + lane, cols[1] + 1, wp.block_dim()):
-            q = col_outline(quads, quad_x, dist, p, c, u, height)
-            outline += int(q[0])
-            dsum += q[1]
-    t_model = wp.tile_sum(wp.tile(model))
-    t_overlap = wp.tile_sum(wp.tile(overlap))
-    t_outline = wp.tile_sum(wp.tile(outline))
-    t_dsum = wp.tile_sum(wp.tile(dsum))
-    if lane == 0:
-        m = t_model[0]
-        o = t_overlap[0]
-        e = t_outline[0]
-        area = sil_area[c]
-        counts[p, c, 0] = m
-        counts[p, c, 1] = o
-        counts[p, c, 2] = e
-        cam_fit[p, c] = camera_fitness(float(m), float(o), float(e), t_dsum[0], float(area), w1, w2)
-        union = m + area - o
-        iou = float(0.0)
-        if union > 0:
-            iou = float(o) / float(union)
-        cam_iou[p, c] = iou
-
-
-@wp.kernel
-def rasterize_fitness_insertion(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
-                      quad_x: wp.array3d(dtype=wp.vec2),
-                      pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
-                      sil_area: wp.array(dtype=wp.int32), w1: float, w2: float, columns: int,
-                      counts: wp.array3d(dtype=wp.int32), cam_fit: wp.array2d(dtype=float),
-                      cam_iou: wp.array2d(dtype=float)):
-    """rasterize_fitness with the insertion-sort row (kept for benchmarking the two on GPUs)."""
-    p, c, lane = wp.tid()
-    height = dist.shape[1]
-    width = dist.shape[2]
-    rows = model_rows(quad_y, p, c, height)
-    model = int(0)
-    overlap = int(0)
-    outline = int(0)
-    dsum = float(0.0)
-    for v in range(rows[0] + lane, rows[1] + 1, wp.block_dim()):
-        r = raster_row_insertion(quads, quad_y, pref, dist, p, c, v, width)
         model += int(r[0])
         overlap += int(r[1])
         outline += int(r[2])
