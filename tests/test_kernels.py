@@ -55,8 +55,7 @@ def observations_for(rng, cams, body, state, blobs=True, dmax=15.0):
     return np.stack(sils), np.stack(dists)
 
 
-@pytest.mark.parametrize("kernel,dim", [("forward_kinematics", 64), ("forward_kinematics_chains", (5, 64))])
-def test_forward_kinematics_kernel_matches_numpy(kernel, dim):
+def test_forward_kinematics_kernel_matches_numpy():
     rng = np.random.default_rng(1)
     body = BodyDims().scaled(1.07)
     states = random_states(rng, 64, body)
@@ -64,7 +63,7 @@ def test_forward_kinematics_kernel_matches_numpy(kernel, dim):
     a = wp.zeros((64, 11), dtype=wp.vec3, device=DEV)
     b = wp.zeros((64, 11), dtype=wp.vec3, device=DEV)
     j = wp.zeros((64, 16), dtype=wp.vec3, device=DEV)
-    wp.launch(getattr(kproj, kernel), dim=dim, inputs=[x, wp.array(body.as_vector().astype(np.float32),
+    wp.launch(kproj.forward_kinematics_chains, dim=(5, 64), inputs=[x, wp.array(body.as_vector().astype(np.float32),
                                                                        dtype=float, device=DEV), a, b, j], device=DEV)
     fk = forward_kinematics(states, body)
     assert np.abs(a.numpy() - fk.A).max() < 1e-5

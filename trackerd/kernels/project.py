@@ -41,89 +41,13 @@ def limb_mid(root: wp.vec3, Ru: wp.mat33, length: float) -> wp.vec3:
 
 
 @wp.kernel
-def forward_kinematics(x: wp.array2d(dtype=float), body: wp.array(dtype=float),
-                       cones_a: wp.array2d(dtype=wp.vec3), cones_b: wp.array2d(dtype=wp.vec3),
-                       joints: wp.array2d(dtype=wp.vec3)):
-    """One thread per particle: the kinematic chain of trackerd.body.forward_kinematics."""
-    p = wp.tid()
-    e3 = wp.vec3(0.0, 0.0, 1.0)
-    p0 = wp.vec3(x[p, 0], x[p, 1], x[p, 2])
-    R0 = rot_z(x[p, 3]) * rot_y(x[p, 4]) * rot_x(x[p, 5])
-    lumbar = p0 + R0 * (e3 * body[B_PELVIS_LEN])
-    pel_a = p0 - R0 * (e3 * body[B_PELVIS_BELOW])
-    Rt = R0 * rot_y(x[p, 6]) * rot_x(x[p, 7]) * rot_z(x[p, 8])
-    tl = body[B_TORSO_LEN]
-    neck = lumbar + Rt * (e3 * tl)
-    sh_h = tl - body[B_SHOULDER_DROP]
-    sh_l = lumbar + Rt * wp.vec3(0.0, body[B_SHOULDER_HALF], sh_h)
-    sh_r = lumbar + Rt * wp.vec3(0.0, -body[B_SHOULDER_HALF], sh_h)
-    head = neck + (Rt * rot_y(x[p, 9])) * (e3 * body[B_HEAD_LEN])
-
-    # arms: Ru = Rt Ry(-flex) Rx(side abd) Rz(side twist); elbow Ry(-flex)
-    Rul = Rt * rot_y(-x[p, 10]) * rot_x(x[p, 11]) * rot_z(x[p, 12])
-    el_l = limb_mid(sh_l, Rul, body[B_UARM])
-    wr_l = limb_mid(el_l, Rul * rot_y(-x[p, 13]), body[B_LARM])
-    Rur = Rt * rot_y(-x[p, 14]) * rot_x(-x[p, 15]) * rot_z(-x[p, 16])
-    el_r = limb_mid(sh_r, Rur, body[B_UARM])
-    wr_r = limb_mid(el_r, Rur * rot_y(-x[p, 17]), body[B_LARM])
-    # legs: knee Ry(+flex)
-    hip_l = p0 + R0 * wp.vec3(0.0, body[B_HIP_HALF], 0.0)
-    hip_r = p0 + R0 * wp.vec3(0.0, -body[B_HIP_HALF], 0.0)
-    Rll = R0 * rot_y(-x[p, 18]) * rot_x(x[p, 19]) * rot_z(x[p, 20])
-    kn_l = limb_mid(hip_l, Rll, body[B_ULEG])
-    an_l = limb_mid(kn_l, Rll * rot_y(x[p, 21]), body[B_LLEG])
-    Rlr = R0 * rot_y(-x[p, 22]) * rot_x(-x[p, 23]) * rot_z(-x[p, 24])
-    kn_r = limb_mid(hip_r, Rlr, body[B_ULEG])
-    an_r = limb_mid(kn_r, Rlr * rot_y(x[p, 25]), body[B_LLEG])
-
-    cones_a[p, 0] = pel_a
-    cones_b[p, 0] = lumbar
-    cones_a[p, 1] = lumbar
-    cones_b[p, 1] = neck
-    cones_a[p, 2] = neck
-    cones_b[p, 2] = head
-    cones_a[p, 3] = sh_l
-    cones_b[p, 3] = el_l
-    cones_a[p, 4] = el_l
-    cones_b[p, 4] = wr_l
-    cones_a[p, 5] = sh_r
-    cones_b[p, 5] = el_r
-    cones_a[p, 6] = el_r
-    cones_b[p, 6] = wr_r
-    cones_a[p, 7] = hip_l
-    cones_b[p, 7] = kn_l
-    cones_a[p, 8] = kn_l
-    cones_b[p, 8] = an_l
-    cones_a[p, 9] = hip_r
-    cones_b[p, 9] = kn_r
-    cones_a[p, 10] = kn_r
-    cones_b[p, 10] = an_r
-
-    joints[p, 0] = p0
-    joints[p, 1] = lumbar
-    joints[p, 2] = neck
-    joints[p, 3] = head
-    joints[p, 4] = sh_l
-    joints[p, 5] = el_l
-    joints[p, 6] = wr_l
-    joints[p, 7] = sh_r
-    joints[p, 8] = el_r
-    joints[p, 9] = wr_r
-    joints[p, 10] = hip_l
-    joints[p, 11] = kn_l
-    joints[p, 12] = an_l
-    joints[p, 13] = hip_r
-    joints[p, 14] = kn_r
-    joints[p, 15] = an_r
-
-
-@wp.kernel
 def forward_kinematics_chains(x: wp.array2d(dtype=float), body: wp.array(dtype=float),
                               cones_a: wp.array2d(dtype=wp.vec3), cones_b: wp.array2d(dtype=wp.vec3),
                               joints: wp.array2d(dtype=wp.vec3)):
-    """The same chain as :func:`forward_kinematics`, one thread per (branch, particle): branch 0 the
-    trunk (pelvis, torso, head), 1-2 the arms, 3-4 the legs. Each thread's serial chain is a third
-    as long; consecutive threads share the branch, so warps do not diverge."""
+    """The kinematic chain of trackerd.body.forward_kinematics, one thread per (branch, particle):
+    branch 0 the trunk (pelvis, torso, head), 1-2 the arms, 3-4 the legs. Each thread's serial chain
+    is a third of the whole (a single serial chain per particle took ~40 us per launch on an H100,
+    latency-bound); consecutive threads share the branch, so warps do not diverge."""
     chain, p = wp.tid()
     e3 = wp.vec3(0.0, 0.0, 1.0)
     p0 = wp.vec3(x[p, 0], x[p, 1], x[p, 2])
