@@ -39,6 +39,7 @@ a :class:`~trackerd.types.FrameSet` on a thread pool (every cv2 call releases th
 """
 from __future__ import annotations
 
+import abc
 import logging
 import threading
 import time
@@ -327,15 +328,16 @@ def distance_map(edges: np.ndarray, distance_max: float) -> np.ndarray:
 
 # --------------------------------------------------------------------------- background models
 
-class BackgroundModel:
+class BackgroundModel(abc.ABC):
     """A per-camera background model. Not thread-safe: one per camera, one frame at a time.
 
     ``segment(small)`` takes a frame already at tracking resolution and returns the raw foreground
     mask (uint8 0/255), or None while the model is still warming up.
     """
 
+    @abc.abstractmethod
     def segment(self, small: np.ndarray, cfg: ProcessingConfig) -> np.ndarray | None:
-        raise NotImplementedError
+        """Implemented by each subclass."""
 
     @property
     def ready(self) -> bool:

@@ -33,6 +33,7 @@ and the thread ends, so there is no busy loop. ``CAP_PROP_FRAME_COUNT`` is only 
 """
 from __future__ import annotations
 
+import abc
 import collections
 import glob
 import logging
@@ -126,7 +127,7 @@ class FrameQueue:
             return n
 
 
-class FrameSource:
+class FrameSource(abc.ABC):
     """Base class: the thread, the queue, the counters and the stop logic shared by every source.
 
     Subclasses implement :meth:`_loop` (runs on the source thread; returns at end of stream) and call
@@ -253,8 +254,9 @@ class FrameSource:
             self._finished.set()
             self._notify()
 
+    @abc.abstractmethod
     def _loop(self):
-        raise NotImplementedError
+        """Implemented by each subclass."""
 
     def _fail(self, message: str):
         """A fatal stream error: count it, log it, and let :meth:`_loop` return."""
