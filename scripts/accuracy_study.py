@@ -106,6 +106,66 @@ def run_cell(spec: dict) -> dict:
     }
 
 
+def start_check(spec: dict) -> dict:
+    """The automatic start alone on the first frame: heading and joint error of the pose it picks."""
+    import numpy as np
+    import warp as wp
+
+    wp.config.quiet = True
+    from trackerd.offline import default_tracking_size, tracking_cameras
+    from trackerd.processing import ProcessingConfig, build_observation, make_background
+    from trackerd.recording import Recording
+    from trackerd.tracker import Tracker, TrackerConfig
+
+    rec = Recording.open(spec["recording"])
+    proc = ProcessingConfig(tracking_size=default_tracking_size(rec))
+    cams = tracking_cameras(rec, proc.tracking_size)
+    bgs = [make_background(proc, rec.background(i), source=e.media) for i, e in enumerate(rec.entries)]
+    images = next(rec.iter_frames(0, 1))
+    obs = [build_observation(im, bg, proc) for im, bg in zip(images, bgs)]
+    gt_state, gt_joints = rec.ground_truth_states()[0], rec.ground_truth_joints()[0]
+    cfg = TrackerConfig.from_dict({**spec["config"], "fps": float(rec.fps)}, source=f"start {spec['label']}")
+    t0 = time.perf_counter()
+    est = Tracker(cams, spec["body"], cfg, device="cpu").step(obs, 0)
+    dyaw = float((est.state[3] - gt_state[3] + np.pi) % (2 * np.pi) - np.pi)
+    return {"label": spec["label"], "config": spec["config"], "seed": cfg.seed, "body": est.body,
+            "heading_error_deg": float(np.degrees(dyaw)),
+            "joint_error_mm": float(np.linalg.norm(est.joints - gt_joints, axis=1).mean() * 1000),
+            "seconds": time.perf_counter() - t0}
+
+
+def run_start_checks(args, base: dict) -> list[dict]:
+    """--start-check N: the automatic start for seeds 0..N-1, default settings and each --start-variant."""
+    variants = [("default", {})]
+    for item in args.start_variant:
+        label, _, js = item.partition("=")
+        variants.append((label, json.loads(js or "{}")))
+    specs = [{**base, "label": f"{label}_s{seed}", "group": label, "config": {**cfg, "seed": seed}}
+             for label, cfg in variants for seed in range(args.start_check)]
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(processes=min(args.workers, len(specs)), maxtasksperchild=1) as pool:
+        res = pool.map(start_check, specs)
+    for r, s in zip(res, specs):
+        r["group"] = s["group"]
+    return res
+
+
+def start_markdown(res: list[dict]) -> str:
+    import numpy as np
+    lines = ["| automatic start | seeds | mean abs heading error (deg) | heading error > 90 deg | frame-0 joint error "
+             "mean (max) (mm) | bodies chosen |", "|---|---|---|---|---|---|"]
+    for g in dict.fromkeys(r["group"] for r in res):
+        rs = [r for r in res if r["group"] == g]
+        h = np.abs([r["heading_error_deg"] for r in rs])
+        e = np.array([r["joint_error_mm"] for r in rs])
+        bodies = ", ".join(f"{b} x{n}" for b, n in sorted({b: sum(r["body"] == b for r in rs)
+                                                          for b in {r["body"] for r in rs}}.items()))
+        extra = {k: v for k, v in rs[0]["config"].items() if k != "seed"}
+        lines.append(f"| {g}{' `' + json.dumps(extra) + '`' if extra else ''} | {len(rs)} | {h.mean():.0f} "
+                     f"| {(h > 90).sum()} / {len(rs)} | {e.mean():.0f} ({e.max():.0f}) | {bodies} |")
+    return "\n".join(lines)
+
+
 def _worker(spec: dict) -> dict:
     try:
         return run_cell(spec)
@@ -287,9 +347,9 @@ def plot(rows: list[dict], results: list[dict], plot_dir: Path, frame_groups: li
             ax.set_xticklabels([str(v) for v in xs])
             ax.set_xlabel(f"PSO {xs_name}" if xs_name == "iterations" else "particles")
             ax.set_ylabel("mean joint error (mm)")
-            ax.set_ylim(bottom=0)
+            ax.set_ylim(0, ax.get_ylim()[1] * 1.4)   # headroom for the legend
             ax.grid(alpha=0.3)
-            ax.legend(fontsize=7, loc="upper right")
+            ax.legend(fontsize=7, loc="upper right", ncol=2)
         nfr = sorted({r["frames"] for r in grid})
         seeds = sorted({s for r in grid for s in r["seeds"]})
         fig.suptitle(f"Joint error vs PSO budget (synthetic CMU 131_01, 4 cameras, 480x270; frames {nfr}, "
@@ -342,10 +402,15 @@ def main(argv=None) -> int:
                     "(default: --seeds)")
     ap.add_argument("--tracker", default=None, help="JSON of TrackerConfig fields applied to every cell")
     ap.add_argument("--body", default="auto", help="as trackerd track --body (default: automatic start)")
+    ap.add_argument("--start-check", type=int, default=0, metavar="N",
+                    help="also run the automatic start alone on frame 0 for seeds 0..N-1 (heading and joint error)")
+    ap.add_argument("--start-variant", action="append", default=[], metavar="LABEL=JSON",
+                    help="TrackerConfig fields of an extra --start-check variant (e.g. 'hd8={\"init_headings\": 8}')")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--force", action="store_true", help="recompute cached cells")
     ap.add_argument("--cached-only", action="store_true",
-                    help="run nothing: report (tables, JSON, plots) from the cells already in --out")
+                    help="track nothing: report (tables, JSON, plots) from the cells already in --out, skipping "
+                    "the others (--start-check still runs unless cached)")
     ap.add_argument("--json", default=None, help="all results as one JSON (default: OUT/accuracy_study.json)")
     ap.add_argument("--plot-dir", default=None, help="write accuracy_grid.png / accuracy_frames.png here")
     ap.add_argument("--frame-plot", nargs="*", default=None,
@@ -369,16 +434,29 @@ def main(argv=None) -> int:
     run_labels = [item.partition("=")[0] for item in args.run]
     tables = markdown(rows)
     pj = per_joint_markdown(rows, args.per_joint if args.per_joint is not None else run_labels)
+    starts = []
+    if args.start_check:
+        cache = out / "start_check.json"
+        key = {"n": args.start_check, "variants": args.start_variant, "code": specs[0]["code"], "body": args.body}
+        if cache.exists() and not args.force and json.loads(cache.read_text()).get("key") == key:
+            starts = json.loads(cache.read_text())["results"]
+        else:   # cheap (one frame per seed): runs even with --cached-only
+            starts = run_start_checks(args, {k: specs[0][k] for k in ("recording", "out", "body", "code")})
+            cache.write_text(json.dumps({"key": key, "results": starts}, indent=1))
     doc = {"recording": str(Path(args.recording).resolve()), "argv": sys.argv[1:] if argv is None else argv,
-           "code": specs[0]["code"],
+           "code": specs[0]["code"], "start_check": starts,
            "wall_seconds": time.monotonic() - t0, "cpu_count": os.cpu_count(), "summary": rows, "cells": results}
     jpath = Path(args.json) if args.json else out / "accuracy_study.json"
     jpath.parent.mkdir(parents=True, exist_ok=True)
     jpath.write_text(json.dumps(doc, indent=1))
-    (out / "tables.md").write_text(tables + "\n\n" + pj + "\n")
+    st = start_markdown(starts) if starts else ""
+    (out / "tables.md").write_text(tables + "\n\n" + pj + "\n\n" + st + "\n")
     print(tables)
     print()
     print(pj)
+    if st:
+        print()
+        print(st)
     print(f"\nresults: {jpath}; tables: {out / 'tables.md'}")
     if args.plot_dir:
         pdir = Path(args.plot_dir)

@@ -9,7 +9,7 @@ from trackerd.types import Observation
 
 from synthrig import model_observations, rig, walking_pose
 
-FAST = dict(particles=120, iterations=8, init_particles=120, init_iterations=8, init_rounds=1,
+FAST = dict(particles=120, iterations=8, init_particles=120, init_iterations=8, init_rounds=1, init_headings=4,
             init_bodies=("medium", "large"), init_scales=(), fps=25)
 
 

@@ -57,7 +57,7 @@ class TrackerConfig:
     init_particles: int = 300
     init_iterations: int = 10
     init_rounds: int = 2             # PSO frames per hypothesis
-    init_headings: int = 4
+    init_headings: int = 8
     init_bodies: tuple = ("xsmall", "small", "medium", "large")
     init_scales: tuple = (0.94, 0.97, 1.03, 1.06)
     init_scale_margin: float = 0.02  # relative fitness gain a scaled body needs over the preset
