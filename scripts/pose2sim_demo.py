@@ -42,9 +42,9 @@ import numpy as np
 
 from trackerd.body import BONES, JOINTS, forward_kinematics
 from trackerd.errors import InputError, RecordingError
-from trackerd.processing import (AdaptiveBackground, ProcessingConfig, StaticPlate, build_observation,
+from trackerd.processing import (ProcessingConfig, StaticPlate, build_observation,
                                  resize_to_tracking)
-from trackerd.realscene import CaptureVolume, MaskedBackground, RealScenePlate, TrainedAdaptive, compose_plate
+from trackerd.realscene import CaptureVolume, MaskedBackground, RealScenePlate, TrainedAdaptive
 from trackerd.recording import Recording, write_manifest
 from trackerd.tracker import Tracker, TrackerConfig
 from trackerd.viewer import RerunViewer, cone_outlines, fitness_color

@@ -141,7 +141,7 @@ def table1(results: list[BenchResult], cpu: str, gpu: str | None) -> str:
 
 
 def sweep_table(results: list[BenchResult], key: str) -> str:
-    lines = [f"| device | cameras | particles | size | ms/frame (mean ± sd) | p50 | max | frames |",
+    lines = ["| device | cameras | particles | size | ms/frame (mean ± sd) | p50 | max | frames |",
              "|---|---|---|---|---|---|---|---|"]
     for r in results:
         lines.append(f"| {r.device} | {r.cameras} | {r.particles} | {r.width}x{r.height} | {fmt(r)} | "

@@ -6,6 +6,7 @@ Layouts (device arrays, one set per swarm; P particles, C cameras, H x W trackin
   cones_a, cones_b     vec3    (P, 11)       cone axis end points (forward kinematics)
   quads                vec2    (P, C, 11, 4) projected trapezoid corners A+, A-, B-, B+ (pixels)
   quad_ok              int32   (P, C, 11)    1 where all four corners are in front of the camera
+  quad_y, quad_x       vec2    (P, C, 11)    vertical / horizontal extent of each trapezoid
   pref                 int32   (C, H, W+1)   per-row prefix sums of the silhouette
   dist                 float32 (C, H, W)     normalised edge distance map in [0, 1]
 """
@@ -17,9 +18,6 @@ wp.config.enable_backward = False
 
 NDOF = 26
 NSEG = 11
-NJOINT = 16
-NTRI = 2 * NSEG
-NCAM_MAX = 16
 
 vec11i = wp.types.vector(length=NSEG, dtype=wp.int32)
 
