@@ -21,6 +21,26 @@ def seed_rng(seed: int, rng: wp.array(dtype=wp.uint32)):
     rng[p] = wp.rand_init(seed, p)
 
 
+@wp.func
+def spread_scale(p: int, wide_every: int, wide_scale: float) -> float:
+    """Every ``wide_every``-th particle samples ``wide_scale`` times further (0 disables)."""
+    scale = float(1.0)
+    if wide_every > 0:
+        if p % wide_every == 0:
+            scale = wide_scale
+    return scale
+
+
+@wp.func
+def sample_dof(p: int, c: float, m: float, scale: float, sd: float, sd_v: float, nx: float, nv: float,
+               lo: float, hi: float) -> wp.vec2:
+    """(position, velocity) of one DOF around c with spread m * scale * sd; particle 0 keeps c."""
+    xd = c
+    if p > 0:
+        xd = wp.clamp(c + m * scale * sd * nx, lo, hi)
+    return wp.vec2(xd, m * scale * sd_v * nv)
+
+
 @wp.kernel
 def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype=float),
                 motion: wp.array(dtype=float), sigma: wp.array(dtype=float),
@@ -34,22 +54,15 @@ def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype
     (``masks[0]``) are sampled; the others stay at c."""
     p = wp.tid()
     state = rng[p]
-    scale = float(1.0)
-    if wide_every > 0:
-        if p % wide_every == 0:
-            scale = wide_scale
+    scale = spread_scale(p, wide_every, wide_scale)
     for d in range(NDOF):
-        c = center_prev[d] + motion[d] * (center_prev[d] - center_prev2[d])
-        c = wp.clamp(c, lo[d], hi[d])
+        c = wp.clamp(center_prev[d] + motion[d] * (center_prev[d] - center_prev2[d]), lo[d], hi[d])
         # draw unconditionally: a random call inside a branch would not advance the stored state
         nx = wp.randn(state)
         nv = wp.randn(state)
-        m = masks[0, d]
-        xd = c
-        if p > 0:
-            xd = wp.clamp(c + m * scale * sigma[d] * nx, lo[d], hi[d])
-        x[p, d] = xd
-        v[p, d] = m * scale * sigma_v[d] * nv
+        xv = sample_dof(p, c, masks[0, d], scale, sigma[d], sigma_v[d], nx, nv, lo[d], hi[d])
+        x[p, d] = xv[0]
+        v[p, d] = xv[1]
     rng[p] = state
     pbest_f[p] = 1.0e30
 
@@ -65,20 +78,13 @@ def restage(stage: int, masks: wp.array2d(dtype=float), sigma: wp.array(dtype=fl
     p = wp.tid()
     g = best_index(best_key)
     state = rng[p]
-    scale = float(1.0)
-    if wide_every > 0:
-        if p % wide_every == 0:
-            scale = wide_scale
+    scale = spread_scale(p, wide_every, wide_scale)
     for d in range(NDOF):
         nx = wp.randn(state)
         nv = wp.randn(state)
-        m = masks[stage, d]
-        c = pbest[g, d]
-        xd = c
-        if p > 0:
-            xd = wp.clamp(c + m * scale * sigma[d] * nx, lo[d], hi[d])
-        x[p, d] = xd
-        v[p, d] = m * scale * sigma_v[d] * nv
+        xv = sample_dof(p, pbest[g, d], masks[stage, d], scale, sigma[d], sigma_v[d], nx, nv, lo[d], hi[d])
+        x[p, d] = xv[0]
+        v[p, d] = xv[1]
     rng[p] = state
     pbest_f[p] = 1.0e30
 
