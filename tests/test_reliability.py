@@ -34,12 +34,12 @@ from trackerd.service import Pipeline, run_pipeline
 from trackerd.sources import OpenCVCameraSource, SyntheticSource
 from trackerd.timing import read_log, summarize
 
+from tiny import tiny_recording, tiny_tracker
+
 ROOT = Path(__file__).resolve().parent.parent
-BVH = ROOT / "trackerd" / "data" / "cmu_131_01.bvh"
 FRAMES = 16
 SIZE = (120, 68)
-TINY_TRACKER = {"particles": 16, "iterations": 2, "init_particles": 24, "init_iterations": 2,
-                "init_rounds": 1, "init_headings": 1, "seed": 5}
+TINY_TRACKER = tiny_tracker(5)
 pytestmark = pytest.mark.timeout(60)
 
 
@@ -47,11 +47,7 @@ pytestmark = pytest.mark.timeout(60)
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> Path:
     """A 3-camera 120x68 synthetic recording of FRAMES frames at 25 fps (mp4v), with plates."""
-    from trackerd.synth import synthesize
-
-    out = tmp_path_factory.mktemp("rel") / "rec"
-    synthesize(BVH, out, cameras=3, size=SIZE, fps=25.0, frames=FRAMES, noise=1.0)
-    return out
+    return tiny_recording(tmp_path_factory.mktemp("rel") / "rec", FRAMES, size=SIZE)
 
 
 @pytest.fixture(scope="module")

@@ -25,23 +25,19 @@ from trackerd.errors import ConfigError, InputError
 from trackerd.publisher import Publisher
 from trackerd.service import Pipeline, build_rig
 
+from tiny import tiny_recording, tiny_tracker
+
 ROOT = Path(__file__).resolve().parent.parent
 PKG = ROOT / "trackerd"
-BVH = PKG / "data" / "cmu_131_01.bvh"
 FRAMES = 10
 SIZE = (120, 68)
-TINY_TRACKER = {"particles": 16, "iterations": 2, "init_particles": 24, "init_iterations": 2,
-                "init_rounds": 1, "init_headings": 1, "seed": 7}
+TINY_TRACKER = tiny_tracker(7)
 pytestmark = pytest.mark.timeout(60)
 
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> Path:
-    from trackerd.synth import synthesize
-
-    out = tmp_path_factory.mktemp("sec") / "rec"
-    synthesize(BVH, out, cameras=2, size=SIZE, fps=25.0, frames=FRAMES, noise=1.0)
-    return out
+    return tiny_recording(tmp_path_factory.mktemp("sec") / "rec", FRAMES, cameras=2, size=SIZE)
 
 
 def env_for_subprocess(**extra) -> dict:

@@ -24,22 +24,18 @@ from trackerd.recording import Recording
 from trackerd.service import Pipeline, run_pipeline
 from trackerd.timing import read_log
 
+from tiny import tiny_recording, tiny_tracker
+
 ROOT = Path(__file__).resolve().parent.parent
-BVH = ROOT / "trackerd" / "data" / "cmu_131_01.bvh"
 FRAMES = 12
-TINY_TRACKER = {"particles": 16, "iterations": 2, "init_particles": 24, "init_iterations": 2,
-                "init_rounds": 1, "init_headings": 1, "seed": 3}
+TINY_TRACKER = tiny_tracker(3)
 pytestmark = pytest.mark.timeout(120)
 
 
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> Path:
     """A 3-camera 120x68 synthetic recording of FRAMES frames at 25 fps, with plates and ground truth."""
-    from trackerd.synth import synthesize
-
-    out = tmp_path_factory.mktemp("rec") / "tiny"
-    synthesize(BVH, out, cameras=3, size=(120, 68), fps=25.0, frames=FRAMES, noise=1.0)
-    return out
+    return tiny_recording(tmp_path_factory.mktemp("rec") / "tiny", FRAMES)
 
 
 def base_doc(recording: Path, tmp: Path, **over) -> dict:
