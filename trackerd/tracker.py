@@ -206,19 +206,26 @@ class Tracker:
 
     # ------------------------------------------------------------------ helpers
     def _obs_arrays(self, observations: list[Observation]):
+        """Per-camera maps (references, no copies: the engine copies them once into its staging
+        buffers) and validity; a missing camera gets empty maps, and the kernels ignore it."""
         if len(observations) != len(self.cameras):
             raise ValueError(f"{len(observations)} observations for {len(self.cameras)} cameras")
         h, w = self.engine.height, self.engine.width
-        sils = np.zeros((len(observations), h, w), np.uint8)
-        dists = np.ones((len(observations), h, w), np.float32)
+        empty_sil = empty_dist = None
+        sils, dists = [], []
         valid = np.zeros(len(observations), np.int32)
         for c, o in enumerate(observations):
             if o.valid:
-                if o.silhouette.shape != (h, w):
+                if o.silhouette.shape != (h, w) or o.distance.shape != (h, w):
                     raise ValueError(f"camera {c}: observation {o.silhouette.shape} != tracking size {(h, w)}")
-                sils[c] = o.silhouette != 0
-                dists[c] = o.distance
+                sils.append(o.silhouette)       # any non-zero pixel is silhouette for the kernels
+                dists.append(o.distance)
                 valid[c] = 1
+            else:
+                if empty_sil is None:
+                    empty_sil, empty_dist = np.zeros((h, w), np.uint8), np.ones((h, w), np.float32)
+                sils.append(empty_sil)
+                dists.append(empty_dist)
         return sils, dists, valid
 
     def _get_init_engine(self) -> SwarmEngine:
