@@ -23,7 +23,7 @@ devices:
 
 processing:
   tracking_size: [240, 135]
-  workers: 2
+  workers: auto
 
 ring_buffer:
   capacity: 8

@@ -51,6 +51,27 @@ def scene(w: int, h: int, cam: int, n_frames: int, rng) -> tuple[np.ndarray, lis
     return plate, frames
 
 
+def recording_scene(folder: str, n_frames: int):
+    """Plates and the first frames (at most 60 per camera, cycled) of a recording's cameras."""
+    from trackerd.recording import Recording
+    rec = Recording.open(folder)
+    plates = rec.backgrounds()
+    frames = []
+    for e in rec.entries:
+        cap = cv2.VideoCapture(str(e.video))
+        fr = []
+        while len(fr) < min(n_frames, 60):
+            ok, im = cap.read()
+            if not ok:
+                break
+            fr.append(im)
+        cap.release()
+        if not fr:
+            raise SystemExit(f"{e.video}: no frames could be decoded")
+        frames.append(fr)
+    return plates, frames
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cameras", type=int, default=4)
@@ -60,15 +81,22 @@ def main(argv=None) -> int:
     ap.add_argument("--num-frames", type=int, default=200, help="frame sets per measurement")
     ap.add_argument("--repeats", type=int, default=3, help="measurements per worker count (best kept)")
     ap.add_argument("--json", help="also write the results to this file")
+    ap.add_argument("--recording", help="use the frames and plates of this recording (its cameras and size) "
+                    "instead of the synthetic scene")
     args = ap.parse_args(argv)
     if args.cameras < 1 or args.num_frames < 1 or min(args.workers) < 1:
         ap.error("--cameras, --num-frames and --workers must be >= 1")
 
     rng = np.random.default_rng(0)
+    if args.recording:
+        plates, frames = recording_scene(args.recording, args.num_frames)
+        args.cameras = len(frames)
+        args.input_size = (frames[0][0].shape[1], frames[0][0].shape[0])
+    else:
+        plates, frames = zip(*(scene(*args.input_size, c, args.num_frames, rng) for c in range(args.cameras)))
     w, h = args.input_size
-    plates, frames = zip(*(scene(w, h, c, args.num_frames, rng) for c in range(args.cameras)))
     cfg = ProcessingConfig(tracking_size=args.tracking_size)
-    results = {"cameras": args.cameras, "input_size": list(args.input_size),
+    results = {"recording": args.recording, "cameras": args.cameras, "input_size": list(args.input_size),
                "tracking_size": list(args.tracking_size), "num_frames": args.num_frames,
                "cpu_count": os.cpu_count(), "opencv": cv2.__version__, "runs": []}
     print(f"{args.cameras} cameras, {w}x{h} -> {args.tracking_size[0]}x{args.tracking_size[1]}, "

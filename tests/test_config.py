@@ -2,6 +2,7 @@
 (unknown keys, wrong types, out-of-range values, hostile YAML) naming the file and the dotted key."""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -212,3 +213,14 @@ def test_config_from_dict_without_file():
     with pytest.raises(ConfigError) as ei:
         config_from_dict({"recording": 5}, source="<args>")
     assert ei.value.source == "<args>" and ei.value.field == "recording"
+
+
+def test_processing_workers_auto(tmp_path):
+    from trackerd.service import processing_workers
+    assert load_config(write(tmp_path, MINIMAL + "processing: {workers: auto}\n")).processing.workers is None
+    assert load_config(write(tmp_path, MINIMAL)).processing.workers is None
+    assert load_config(write(tmp_path, MINIMAL + "processing: {workers: 3}\n")).processing.workers == 3
+    with pytest.raises(ConfigError, match="workers"):
+        load_config(write(tmp_path, MINIMAL + "processing: {workers: many}\n"))
+    assert processing_workers(4) == min(4, len(os.sched_getaffinity(0)))
+    assert processing_workers(1) == 1

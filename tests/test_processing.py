@@ -261,3 +261,54 @@ def test_pool_survives_a_failing_camera():
 def test_pool_requires_plates_for_plate_method():
     with pytest.raises(ConfigError, match="plate"):
         ProcessingPool(2, CFG, workers=1)
+
+
+def _clean_full_frame(mask, cfg):
+    """The straightforward whole-frame version of clean_mask (the reference for the ROI version)."""
+    from trackerd.processing import _ellipse, _fill_holes
+    k = _ellipse(cfg.open_size)
+    if k is not None:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, k)
+    k = _ellipse(cfg.close_size)
+    if k is not None:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n <= 1:
+        return np.zeros(mask.shape, np.uint8)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    order = np.argsort(-areas, kind="stable")
+    keep = [int(i) + 1 for i in order
+            if areas[i] >= cfg.min_component_area and areas[i] >= cfg.keep_fraction * areas[order[0]]]
+    if cfg.max_components > 0:
+        keep = keep[:cfg.max_components]
+    lut = np.zeros(n, np.uint8)
+    lut[keep] = 1
+    sil = lut[labels]
+    return _fill_holes(sil, cfg.fill_holes_max) if cfg.fill_holes_max > 0 and keep else sil
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_roi_clean_and_distance_equal_whole_frame(seed):
+    """clean_mask and distance_map work on the foreground's bounding box only; the result must be
+    the whole frame's, bit for bit, also for blobs at the image border and for speckle noise."""
+    rng = np.random.default_rng(seed)
+    h, w = 90 + seed, 160 - seed
+    m = np.zeros((h, w), np.uint8)
+    for _ in range(rng.integers(1, 4)):
+        c = (int(rng.integers(-10, w + 10)), int(rng.integers(-10, h + 10)))
+        ax = (int(rng.integers(3, 40)), int(rng.integers(3, 40)))
+        cv2.ellipse(m, c, ax, float(rng.uniform(0, 180)), 0, 360, 255, -1)
+    m[rng.random((h, w)) < 0.01 * (seed % 3)] = 255            # speckle noise
+    cfg = ProcessingConfig(tracking_size=None, close_size=int(rng.choice([0, 5, 7, 11])),
+                           max_components=int(rng.integers(0, 3)), min_component_area=10)
+    sil = clean_mask(m, cfg)
+    np.testing.assert_array_equal(sil, _clean_full_frame(m, cfg))
+    edges = silhouette_edges(sil)
+    for dmax in (5.0, 30.0, 12.5):
+        d = distance_map(edges, dmax)
+        if edges.any():
+            ref = cv2.distanceTransform(cv2.compare(edges, 0, cv2.CMP_EQ), cv2.DIST_L2, 3)
+            ref = np.minimum(ref / np.float32(dmax), 1.0)
+        else:
+            ref = np.ones(edges.shape, np.float32)
+        np.testing.assert_allclose(d, ref, rtol=0, atol=1e-6)

@@ -100,7 +100,8 @@ class ProcessingSection:
     """``processing``: the fields of ProcessingConfig plus how the stage runs."""
 
     options: dict[str, Any] = field(default_factory=dict)   # ProcessingConfig fields by name
-    workers: int = 2                        # threads of the ProcessingPool (cv2 releases the GIL)
+    workers: int | None = None              # threads of the ProcessingPool (cv2 releases the GIL);
+                                            # None ("auto"): one per camera, at most the CPU count
     plates: Path | None = None              # folder of <camera name>.png background plates (trackerd plate)
 
 
@@ -487,7 +488,8 @@ def _devices(v: _Validator, value) -> DevicesConfig:
 def _processing(v: _Validator, value) -> ProcessingSection:
     d = dict(v.mapping(value, "processing"))
     sec = ProcessingSection()
-    sec.workers = v.integer(d, "workers", "processing", sec.workers, lo=1, hi=256)
+    if d.get("workers", "auto") != "auto":
+        sec.workers = v.integer(d, "workers", "processing", sec.workers, lo=1, hi=256)
     sec.plates = v.path(d, "plates", "processing")
     d.pop("workers", None)
     d.pop("plates", None)

@@ -254,10 +254,17 @@ def clean_mask(mask: np.ndarray, cfg: ProcessingConfig) -> np.ndarray:
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, k)
     k = _ellipse(cfg.close_size)
     if k is not None:
-        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
+        mask = _close_roi(mask, k)
+    # every foreground pixel lies inside the bounding box: label that box only (the labelling of
+    # the whole frame costs ~10x more when the subject fills a small part of it)
+    bx, by, bw, bh = cv2.boundingRect(mask)
+    if bw == 0 or bh == 0:
+        return np.zeros(mask.shape, np.uint8)
+    full = mask
+    mask = np.ascontiguousarray(full[by:by + bh, bx:bx + bw])
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if n <= 1:
-        return np.zeros(mask.shape, np.uint8)
+        return np.zeros(full.shape, np.uint8)
     areas = stats[1:, cv2.CC_STAT_AREA]
     order = np.argsort(-areas, kind="stable")
     largest = int(areas[order[0]])
@@ -266,18 +273,44 @@ def clean_mask(mask: np.ndarray, cfg: ProcessingConfig) -> np.ndarray:
     if cfg.max_components > 0:
         keep = keep[:cfg.max_components]
     if not keep:
-        return np.zeros(mask.shape, np.uint8)
+        return np.zeros(full.shape, np.uint8)
     if len(keep) == n - 1:
-        sil = cv2.compare(labels, 0, cv2.CMP_GT) // 255
+        box = cv2.compare(labels, 0, cv2.CMP_GT) // 255
     elif len(keep) == 1:
-        sil = cv2.compare(labels, keep[0], cv2.CMP_EQ) // 255
+        box = cv2.compare(labels, keep[0], cv2.CMP_EQ) // 255
     else:
         lut = np.zeros(n, np.uint8)
         lut[keep] = 1
-        sil = lut[labels]
+        box = lut[labels]
+    sil = np.zeros(full.shape, np.uint8)
+    sil[by:by + bh, bx:bx + bw] = box
     if cfg.fill_holes_max > 0:
         sil = _fill_holes(sil, cfg.fill_holes_max)
     return sil
+
+
+def _pad_rect(x: int, y: int, w: int, h: int, pad: int, shape) -> tuple[int, int, int, int]:
+    """The rectangle grown by ``pad`` pixels on every side, clipped to an image of ``shape``."""
+    x0, y0 = max(x - pad, 0), max(y - pad, 0)
+    x1, y1 = min(x + w + pad, shape[1]), min(y + h + pad, shape[0])
+    return x0, y0, x1, y1
+
+
+def _close_roi(mask: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    """Morphological closing, computed only on the foreground's bounding box grown by twice the
+    kernel radius (+1): the same result as closing the whole image (dilation cannot reach further
+    than one radius from a foreground pixel, and the erosion that follows reads at most one radius
+    further), at a fraction of the cost when the subject fills a small part of the frame."""
+    x, y, w, h = cv2.boundingRect(mask)
+    if w == 0 or h == 0:
+        return mask
+    r = max(kernel.shape) // 2
+    x0, y0, x1, y1 = _pad_rect(x, y, w, h, 2 * r + 1, mask.shape)
+    if (x1 - x0) * (y1 - y0) >= 0.8 * mask.size:
+        return cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel)
+    out = np.zeros_like(mask)
+    out[y0:y1, x0:x1] = cv2.morphologyEx(np.ascontiguousarray(mask[y0:y1, x0:x1]), cv2.MORPH_CLOSE, kernel)
+    return out
 
 
 def _fill_holes(sil: np.ndarray, max_fraction: float) -> np.ndarray:
@@ -318,12 +351,20 @@ def distance_map(edges: np.ndarray, distance_max: float) -> np.ndarray:
     """Distance to the nearest edge pixel / ``distance_max``, clipped to [0, 1], float32 (1 everywhere without edges)."""
     if not edges.any():
         return np.ones(edges.shape, np.float32)
+    # Only pixels within distance_max of an edge get a value below 1, and they lie inside the edges'
+    # bounding box grown by distance_max (+1): the transform runs on that box alone. Inside it the
+    # result is the whole image's: the 3x3 chamfer distance between two pixels is realised by a path
+    # that stays inside their bounding box, which the grown box contains.
+    x, y, w, h = cv2.boundingRect(edges)
+    x0, y0, x1, y1 = _pad_rect(x, y, w, h, int(np.ceil(distance_max)) + 1, edges.shape)
+    out = np.ones(edges.shape, np.float32)
     # distanceTransform measures the distance to the nearest ZERO pixel: edges must be the zeros.
-    non_edge = cv2.compare(edges, 0, cv2.CMP_EQ)
+    non_edge = cv2.compare(edges[y0:y1, x0:x1], 0, cv2.CMP_EQ)
     dt = cv2.distanceTransform(non_edge, cv2.DIST_L2, 3)
     cv2.multiply(dt, 1.0 / float(distance_max), dst=dt)
     cv2.min(dt, 1.0, dst=dt)
-    return dt
+    out[y0:y1, x0:x1] = dt
+    return out
 
 
 # --------------------------------------------------------------------------- background models

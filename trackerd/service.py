@@ -125,6 +125,14 @@ def _probe_fps(path: Path) -> float | None:
     return float(fps) if fps and math.isfinite(fps) and 0 < fps <= 1000 else None
 
 
+def _replay_queue_size(pacing: str) -> int:
+    """Frames a file source may decode ahead. Paced replay keeps 8 to absorb decoding jitter; as fast
+    as possible (``max``), back-pressure stops the reader anyway, and every frame decoded ahead only
+    waits in the queue, adding one frame time of capture-to-publish latency: keep 2 (decoding of the
+    next frame still overlaps the hand-over of this one)."""
+    return 2 if pacing == "max" else 8
+
+
 def build_rig(cfg: Config) -> Rig:
     """Resolve the configuration's cameras: calibration, one (unstarted) source each, background plates.
 
@@ -142,10 +150,11 @@ def build_rig(cfg: Config) -> Rig:
         fps = float(s.fps or rec.fps)
         for c, e in enumerate(rec.entries):
             if e.video is not None:
-                src = VideoFileSource(e.video, c, fps=fps, pacing=s.pacing, speed=s.speed, loop=s.loop, name=e.name)
+                src = VideoFileSource(e.video, c, fps=fps, pacing=s.pacing, speed=s.speed, loop=s.loop, name=e.name,
+                                      queue_size=_replay_queue_size(s.pacing))
             else:
                 src = ImageFolderSource(e.images, c, fps=fps, pacing=s.pacing, speed=s.speed, loop=s.loop,
-                                        start=e.start_number, name=e.name)
+                                        start=e.start_number, name=e.name, queue_size=_replay_queue_size(s.pacing))
             sources.append(src)
         cameras = rec.cameras
         names = rec.camera_names
@@ -165,11 +174,11 @@ def build_rig(cfg: Config) -> Rig:
             if cc.kind == "video":
                 fps = fps or _probe_fps(cc.video)
                 src = VideoFileSource(cc.video, c, fps=fps, pacing=s.pacing, speed=s.speed, loop=s.loop,
-                                      name=cc.name)
+                                      name=cc.name, queue_size=_replay_queue_size(s.pacing))
             elif cc.kind == "images":
                 pattern = cc.images
                 src = ImageFolderSource(pattern, c, fps=fps or 30.0, pacing=s.pacing, speed=s.speed,
-                                        loop=s.loop, name=cc.name)
+                                        loop=s.loop, name=cc.name, queue_size=_replay_queue_size(s.pacing))
                 fps = fps or 30.0
             elif cc.kind in ("device", "url"):
                 dev = cc.device if cc.kind == "device" else cc.url
@@ -246,6 +255,16 @@ def resolve_body(cfg: Config, recording=None) -> tuple[str | BodyDims, BodyDims]
         if e.source == cfg.source:
             raise
         raise ConfigError(cfg.source, "body.preset", e.expected, b.preset) from None
+
+
+def processing_workers(n_cameras: int) -> int:
+    """``processing.workers: auto``: one thread per camera (a frame set's cameras are processed in
+    parallel), at most as many as the process may run on."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cpus = os.cpu_count() or 1
+    return max(1, min(int(n_cameras), cpus))
 
 
 def resolve_devices(cfg: Config) -> list[str]:
@@ -870,7 +889,8 @@ class Pipeline:
                                           body=rig.recording.body() if rig.recording is not None else None)
 
         # the hand-overs and the stages
-        self.pool = ProcessingPool(len(rig.cameras), pcfg, workers=cfg.processing.workers, plates=rig.plates)
+        workers = cfg.processing.workers or processing_workers(len(rig.cameras))
+        self.pool = ProcessingPool(len(rig.cameras), pcfg, workers=workers, plates=rig.plates)
         self.ring = _TeeRing(cfg.ring_buffer.capacity, cfg.ring_buffer.policy,
                              tee=self.recorder.submit if self.recorder is not None else None,
                              max_sets=cfg.sources.max_frames)

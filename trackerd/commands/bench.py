@@ -22,6 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sweep-particles", default="100,300,1000,2000,5000,10000",
                    help="GPU particle sweep at 4 cameras 480x270 ('' for none)")
     p.add_argument("--sweep-sizes", default="480x270,960x540,1920x1080", help="GPU resolution sweep ('' for none)")
+    p.add_argument("--outline", choices=("rows", "rows+columns"), default=None,
+                   help="outline samples of the edge term (default: the tracker's, rows+columns)")
     p.add_argument("--json", default="bench.json", help="write all results here (default bench.json)")
 
 
@@ -39,7 +41,7 @@ def run(args) -> int:
                      particles=ints(args.particles), iterations=args.iterations,
                      sweep_particles=ints(args.sweep_particles),
                      sweep_sizes=[_size(s) for s in args.sweep_sizes.split(",") if s.strip()],
-                     out_json=args.json)
+                     out_json=args.json, outline=args.outline)
     print()
     print(doc["environment"])
     print(doc["markdown"])
