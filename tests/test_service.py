@@ -120,6 +120,38 @@ def test_lossless_replay_publishes_one_pose_per_frame_set_in_order(recording, tm
         assert f["end_to_end_ms"] is not None
 
 
+def test_max_speed_lossless_replay_reads_on_demand(recording, tmp_path):
+    """As fast as possible + lossless: a camera reads a frame only against a credit that the evaluation
+    thread returns, so at most ON_DEMAND_CREDITS frame sets are between reading and estimation, however
+    slow the tracker (a queue filling up behind the tracker would be capture-to-publish latency), and
+    nothing is lost."""
+    from trackerd.service import ON_DEMAND_CREDITS
+    cfg = config_from_dict(base_doc(recording, tmp_path, ring_buffer={"policy": "lossless", "capacity": 8}),
+                           source="<test>")
+    ahead = []
+    pipe = None
+
+    def on_estimate(est, fs):
+        # sets read by the slowest camera minus sets whose estimation has started (this one included)
+        ahead.append(min(s.frames for s in pipe.rig.sources) - (fs.index + 1))
+        time.sleep(0.05)                  # a tracker much slower than the readers
+
+    pipe = Pipeline(cfg, on_estimate=on_estimate).start()
+    try:
+        reason = pipe.run_until(threading.Event())
+        st = pipe.stop()
+    finally:
+        pipe.stop()
+    assert reason == "eos"
+    assert st.produced == st.tracked == st.published == FRAMES and st.drops_total == 0
+    assert max(ahead) <= ON_DEMAND_CREDITS, ahead
+    assert all(s.gate is not None for s in pipe.rig.sources)
+    assert max(ahead) >= 1, ahead        # reading still overlaps estimation
+    # frames waited for the tracker only a few frame times: the queue wait stays small
+    log = read_log(tmp_path / "timing.jsonl")
+    assert [f["frame"] for f in log.frames] == list(range(FRAMES))
+
+
 # ----------------------------------------------------------------------------------------------- live
 @pytest.mark.parametrize("slow_ms", [0, 120])
 def test_live_replay_reports_drops_honestly(recording, tmp_path, slow_ms):

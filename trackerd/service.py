@@ -58,6 +58,7 @@ __all__ = ["Rig", "build_rig", "sync_mode", "resolve_devices", "resolve_body", "
 log = logging.getLogger("trackerd.service")
 
 STOP_BUDGET_S = 2.0
+ON_DEMAND_CREDITS = 2      # frame sets between reading and estimation in max-speed lossless replay
 # Shares of the stop budget per stage (sources, processing, evaluation, publisher, viewer+recorder).
 _STOP_SHARES = {"acquisition": 0.25, "processing": 0.15, "evaluation": 0.25, "publisher": 0.2, "rest": 0.15}
 _SLICE = 0.05                 # longest uninterrupted wait of any pipeline thread
@@ -766,6 +767,7 @@ class Pipeline:
         self.recorder: InputRecorder | None = None
         self.body_dims: BodyDims | None = None
         self._abort = threading.Event()          # stop taking new work (shutdown)
+        self._gates: list[threading.Semaphore] = []   # on-demand reading credits (max-speed replay)
         self._threads: dict[str, threading.Thread] = {}
         self._lock = threading.Lock()
         self._tracked = 0
@@ -902,6 +904,15 @@ class Pipeline:
         silent = cfg.sources.stall_timeout_ms
         if lossless and rig.kind == "replay":   # readers wait for the tracker: that is not a silent camera
             silent = max(silent, timeout_ms)
+        # max-speed lossless replay reads on demand: each camera reads a frame only against a credit,
+        # and the evaluation thread returns one per camera as it takes a frame set, so at most
+        # ON_DEMAND_CREDITS sets are between reading and estimation (no queue fills up behind the
+        # slowest stage; capture-to-publish latency stays a few stage times at full throughput)
+        self._gates = []
+        if lossless and rig.kind == "replay" and cfg.sources.pacing == "max":
+            for src in rig.sources:
+                src.gate = threading.Semaphore(ON_DEMAND_CREDITS)
+                self._gates.append(src.gate)
         self.acquisition = AcquisitionManager(rig.sources, mode=sync_mode(cfg, rig), tolerance_ms=tol,
                                               timeout_ms=timeout_ms, ring=self.ring, silent_after_ms=silent)
         self.evaluator.start()
@@ -943,6 +954,7 @@ class Pipeline:
                 except Exception:
                     self._count_error("processing")
                     log.error("processing frame set %d failed", fs.seq, exc_info=True)
+                    self._credit()
                     continue
                 fs.timings["_t_proc1"] = time.monotonic()
                 with self._lock:
@@ -952,6 +964,11 @@ class Pipeline:
             self._fail("processing thread crashed", exc_info=True)
         finally:
             box.close()
+
+    def _credit(self) -> None:
+        """A frame set left the reading-to-estimation stretch: every camera may read one more."""
+        for g in self._gates:
+            g.release()
 
     def _check_sizes(self, fs: FrameSet, checked: list[bool]) -> None:
         """First frame of each camera: its size must fit the calibration (same size, encoder padding or
@@ -982,6 +999,7 @@ class Pipeline:
                 if self._abort.is_set():
                     break
                 fs: FrameSet = obs.frameset
+                self._credit()
                 t0 = time.monotonic()
                 try:
                     est = ev.step(obs, self._abort)

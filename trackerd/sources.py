@@ -158,6 +158,10 @@ class FrameSource(abc.ABC):
         self.reconnects = 0
         self.late = 0               # replay frames released after their due time (> 1 frame late)
         self.error: str | None = None
+        # on-demand reading (max-speed lossless replay, set by the pipeline before start): a replay
+        # source with pacing "max" reads its next frame only after taking a credit here, so frames
+        # are read when the pipeline can take them instead of queueing up behind its slowest stage
+        self.gate: threading.Semaphore | None = None
         self.abandoned = False
         self.last_received: float | None = None
         self._last_stamp: Any = None
@@ -272,6 +276,16 @@ class FrameSource(abc.ABC):
             return time.time()
         return self.epoch + t_rel / getattr(self, "speed", 1.0)
 
+    def _await_credit(self) -> bool:
+        """On-demand reading: wait for a credit from :attr:`gate` (if any); False if stopped meanwhile."""
+        g = self.gate
+        if g is None or getattr(self, "pacing", "realtime") != "max":
+            return True
+        while not self._stop.is_set():
+            if g.acquire(timeout=0.1):
+                return True
+        return False
+
     def _pace(self, t_rel: float, speed: float, period: float) -> bool:
         """Wait until ``t0 + t_rel / speed``; False if stopped meanwhile."""
         due = self.t0 + t_rel / speed
@@ -350,7 +364,11 @@ class VideoFileSource(FrameSource):
                 announced = cap.get(cv2.CAP_PROP_FRAME_COUNT)
                 local, last_pts = 0, None
                 while not self._stop.is_set():
+                    if not self._await_credit():
+                        return
                     if not cap.grab():
+                        if self.gate is not None:
+                            self.gate.release()       # the credit was not used: the next pass may
                         break
                     pts = cap.get(cv2.CAP_PROP_POS_MSEC) / 1000.0
                     ok, img = cap.retrieve()
@@ -449,6 +467,8 @@ class ImageFolderSource(FrameSource):
                     p = self._path_of(self.start_number + k)
                     if not os.path.isfile(p):
                         break
+                if not self._await_credit():
+                    return
                 img = cv2.imread(p, cv2.IMREAD_COLOR)
                 if img is None:
                     self.read_errors += 1
