@@ -1,29 +1,66 @@
 #!/usr/bin/env bash
 # Device runs for docs/benchmarks.md. Usage: scripts/gpu_session.sh OUTDIR PART [REC]
-#   PART=gpu: correctness (CUDA vs CPU), graph vs direct, per-kernel profile, block_dim tuning,
-#             the GPU columns and sweeps, and the daemon benchmark on recording REC
-#   PART=cpu: the Table I grid on CPU and GPU in one run (speed-up column)
+#   PART=gpu:    correctness (CUDA vs CPU for every rasteriser variant), graph vs direct, per-kernel
+#                profile, rasteriser tuning (threads per (particle, camera) x cameras per block), the
+#                compiler's resource report and an Nsight Compute profile of the rasteriser, and the
+#                variants fast math and unrolled cone loops
+#   PART=gpubench: the GPU columns and sweeps with the best variant (default and rows-only outline)
+#   PART=cpu:    the Table I grid on CPU and GPU in one run (speed-up column)
+#   PART=daemon: the image-processing pool (1..8 workers) and the daemon on recording REC: paced at
+#                its own frame rate (1x), and as fast as possible (lossless: on-demand reading)
 set -uo pipefail
-OUT=${1:?out dir}; PART=${2:-gpu}; REC=${3:-}
+FINAL=${1:?out dir}; PART=${2:-gpu}; REC=${3:-}
+# the device tool brings back at most 8 files: work in a scratch folder, pack it into one archive
+OUT=/tmp/trackerd_$PART; rm -rf $OUT; mkdir -p $OUT
+trap 'tar czf $FINAL/$PART.tgz -C /tmp trackerd_$PART' EXIT
 export PYTHONUNBUFFERED=1
 F='^Module\|took\|^Warp\|CUDA Toolkit\|Devices:\|"c\|Kernel cache\|cache/warp'
 nvidia-smi --query-gpu=name,driver_version,clocks.sm,clocks.max.sm,temperature.gpu --format=csv | tee $OUT/card_$PART.txt
+best() { python3 -c "import json; d=json.load(open('$OUT/gpu_check.json' if '$1'=='x' else '/tmp/trackerd_best.json')); print(d['best_block_dim'], d['best_cams_per_block'])"; }
 if [ "$PART" = gpu ]; then
-  python3 scripts/gpu_check.py --out $OUT 2>&1 | grep -v "$F" | tee $OUT/gpu_check.log
-  BD=$(python3 -c "import json; print(json.load(open('$OUT/gpu_check.json'))['best_block_dim'])")
-  echo "$BD" | tee $OUT/best.txt > /tmp/trackerd_best.txt
-  TRACKERD_BLOCK_DIM=$BD python3 scripts/bench.py --devices cuda:0 --frames 100 \
-    --json $OUT/bench_gpu.json 2>&1 | grep -v "$F" | tee $OUT/bench_gpu.log
-  if [ -n "$REC" ]; then
-    for SPEED in 4 max; do
-      TRACKERD_BLOCK_DIM=$BD timeout 150 python3 -m trackerd replay $REC --speed $SPEED --lossless --loop \
-        --frames 1000 --particles 300 --iterations 10 --device cuda:0 --timing $OUT/daemon_timing_$SPEED.jsonl \
-        --endpoint tcp://127.0.0.1:5$((RANDOM % 1000 + 6000)) 2>&1 | grep -v "INFO\|$F" | tail -22 > $OUT/daemon_$SPEED.log
-      python3 scripts/timing_after_warmup.py $OUT/daemon_timing_$SPEED.jsonl --skip 25 | tee -a $OUT/daemon_$SPEED.log
-    done
-  fi
+  python3 scripts/gpu_check.py --out $OUT 2>&1 | grep -v "$F" > $OUT/gpu_check.log
+  cp $OUT/gpu_check.json /tmp/trackerd_best.json
+  read BD CPB < <(best x)
+  echo "best $BD $CPB" | tee $OUT/best.txt
+  # the compiler's resource report (registers, stack frame, spills) of the rasteriser
+  for f in $(find ~/.cache/warp -name "*fitness*.cubin" 2>/dev/null); do
+    cuobjdump -res-usage "$f" 2>&1 | grep -A1 "rasterize" | head -8
+  done > $OUT/res_usage.txt
+  head -c 3000 $OUT/res_usage.txt
+  timeout 240 ncu --kernel-name regex:rasterize_fitness --launch-skip 10 --launch-count 1 \
+    --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
+    --section MemoryWorkloadAnalysis python3 scripts/profile_raster.py --particles 10000 \
+    --block-dim $BD --cams-per-block $CPB > $OUT/ncu_raster.txt 2>&1
+  grep -v "$F" $OUT/ncu_raster.txt | grep -i "duration\|throughput\|occupancy\|registers\|block limit\|stall\|local\|warp cycles\|issued\|L1/TEX hit\|L2 hit\|==PROF==\|error" | head -60
+  # variants, each in its own process (module options are per process): fast math; the cone loops
+  # unrolled as Warp does by default (max_unroll 16: the kernels before this change)
+  mkdir -p $OUT/fastmath $OUT/unroll16
+  [ "${FASTMATH:-0}" = 1 ] && TRACKERD_FAST_MATH=1 python3 scripts/gpu_check.py --quick --out $OUT/fastmath 2>&1 | grep -v "$F" > $OUT/fastmath/gpu_check.log
+  TRACKERD_MAX_UNROLL=16 python3 scripts/gpu_check.py --quick --out $OUT/unroll16 2>&1 | grep -v "$F" > $OUT/unroll16/gpu_check.log
+  tail -14 $OUT/gpu_check.log; [ "${FASTMATH:-0}" = 1 ] && { echo "== fast math"; grep -v "^pass" $OUT/fastmath/gpu_check.log | tail -12; }
+  echo "== unroll 16"; grep -v "^pass" $OUT/unroll16/gpu_check.log | tail -12
+elif [ "$PART" = gpubench ]; then
+  read BD CPB < <(best y) || { BD=32; CPB=1; }
+  TRACKERD_BLOCK_DIM=$BD TRACKERD_CAMS_PER_BLOCK=$CPB python3 scripts/bench.py --devices cuda:0 --frames 100 \
+    --json $OUT/bench_gpu.json 2>&1 | grep -v "$F" > $OUT/bench_gpu.log
+  TRACKERD_BLOCK_DIM=$BD TRACKERD_CAMS_PER_BLOCK=$CPB python3 scripts/bench.py --devices cuda:0 --frames 100 \
+    --outline rows --cameras 4 --sweep-sizes '' --json $OUT/bench_gpu_rows.json 2>&1 | grep -v "$F" > $OUT/bench_gpu_rows.log
+  grep "sweep particles" $OUT/bench_gpu.log $OUT/bench_gpu_rows.log
+elif [ "$PART" = cpu ]; then
+  read BD CPB < <(best y) || { BD=32; CPB=1; }
+  TRACKERD_BLOCK_DIM=$BD TRACKERD_CAMS_PER_BLOCK=$CPB python3 scripts/bench.py --devices cpu,cuda:0 --frames 100 \
+    --cpu-frames 30 --sweep-particles '' --sweep-sizes '' --json $OUT/bench.json 2>&1 | grep -v "$F" | tee $OUT/bench.log | tail -16
 else
-  read BD < /tmp/trackerd_best.txt 2>/dev/null || BD=32
-  TRACKERD_BLOCK_DIM=$BD python3 scripts/bench.py --devices cpu,cuda:0 --frames 100 --cpu-frames 100 \
-    --sweep-particles '' --sweep-sizes '' --json $OUT/bench.json 2>&1 | grep -v "$F" | tee $OUT/bench.log
+  read BD CPB < <(best y) || { BD=32; CPB=1; }
+  export TRACKERD_BLOCK_DIM=$BD TRACKERD_CAMS_PER_BLOCK=$CPB
+  python3 scripts/bench_processing.py --recording $REC --tracking-size 480x270 \
+    --workers 1 2 4 8 --num-frames 300 --json $OUT/processing.json 2>&1 | grep -v "$F" | tee $OUT/processing.log
+  for RUN in "1x|--speed 1" "max|--speed max"; do
+    NAME=${RUN%%|*}; ARGS=${RUN#*|}
+    timeout 150 python3 -m trackerd replay $REC $ARGS --lossless --particles 300 --iterations 10 --device cuda:0 \
+      --timing $OUT/daemon_timing_$NAME.jsonl --endpoint tcp://127.0.0.1:5$((RANDOM % 1000 + 6000)) 2>&1 \
+      | grep -v "INFO\|$F" | tail -24 > $OUT/daemon_$NAME.log
+    python3 scripts/timing_after_warmup.py $OUT/daemon_timing_$NAME.jsonl --skip 25 >> $OUT/daemon_$NAME.log 2>&1
+    echo "== $NAME"; grep "replay finished\|end_to_end  \|processing  \|estimation  \|deadline misses\|drops:" $OUT/daemon_$NAME.log
+  done
 fi

@@ -224,3 +224,19 @@ def test_processing_workers_auto(tmp_path):
         load_config(write(tmp_path, MINIMAL + "processing: {workers: many}\n"))
     assert processing_workers(4) == min(4, len(os.sched_getaffinity(0)))
     assert processing_workers(1) == 1
+
+
+def test_every_tracker_field_is_documented():
+    """docs/configuration.md's tracker table names every TrackerConfig field (and no removed one)."""
+    import dataclasses
+    import re
+    from trackerd.tracker import TrackerConfig
+    text = (ROOT / "docs" / "configuration.md").read_text()
+    section = text.split("## tracker", 1)[1].split("\n## ", 1)[0]
+    documented = set()
+    for line in section.splitlines():
+        if line.startswith("| `"):
+            documented |= set(re.findall(r"`([a-z_0-9]+)`", line.split("|")[1]))
+    fields = {f.name for f in dataclasses.fields(TrackerConfig)}
+    assert fields - documented == set(), "undocumented tracker keys"
+    assert documented - fields == set(), "documented keys that TrackerConfig does not have"

@@ -80,3 +80,97 @@ def test_config_rejects_bad_values_naming_the_key():
         TrackerConfig.from_dict({"nonsense": 1}, source="x.yaml")
     with pytest.raises(ConfigError, match="tracker.speed.arms"):
         TrackerConfig.from_dict({"speed": {"arms": -1}}, source="x.yaml")
+
+
+def test_custom_schedule_stages_and_their_validation():
+    from trackerd.body import DOF_NAMES
+    from trackerd.tracker import schedule_stages
+    st = schedule_stages([[3, ["position", "orientation", "spine"]], [4, ["legs"]], [2, ["l_arm", "spine"]],
+                          [1, ["r_arm"]]], 10)
+    assert [n for n, _ in st] == [3, 4, 2, 1]
+    names = [{DOF_NAMES[i] for i in np.nonzero(m)[0]} for _, m in st]
+    assert names[0] == set(DOF_NAMES[:10])
+    assert names[1] == {d for d in DOF_NAMES if d[2:5] in ("hip", "kne")}
+    assert names[2] == set(DOF_NAMES[6:10]) | {"l_shoulder_flex", "l_shoulder_abd", "l_shoulder_twist", "l_elbow_flex"}
+    assert names[3] == {"r_shoulder_flex", "r_shoulder_abd", "r_shoulder_twist", "r_elbow_flex"}
+    assert all(set(np.unique(m)) <= {0.0, 1.0} for _, m in st)
+    # the stages must spend exactly the frame's iterations, and name known groups
+    with pytest.raises(ConfigError, match="tracker.schedule.*sum to 10"):
+        TrackerConfig.from_dict({"schedule": [[3, ["legs"]], [3, ["arms"]]]}, source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.schedule.*l_arm"):
+        TrackerConfig.from_dict({"schedule": [[5, ["legs"]], [5, ["left_arm"]]]}, source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.schedule"):
+        TrackerConfig.from_dict({"schedule": "staged"}, source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.limb_reset_every"):
+        TrackerConfig.from_dict({"limb_reset_every": -1}, source="x.yaml")
+
+
+def test_reset_limbs_resamples_one_limb_per_chosen_particle_around_the_rest_pose():
+    import warp as wp
+
+    from trackerd.body import DOF_LOWER, DOF_UPPER, NDOF, neutral_pose
+    from trackerd.kernels import swarm as kswarm
+    from trackerd.tracker import group_mask
+    P, every, scale = 4 * 8 * 50, 8, 2.0
+    arr = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device="cpu")
+    rest = neutral_pose(get_body("medium")).astype(np.float32)
+    # a centre with every limb folded to its limits: far from the rest pose
+    centre = rest.copy()
+    centre[10:] = np.where(np.arange(10, NDOF) % 4 == 3, DOF_UPPER[10:], DOF_LOWER[10:])
+    sigma = np.full(NDOF, 0.05, np.float32)
+    masks = np.stack([np.ones(NDOF), group_mask(["legs"])]).astype(np.float32)
+    for stage in (0, 1):
+        rng = wp.zeros(P, dtype=wp.uint32, device="cpu")
+        wp.launch(kswarm.seed_rng, dim=P, inputs=[3, rng], device="cpu")
+        x = wp.array(np.tile(centre, (P, 1)), dtype=float, device="cpu")
+        v = wp.zeros((P, NDOF), dtype=float, device="cpu")
+        wp.launch(kswarm.reset_limbs, dim=P,
+                  inputs=[stage, wp.array(masks, dtype=float, device="cpu"), arr(rest), every, scale, 0, arr(sigma),
+                          arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), rng, x, v], device="cpu")
+        xs, vs = x.numpy().copy(), v.numpy().copy()
+        chosen = np.arange(P) % every == 1
+        assert np.array_equal(xs[~chosen], np.tile(centre, ((~chosen).sum(), 1)))   # the others untouched
+        assert not vs[~chosen].any()
+        for limb in range(4):
+            ps = np.nonzero(chosen & ((np.arange(P) // every) % 4 == limb))[0]
+            dofs = np.arange(10 + 4 * limb, 14 + 4 * limb)
+            active = masks[stage, dofs] > 0
+            other = np.setdiff1d(np.arange(NDOF), dofs[active])
+            assert np.array_equal(xs[np.ix_(ps, other)], np.tile(centre[other], (len(ps), 1)))
+            if active.any():
+                d = dofs[active]
+                inside = (rest[d] - DOF_LOWER[d] > 0.2) & (DOF_UPPER[d] - rest[d] > 0.2)   # not clipped
+                got = xs[np.ix_(ps, d[inside])]
+                assert np.all(np.abs(got.mean(axis=0) - rest[d[inside]]) < 0.03)
+                assert np.all(np.abs(got.std(axis=0) / (scale * 0.05) - 1) < 0.3)
+                assert np.all((xs[ps] >= DOF_LOWER - 1e-6) & (xs[ps] <= DOF_UPPER + 1e-6))
+            else:
+                assert stage == 1 and limb < 2       # arms are not in the legs stage
+
+
+def test_reset_limbs_uniform_mode_covers_the_joint_range():
+    import warp as wp
+
+    from trackerd.body import DOF_LOWER, DOF_UPPER, NDOF, neutral_pose
+    from trackerd.kernels import swarm as kswarm
+    P, every = 8 * 4 * 200, 8
+    arr = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device="cpu")
+    rest = neutral_pose(get_body("medium")).astype(np.float32)
+    rng = wp.zeros(P, dtype=wp.uint32, device="cpu")
+    wp.launch(kswarm.seed_rng, dim=P, inputs=[5, rng], device="cpu")
+    x = wp.array(np.tile(rest, (P, 1)), dtype=float, device="cpu")
+    v = wp.zeros((P, NDOF), dtype=float, device="cpu")
+    sigma = np.full(NDOF, 0.05, np.float32)
+    wp.launch(kswarm.reset_limbs, dim=P,
+              inputs=[0, wp.array(np.ones((1, NDOF), np.float32), dtype=float, device="cpu"), arr(rest), every, 3.0, 1,
+                      arr(sigma), arr(sigma), arr(DOF_LOWER), arr(DOF_UPPER), rng, x, v], device="cpu")
+    xs = x.numpy().copy()
+    ps = np.nonzero((np.arange(P) % every == 1) & ((np.arange(P) // every) % 4 == 3))[0]   # right leg
+    # the abduction (DOF 23) is drawn from 0, never across the midline; the others over their limits
+    lo = DOF_LOWER[22:26].copy()
+    lo[1] = 0.0
+    got = (xs[ps][:, 22:26] - lo) / (DOF_UPPER[22:26] - lo)                               # in [0, 1]
+    assert np.all(got >= 0) and np.all(got <= 1)
+    assert np.all(np.abs(got.mean(axis=0) - 0.5) < 0.06) and np.all(np.abs(got.std(axis=0) - 12 ** -0.5) < 0.04)
+    assert np.array_equal(xs[ps][:, :22], np.tile(rest[:22], (len(ps), 1)))
+

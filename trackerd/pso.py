@@ -72,6 +72,12 @@ class PSOParams:
     # hierarchical schedule: (iterations, DOF mask) per stage; None = the paper's flat PSO, one stage
     # of all iterations over all DOFs. Each later stage re-diversifies around the global best.
     stages: list | None = None
+    # limb resets: every reset_every-th particle samples one limb around ``rest`` (26,) with
+    # reset_scale x sigma or uniformly (kernels/swarm.py reset_limbs; 0: off)
+    rest: np.ndarray | None = None
+    reset_every: int = 0
+    reset_scale: float = 3.0
+    reset_uniform: bool = False  # True: uniformly within the DOF limits instead
     outline: str = "rows+columns"  # where the edge term samples the model outline: run ends along
                                # rows and columns, or along rows only ("rows")
 
@@ -98,7 +104,8 @@ class SwarmEngine:
 
     def __init__(self, cameras: list[Camera], body: BodyDims, particles: int, iterations: int,
                  params: PSOParams | None = None, device: str = "cpu", seed: int = 0,
-                 use_graph: bool | None = None, block_dim: int | None = None):
+                 use_graph: bool | None = None, block_dim: int | None = None,
+                 cams_per_block: int | None = None):
         if particles < 1 or iterations < 1:
             raise ValueError("particles and iterations must be >= 1")
         sizes = {(c.width, c.height) for c in cameras}
@@ -114,6 +121,10 @@ class SwarmEngine:
         # tuning override for benchmarks: TRACKERD_BLOCK_DIM (docs/benchmarks.md)
         env_bd = os.environ.get("TRACKERD_BLOCK_DIM")
         self.block_dim = block_dim or (int(env_bd) if env_bd and self.is_cuda else 32 if self.is_cuda else 1)
+        # cameras per rasteriser block (CUDA only; TRACKERD_CAMS_PER_BLOCK for benchmarks)
+        env_cpb = os.environ.get("TRACKERD_CAMS_PER_BLOCK")
+        cpb = cams_per_block or (int(env_cpb) if env_cpb else 1)
+        self.cams_per_block = max(1, min(int(cpb), self.C)) if self.is_cuda else 1
         self.gb_block = 256 if self.is_cuda else 1
         load_kernels(self.device)
         self._alloc(body, seed)
@@ -136,6 +147,7 @@ class SwarmEngine:
         self.sigma_v = arr(p.sigma_v)
         self.vmax = arr(p.vmax)
         self.motion = arr(p.motion)
+        self.rest = arr(np.zeros(NDOF) if p.rest is None else p.rest)
         self.plan = p.stage_plan(self.K)
         self.masks = wp.array(np.stack([m for _, m in self.plan]).astype(f32), dtype=float, device=d)
         self.cam_R = wp.array(np.stack([c.R for c in self.cameras]).astype(f32), dtype=wp.mat33, device=d)
@@ -202,12 +214,13 @@ class SwarmEngine:
                      [self.cones_a, self.cones_b, self.body, self.cam_R, self.cam_t, self.cam_K, self.cam_dist,
                       self.cam_center, float(self.params.min_depth), self.quads, self.quad_ok, self.quad_y,
                       self.quad_x])
-        wp.launch_tiled(kfit.rasterize_fitness, dim=[P, C],
+        cpb = self.cams_per_block
+        wp.launch_tiled(kfit.rasterize_fitness, dim=[P, (C + cpb - 1) // cpb],
                         inputs=[self.quads, self.quad_y, self.quad_x, self.pref, self.dist, self.sil_area,
                                 float(self.params.w1), float(self.params.w2),
-                                int(self.params.outline == "rows+columns"), self.counts, self.cam_fit,
+                                int(self.params.outline == "rows+columns"), cpb, self.counts, self.cam_fit,
                                 self.cam_iou],
-                        block_dim=self.block_dim, device=self.device, stream=self.stream)
+                        block_dim=self.block_dim * cpb, device=self.device, stream=self.stream)
         self._launch(kswarm.update_pbest, P, [self.cam_fit, self.cam_iou, self.cam_valid, self.x, self.fit,
                                               self.pbest, self.pbest_f, self.pbest_cam_fit, self.pbest_cam_iou])
 
@@ -229,6 +242,7 @@ class SwarmEngine:
                                                   self.sigma_v, self.lo, self.hi, int(p.wide_every),
                                                   float(p.wide_scale), self.masks, self.rng, self.x, self.v,
                                                   self.pbest_f])
+        self._hypotheses(0)
         self._launch(kswarm.draw_uniforms, (self.P, self.K * 2 * NDOF), [self.rng, self.r])
         k = 0
         for stage, (n_it, _) in enumerate(self.plan):
@@ -236,6 +250,7 @@ class SwarmEngine:
                 self._launch(kswarm.restage, self.P, [stage, self.masks, self.sigma, self.sigma_v, self.lo, self.hi,
                                                       int(p.wide_every), float(p.wide_scale), self.best_key,
                                                       self.pbest, self.rng, self.x, self.v, self.pbest_f])
+                self._hypotheses(stage)
             for i in range(n_it):
                 if i > 0:
                     self._launch(kswarm.update_swarm, self.P,
@@ -248,6 +263,16 @@ class SwarmEngine:
                                               self.pbest_cam_iou, self.center_prev, self.center_prev2, self.out])
         wp.copy(self.h_out, self.out, stream=s)
         wp.copy(self.h_history, self.history, stream=s)
+
+    def _hypotheses(self, stage: int) -> None:
+        """After a stage's (re-)diversification: the limb-reset particles (PSOParams.reset_every; none
+        if 0)."""
+        p = self.params
+        if p.reset_every > 0:
+            self._launch(kswarm.reset_limbs, self.P, [int(stage), self.masks, self.rest, int(p.reset_every),
+                                                      float(p.reset_scale), int(p.reset_uniform), self.sigma,
+                                                      self.sigma_v, self.lo,
+                                                      self.hi, self.rng, self.x, self.v])
 
     def _capture(self) -> None:
         try:

@@ -1,6 +1,10 @@
 """The tracker: per frame, re-diversify the swarm around the last best pose, run K PSO iterations,
 output the best pose; start automatically and re-initialise when the track is lost.
 
+Limb resets: every ``limb_reset_every``-th particle re-samples one limb uniformly within its joint
+limits in each stage, so a limb the track has lost (folded to a limit, raised where the track had it
+hanging) can be found again within the same budget (docs/accuracy.md, Session 2).
+
 Automatic start (better than the paper's manual first pose):
   1. locate the person: the silhouettes' centroids give one viewing ray per camera; the point
      closest to all rays is the body centre, its ground projection the start position;
@@ -18,7 +22,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .body import (DOF_GROUPS, DOF_INDEX, DOF_LOWER, DOF_UPPER, NDOF, BodyDims, forward_kinematics, get_body, neutral_pose)
+from .body import (DOF_GROUPS, DOF_INDEX, DOF_LOWER, DOF_NAMES, DOF_UPPER, NDOF, BodyDims, forward_kinematics, get_body, neutral_pose)
 from .camera import Camera
 from .errors import ConfigError
 from .pso import PSOParams, SwarmEngine
@@ -27,6 +31,9 @@ from .types import Observation, PoseEstimate
 log = logging.getLogger(__name__)
 
 GROUPS = ("position", "orientation", "spine", "arms", "legs")
+# the groups a custom schedule's stage may name: the DOF groups and the single limbs
+LIMBS = {"l_arm": "l_shoulder_", "r_arm": "r_shoulder_", "l_leg": "l_hip_", "r_leg": "r_hip_"}
+STAGE_GROUPS = GROUPS + tuple(LIMBS)
 
 
 @dataclass
@@ -48,10 +55,19 @@ class TrackerConfig:
     velocity_init: float = 0.25      # initial velocity sd = velocity_init * sigma
     motion_gain: float = 0.7         # constant-velocity prediction of the root position
     joint_motion_gain: float = 0.5   # the same for the angles
-    schedule: str = "hierarchical"   # "flat": the paper's single PSO over all DOFs; "hierarchical":
-                                     # trunk and legs first, then arms (each stage re-diversified)
+    schedule: str | list = "hierarchical"  # "flat": the paper's single PSO over all DOFs;
+                                     # "hierarchical": trunk and legs first, then arms (each stage
+                                     # re-diversified); or a list of [iterations, [groups]] stages
+                                     # (schedule_stages)
     wide_every: int = 4              # every n-th particle searches wide_scale x further (recovers lost limbs)
     wide_scale: float = 3.0
+    # limb resets (kernels/swarm.py reset_limbs): every n-th particle re-samples one limb, the four
+    # in turn, uniformly within the joint limits (abduction from 0), or (limb_reset_uniform false)
+    # around the rest pose (arms down, legs straight) with limb_reset_scale x sigma; a lost limb is
+    # found again (0: off; docs/accuracy.md, Session 2)
+    limb_reset_every: int = 8
+    limb_reset_uniform: bool = True
+    limb_reset_scale: float = 3.0
     seed: int = 0
     # automatic start
     init_particles: int = 300
@@ -86,18 +102,29 @@ class TrackerConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(source, f"{prefix}.{name}", "an integer >= 1", v)
-        if self.schedule not in ("flat", "hierarchical"):
-            raise ConfigError(source, f"{prefix}.schedule", "flat or hierarchical", self.schedule)
-        if isinstance(self.wide_every, bool) or not isinstance(self.wide_every, int) or self.wide_every < 0:
-            raise ConfigError(source, f"{prefix}.wide_every", "an integer >= 0 (0: off)", self.wide_every)
+        if isinstance(self.schedule, str):
+            if self.schedule not in ("flat", "hierarchical"):
+                raise ConfigError(source, f"{prefix}.schedule", "flat, hierarchical or a list of stages",
+                                  self.schedule)
+        else:
+            try:
+                schedule_stages(self.schedule, self.iterations)
+            except ValueError as e:
+                raise ConfigError(source, f"{prefix}.schedule", str(e), self.schedule) from None
+        for n in ("wide_every", "limb_reset_every"):
+            v = getattr(self, n)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ConfigError(source, f"{prefix}.{n}", "an integer >= 0 (0: off)", v)
         for n in ("particles", "iterations", "init_particles", "init_iterations", "init_rounds",
                   "init_headings", "lost_frames", "init_min_cameras"):
             positive_int(n)
         for n in ("w", "c1", "c2", "w1", "w2", "fps", "velocity_clamp", "velocity_init", "motion_gain", "joint_motion_gain",
-                  "lost_fitness", "init_scale_margin", "wide_scale"):
+                  "lost_fitness", "init_scale_margin", "wide_scale", "limb_reset_scale"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ConfigError(source, f"{prefix}.{n}", "a finite number >= 0", v)
+        if not isinstance(self.limb_reset_uniform, bool):
+            raise ConfigError(source, f"{prefix}.limb_reset_uniform", "true or false", self.limb_reset_uniform)
         if self.fps <= 0:
             raise ConfigError(source, f"{prefix}.fps", "a frame rate > 0", self.fps)
         if not isinstance(self.speed, dict) or set(self.speed) - set(GROUPS):
@@ -111,12 +138,41 @@ class TrackerConfig:
         return np.array([speeds[g] / self.fps for g in DOF_GROUPS])
 
 
-def schedule_stages(schedule: str, iterations: int):
+def group_mask(names) -> np.ndarray:
+    """The (26,) 0/1 mask of the DOFs in the named groups (STAGE_GROUPS); ValueError otherwise."""
+    groups = np.array(DOF_GROUPS)
+    mask = np.zeros(NDOF)
+    for n in names:
+        if n in LIMBS:
+            side = LIMBS[n][:2]
+            limb = "arms" if n.endswith("arm") else "legs"
+            mask[[i for i, d in enumerate(DOF_NAMES) if groups[i] == limb and d.startswith(side)]] = 1.0
+        elif n in GROUPS:
+            mask[groups == n] = 1.0
+        else:
+            raise ValueError(f"stage groups among {', '.join(STAGE_GROUPS)} (got {n!r})")
+    return mask
+
+
+def schedule_stages(schedule, iterations: int):
     """PSO stages for a schedule: None (flat) or [(iterations, DOF mask), ...].
 
     hierarchical: the first half of the iterations searches the trunk (position, orientation, spine,
     head) and the legs with the arms held; the second half the arms and the spine with the rest held.
+    A list [[n1, [groups]], [n2, [groups]], ...]: stage i runs n_i iterations over the named groups
+    (STAGE_GROUPS) with the other DOFs held; the n_i must sum to ``iterations``, so the budget per
+    frame stays particles x iterations evaluations.
     """
+    if not isinstance(schedule, str):
+        stages = []
+        for st in schedule:
+            if (not isinstance(st, (list, tuple)) or len(st) != 2 or isinstance(st[0], bool)
+                    or not isinstance(st[0], int) or st[0] < 1 or not isinstance(st[1], (list, tuple)) or not st[1]):
+                raise ValueError(f"stages [iterations >= 1, [groups]] (got {st!r})")
+            stages.append((st[0], group_mask(st[1])))
+        if not stages or sum(n for n, _ in stages) != iterations:
+            raise ValueError(f"stages whose iterations sum to {iterations} (got {[n for n, _ in stages]})")
+        return stages
     if schedule == "flat" or iterations < 2:
         return None
     groups = np.array(DOF_GROUPS)
@@ -196,6 +252,8 @@ class Tracker:
         self.params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, sigma=sigma,
                                 sigma_v=cfg.velocity_init * sigma, vmax=cfg.velocity_clamp * sigma, motion=motion,
                                 wide_every=cfg.wide_every, wide_scale=cfg.wide_scale,
+                                rest=neutral_pose(self.body), reset_every=cfg.limb_reset_every,
+                                reset_scale=cfg.limb_reset_scale, reset_uniform=cfg.limb_reset_uniform,
                                 stages=schedule_stages(cfg.schedule, cfg.iterations))
         self.engine = SwarmEngine(self.cameras, self.body, cfg.particles, cfg.iterations, self.params,
                                   device=device, seed=cfg.seed, use_graph=cfg.use_graph)

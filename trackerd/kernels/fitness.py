@@ -24,7 +24,19 @@ from __future__ import annotations
 
 import warp as wp
 
+import os
+
 from .common import NSEG, vec11i
+
+# Benchmark switch (docs/benchmarks.md): TRACKERD_FAST_MATH=1 compiles this module with fast math
+# (approximate division, flush to zero), which moves span ends that fall within rounding of a pixel
+# centre; off by default, so that the kernels match the numpy reference.
+if os.environ.get("TRACKERD_FAST_MATH") == "1":
+    wp.set_module_options({"fast_math": True})
+# Loops over the 11 cones are NOT unrolled (Warp unrolls constant-bound loops of up to 16 trips by
+# default): unrolled, every row's span search is 11 inlined copies of the crossing and insertion
+# code, a kernel too large for the instruction cache. TRACKERD_MAX_UNROLL overrides for benchmarks.
+wp.set_module_options({"max_unroll": int(os.environ.get("TRACKERD_MAX_UNROLL", "1"))})
 
 
 
@@ -108,8 +120,7 @@ def raster_row(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec
     The spans are kept sorted by insertion (a sorting network with constant indices, all in
     registers, was measured slower on the H200 at 1000 and 10,000 particles: docs/benchmarks.md)."""
     y = float(v)
-    ls = vec11i()
-    rs = vec11i()
+    spans = vec11i()
     n = int(0)
     for s in range(NSEG):
         ext = quad_y[p, c, s]      # empty for a cone behind the camera
@@ -131,29 +142,33 @@ def raster_row(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec
                 l = wp.max(l, 0)
                 r = wp.min(r, width - 1)
                 if l <= r:
-                    # insertion into the sorted list of spans
+                    # insertion into the sorted list of spans, packed as l * 65536 + r (one array,
+                    # half the local-memory traffic of two; sorted by l)
+                    key = l * 65536 + r
                     j = n
-                    while j > 0 and ls[j - 1] > l:
-                        ls[j] = ls[j - 1]
-                        rs[j] = rs[j - 1]
+                    while j > 0 and spans[j - 1] > key:
+                        spans[j] = spans[j - 1]
                         j -= 1
-                    ls[j] = l
-                    rs[j] = r
+                    spans[j] = key
                     n += 1
     model = int(0)
     overlap = int(0)
     outline = int(0)
     dsum = float(0.0)
     if n > 0:
-        cl = ls[0]
-        cr = rs[0]
+        cl = spans[0] // 65536
+        cr = spans[0] - cl * 65536
         for j in range(1, n + 1):
             merge = False
+            lj = int(0)
+            rj = int(0)
             if j < n:
-                if ls[j] <= cr + 1:
+                lj = spans[j] // 65536
+                rj = spans[j] - lj * 65536
+                if lj <= cr + 1:
                     merge = True
             if merge:
-                cr = wp.max(cr, rs[j])
+                cr = wp.max(cr, rj)
             else:
                 model += cr - cl + 1
                 overlap += pref[c, v, cr + 1] - pref[c, v, cl]
@@ -163,8 +178,8 @@ def raster_row(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec
                     dsum += dist[c, v, cr]
                     outline += 1
                 if j < n:
-                    cl = ls[j]
-                    cr = rs[j]
+                    cl = lj
+                    cr = rj
     return wp.vec4(float(model), float(overlap), float(outline), dsum)
 
 
@@ -175,8 +190,7 @@ def col_outline(quads: wp.array4d(dtype=wp.vec2), quad_x: wp.array3d(dtype=wp.ve
     of model pixels, so horizontal parts of the model's outline (a raised arm, the head, the feet)
     are sampled too. Same spans as the rows with x and y exchanged."""
     x = float(u)
-    ls = vec11i()
-    rs = vec11i()
+    spans = vec11i()
     n = int(0)
     for s in range(NSEG):
         ext = quad_x[p, c, s]
@@ -194,26 +208,29 @@ def col_outline(quads: wp.array4d(dtype=wp.vec2), quad_x: wp.array3d(dtype=wp.ve
                 l = wp.max(int(wp.ceil(wp.max(sp[0], -1.0))), 0)
                 r = wp.min(int(wp.floor(wp.min(sp[1], float(height)))), height - 1)
                 if l <= r:
+                    key = l * 65536 + r
                     j = n
-                    while j > 0 and ls[j - 1] > l:
-                        ls[j] = ls[j - 1]
-                        rs[j] = rs[j - 1]
+                    while j > 0 and spans[j - 1] > key:
+                        spans[j] = spans[j - 1]
                         j -= 1
-                    ls[j] = l
-                    rs[j] = r
+                    spans[j] = key
                     n += 1
     outline = int(0)
     dsum = float(0.0)
     if n > 0:
-        cl = ls[0]
-        cr = rs[0]
+        cl = spans[0] // 65536
+        cr = spans[0] - cl * 65536
         for j in range(1, n + 1):
             merge = False
+            lj = int(0)
+            rj = int(0)
             if j < n:
-                if ls[j] <= cr + 1:
+                lj = spans[j] // 65536
+                rj = spans[j] - lj * 65536
+                if lj <= cr + 1:
                     merge = True
             if merge:
-                cr = wp.max(cr, rs[j])
+                cr = wp.max(cr, rj)
             else:
                 dsum += dist[c, cl, u]
                 outline += 1
@@ -221,8 +238,8 @@ def col_outline(quads: wp.array4d(dtype=wp.vec2), quad_x: wp.array3d(dtype=wp.ve
                     dsum += dist[c, cr, u]
                     outline += 1
                 if j < n:
-                    cl = ls[j]
-                    cr = rs[j]
+                    cl = lj
+                    cr = rj
     return wp.vec2(float(outline), dsum)
 
 
@@ -254,16 +271,12 @@ def camera_fitness(model: float, overlap: float, outline: float, dsum: float, ar
     return 1.0 - wp.pow(f1, w1) * wp.pow(f2, w2)
 
 
-@wp.kernel
-def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
-                      quad_x: wp.array3d(dtype=wp.vec2),
-                      pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
-                      sil_area: wp.array(dtype=wp.int32), w1: float, w2: float, columns: int,
-                      counts: wp.array3d(dtype=wp.int32), cam_fit: wp.array2d(dtype=float),
-                      cam_iou: wp.array2d(dtype=float)):
-    """A block per (particle, camera) (launch_tiled); its threads stride over the model's rows (and,
-    with ``columns``, its columns for the outline samples of the edge term)."""
-    p, c, lane = wp.tid()
+@wp.func
+def camera_counts(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
+                  quad_x: wp.array3d(dtype=wp.vec2), pref: wp.array3d(dtype=wp.int32),
+                  dist: wp.array3d(dtype=float), columns: int, p: int, c: int, sub: int,
+                  lanes: int) -> wp.vec4:
+    """This thread's share (rows sub, sub + lanes, ...) of (model, overlap, outline, distance sum)."""
     height = dist.shape[1]
     width = dist.shape[2]
     rows = model_rows(quad_y, p, c, height)
@@ -271,7 +284,7 @@ def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype
     overlap = int(0)
     outline = int(0)
     dsum = float(0.0)
-    for v in range(rows[0] + lane, rows[1] + 1, wp.block_dim()):
+    for v in range(rows[0] + sub, rows[1] + 1, lanes):
         r = raster_row(quads, quad_y, pref, dist, p, c, v, width)
         model += int(r[0])
         overlap += int(r[1])
@@ -279,25 +292,52 @@ def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype
         dsum += r[3]
     if columns != 0:
         cols = model_cols(quad_x, p, c, width)
-        for u in range(cols[0] + lane, cols[1] + 1, wp.block_dim()):
+        for u in range(cols[0] + sub, cols[1] + 1, lanes):
             q = col_outline(quads, quad_x, dist, p, c, u, height)
             outline += int(q[0])
             dsum += q[1]
-    t_model = wp.tile_sum(wp.tile(model))
-    t_overlap = wp.tile_sum(wp.tile(overlap))
-    t_outline = wp.tile_sum(wp.tile(outline))
-    t_dsum = wp.tile_sum(wp.tile(dsum))
-    if lane == 0:
-        m = t_model[0]
-        o = t_overlap[0]
-        e = t_outline[0]
-        area = sil_area[c]
-        counts[p, c, 0] = m
-        counts[p, c, 1] = o
-        counts[p, c, 2] = e
-        cam_fit[p, c] = camera_fitness(float(m), float(o), float(e), t_dsum[0], float(area), w1, w2)
-        union = m + area - o
-        iou = float(0.0)
-        if union > 0:
-            iou = float(o) / float(union)
-        cam_iou[p, c] = iou
+    # counts are < 2^24, so they are exact as floats: one vector reduction serves all four sums
+    return wp.vec4(float(model), float(overlap), float(outline), dsum)
+
+
+@wp.kernel
+def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
+                      quad_x: wp.array3d(dtype=wp.vec2),
+                      pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
+                      sil_area: wp.array(dtype=wp.int32), w1: float, w2: float, columns: int,
+                      cams_per_block: int,
+                      counts: wp.array3d(dtype=wp.int32), cam_fit: wp.array2d(dtype=float),
+                      cam_iou: wp.array2d(dtype=float)):
+    """A block per particle and group of ``cams_per_block`` cameras (launch_tiled, dim [P, groups]):
+    block_dim / cams_per_block threads per (particle, camera) stride over the model's rows (and, with
+    ``columns``, its columns for the outline samples of the edge term). Several cameras per block
+    keep more threads resident per multiprocessor when blocks are small (docs/benchmarks.md)."""
+    p, g, lane = wp.tid()
+    ncam = sil_area.shape[0]
+    lanes = wp.block_dim() // cams_per_block
+    k = lane // lanes
+    c = g * cams_per_block + k
+    acc = wp.vec4(0.0)
+    if c < ncam and k < cams_per_block:
+        acc = camera_counts(quads, quad_y, quad_x, pref, dist, columns, p, c, lane - k * lanes, lanes)
+    for j in range(cams_per_block):
+        part = wp.vec4(0.0)
+        if k == j:
+            part = acc
+        total = wp.tile_sum(wp.tile(part, preserve_type=True))
+        cj = g * cams_per_block + j
+        if lane == j * lanes and cj < ncam:
+            t = total[0]
+            m = int(t[0])
+            o = int(t[1])
+            e = int(t[2])
+            area = sil_area[cj]
+            counts[p, cj, 0] = m
+            counts[p, cj, 1] = o
+            counts[p, cj, 2] = e
+            cam_fit[p, cj] = camera_fitness(float(m), float(o), float(e), t[3], float(area), w1, w2)
+            union = m + area - o
+            iou = float(0.0)
+            if union > 0:
+                iou = float(o) / float(union)
+            cam_iou[p, cj] = iou

@@ -205,3 +205,62 @@ def finish_frame(best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=fl
     for c in range(ncam):
         out[NDOF + 1 + c] = pbest_cam_fit[g, c]
         out[NDOF + 1 + ncam + c] = pbest_cam_iou[g, c]
+
+
+@wp.func
+def reset_limb(p: int, reset_every: int) -> int:
+    """The limb (0 left arm, 1 right arm, 2 left leg, 3 right leg) that particle ``p`` re-samples
+    (:func:`reset_limbs`), or -1: every ``reset_every``-th particle, offset 1 (so neither particle 0,
+    which keeps the centre, nor the wide particles p % wide_every == 0 are among them), the four
+    limbs in turn (``reset_every`` 0: none; 1: every particle but 0)."""
+    limb = int(-1)
+    if reset_every > 0:
+        if p > 0 and p % reset_every == 1 % reset_every:
+            limb = (p // reset_every) % 4
+    return limb
+
+
+@wp.func
+def limb_of(d: int) -> int:
+    """The limb of DOF ``d`` in the body's DOF table (4 DOFs per limb from index 10 on), or -1."""
+    limb = int(-1)
+    if d >= 10:
+        limb = (d - 10) // 4
+    return limb
+
+
+@wp.kernel
+def reset_limbs(stage: int, masks: wp.array2d(dtype=float), rest: wp.array(dtype=float),
+                reset_every: int, reset_scale: float, reset_uniform: int, sigma: wp.array(dtype=float),
+                sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
+                rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float), v: wp.array2d(dtype=float)):
+    """Launched right after :func:`rediversify` (stage 0) or :func:`restage`: the limb-reset
+    particles (:func:`reset_limb`) re-sample their limb's DOFs of this stage around ``rest`` with
+    ``reset_scale`` x sigma, or (``reset_uniform`` != 0) uniformly within the DOF limits (the
+    abduction from 0, so that no limb is drawn across the body's midline). A limb the
+    track has lost (folded to a joint limit, a shoulder at an equivalent but twisted angle, an arm
+    still down when it was raised sideways) is too far from the truth for any spread around the
+    centre, and the fitness has a barrier between (a limb moved off the body into the background
+    costs before it meets the observed limb). A global hypothesis lets the swarm jump there. The
+    other particles and DOFs are untouched."""
+    p = wp.tid()
+    limb = reset_limb(p, reset_every)
+    if limb >= 0:
+        state = rng[p]
+        for d in range(NDOF):
+            nx = wp.randn(state)
+            nv = wp.randn(state)
+            u = wp.randf(state)
+            m = masks[stage, d]
+            if limb_of(d) == limb and m > 0.0:
+                xd = rest[d] + m * reset_scale * sigma[d] * nx
+                if reset_uniform != 0:
+                    # abduction (each limb's second DOF) not below 0: an arm or leg drawn across the
+                    # body's midline lands on the other limb's silhouette, and the swap then holds
+                    a = lo[d]
+                    if (d - 10) % 4 == 1:
+                        a = wp.max(a, 0.0)
+                    xd = a + u * (hi[d] - a)
+                x[p, d] = wp.clamp(xd, lo[d], hi[d])
+                v[p, d] = m * reset_scale * sigma_v[d] * nv
+        rng[p] = state
