@@ -91,6 +91,8 @@ for P in PROFILE_SIZES:
 # after 3 warm-up; two passes over the grid, so the spread between passes shows the noise)
 tune = {}
 grid = [(32, 1), (16, 1), (64, 1), (32, 2), (32, 4), (16, 2)]
+if os.environ.get("TUNE_GRID"):      # e.g. TUNE_GRID=32x1,32x2 (threads per (p, c) x cameras per block)
+    grid = [tuple(int(v) for v in g.split("x")) for g in os.environ["TUNE_GRID"].split(",")]
 for rep in range(1 if a.quick else 2):
     for bd, cpb in grid:
         for P in (300, 1000, 10000):

@@ -4,7 +4,8 @@
 #                profile, rasteriser tuning (threads per (particle, camera) x cameras per block), the
 #                compiler's resource report and an Nsight Compute profile of the rasteriser, and the
 #                variants fast math and unrolled cone loops
-#   PART=gpubench: the GPU columns and sweeps with the best variant (default and rows-only outline)
+#   PART=gpubench: Table I on CPU and GPU in one run (speed-up) and the GPU sweeps with the best
+#                variant (default and rows-only outline)
 #   PART=cpu:    the Table I grid on CPU and GPU in one run (speed-up column)
 #   PART=daemon: the image-processing pool (1..8 workers) and the daemon on recording REC: paced at
 #                its own frame rate (1x), and as fast as possible (lossless: on-demand reading)
@@ -27,7 +28,7 @@ if [ "$PART" = gpu ]; then
     cuobjdump -res-usage "$f" 2>&1 | grep -A1 "rasterize" | head -8
   done > $OUT/res_usage.txt
   head -c 3000 $OUT/res_usage.txt
-  timeout 240 ncu --kernel-name regex:rasterize_fitness --launch-skip 10 --launch-count 1 \
+  [ "${NCU:-0}" = 1 ] && timeout 240 ncu --kernel-name regex:rasterize_fitness --launch-skip 10 --launch-count 1 \
     --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \
     --section MemoryWorkloadAnalysis python3 scripts/profile_raster.py --particles 10000 \
     --block-dim $BD --cams-per-block $CPB > $OUT/ncu_raster.txt 2>&1
@@ -39,13 +40,34 @@ if [ "$PART" = gpu ]; then
   TRACKERD_MAX_UNROLL=16 python3 scripts/gpu_check.py --quick --out $OUT/unroll16 2>&1 | grep -v "$F" > $OUT/unroll16/gpu_check.log
   tail -14 $OUT/gpu_check.log; [ "${FASTMATH:-0}" = 1 ] && { echo "== fast math"; grep -v "^pass" $OUT/fastmath/gpu_check.log | tail -12; }
   echo "== unroll 16"; grep -v "^pass" $OUT/unroll16/gpu_check.log | tail -12
+elif [ "$PART" = compact ]; then
+  # everything that matters in one short run (little device time left): correctness and tuning,
+  # the unrolled kernels for comparison, Table I at 4 cameras with the CPU, 10,000 particles, the daemon
+  python3 scripts/gpu_check.py --quick --out $OUT 2>&1 | grep -v "$F" > $OUT/gpu_check.log
+  cp $OUT/gpu_check.json /tmp/trackerd_best.json
+  read BD CPB < <(best x)
+  mkdir -p $OUT/unroll16
+  TUNE_GRID=32x1 TRACKERD_MAX_UNROLL=16 python3 scripts/gpu_check.py --quick --out $OUT/unroll16 2>&1 | grep -v "$F" > $OUT/unroll16/gpu_check.log
+  export TRACKERD_BLOCK_DIM=$BD TRACKERD_CAMS_PER_BLOCK=$CPB
+  python3 scripts/bench.py --devices cpu,cuda:0 --cameras 4 --particles 300,1000 --cpu-frames 10 --frames 100 \
+    --sweep-particles 10000 --sweep-sizes '' --json $OUT/bench.json 2>&1 | grep -v "$F" > $OUT/bench.log
+  for RUN in "1x|--speed 1" "max|--speed max"; do
+    NAME=${RUN%%|*}; ARGS=${RUN#*|}
+    timeout 100 python3 -m trackerd replay $REC $ARGS --lossless --particles 300 --iterations 10 --device cuda:0 \
+      --timing $OUT/daemon_timing_$NAME.jsonl --endpoint tcp://127.0.0.1:5$((RANDOM % 1000 + 6000)) 2>&1 \
+      | grep -v "INFO\|$F" | tail -24 > $OUT/daemon_$NAME.log
+    python3 scripts/timing_after_warmup.py $OUT/daemon_timing_$NAME.jsonl --skip 25 >> $OUT/daemon_$NAME.log 2>&1
+  done
+  grep -v "^pass" $OUT/gpu_check.log | tail -12; echo "== unroll 16"; grep "pass\|CUDA" $OUT/unroll16/gpu_check.log
+  grep "ms" $OUT/bench.log | head -8
+  for N in 1x max; do echo "== $N"; grep "replay finished\|end_to_end  \|processing  \|estimation  \|deadline misses" $OUT/daemon_$N.log; grep -A3 end_to_end_ms $OUT/daemon_$N.log | head -4; done
 elif [ "$PART" = gpubench ]; then
   read BD CPB < <(best y) || { BD=32; CPB=1; }
-  TRACKERD_BLOCK_DIM=$BD TRACKERD_CAMS_PER_BLOCK=$CPB python3 scripts/bench.py --devices cuda:0 --frames 100 \
-    --json $OUT/bench_gpu.json 2>&1 | grep -v "$F" > $OUT/bench_gpu.log
+  TRACKERD_BLOCK_DIM=$BD TRACKERD_CAMS_PER_BLOCK=$CPB python3 scripts/bench.py --devices cpu,cuda:0 --frames 100 \
+    --cpu-frames ${CPU_FRAMES:-20} --json $OUT/bench_gpu.json 2>&1 | grep -v "$F" > $OUT/bench_gpu.log
   TRACKERD_BLOCK_DIM=$BD TRACKERD_CAMS_PER_BLOCK=$CPB python3 scripts/bench.py --devices cuda:0 --frames 100 \
     --outline rows --cameras 4 --sweep-sizes '' --json $OUT/bench_gpu_rows.json 2>&1 | grep -v "$F" > $OUT/bench_gpu_rows.log
-  grep "sweep particles" $OUT/bench_gpu.log $OUT/bench_gpu_rows.log
+  grep "sweep particles" $OUT/bench_gpu.log $OUT/bench_gpu_rows.log; grep -A12 "^## Table I" $OUT/bench_gpu.log
 elif [ "$PART" = cpu ]; then
   read BD CPB < <(best y) || { BD=32; CPB=1; }
   TRACKERD_BLOCK_DIM=$BD TRACKERD_CAMS_PER_BLOCK=$CPB python3 scripts/bench.py --devices cpu,cuda:0 --frames 100 \
