@@ -430,7 +430,12 @@ def test_live_camera_gone_for_good_gives_up_after_max_reconnects(recording, came
         if "unplug" not in t and now - pipe._started_at > 1.0:
             fake.unplug(devs[names[2]])
             t["unplug"] = now
-        return "unplug" in t and now - t["unplug"] > 2.0
+        if "unplug" not in t or now - t["unplug"] < 2.0:
+            return False
+        # at least 2 s after the unplug, and enough poses after the give-up window to judge (a loaded
+        # machine tracks fewer per second), at most 12 s
+        t.setdefault("published_at_2s", pipe._published)
+        return pipe._published - t["published_at_2s"] >= 10 or now - t["unplug"] > 12.0
 
     reason, st, sub, pipe = run_with_subscriber(cfg, until=scenario)
     assert reason == "stopped"
