@@ -41,23 +41,27 @@ if [ "$PART" = gpu ]; then
   tail -14 $OUT/gpu_check.log; [ "${FASTMATH:-0}" = 1 ] && { echo "== fast math"; grep -v "^pass" $OUT/fastmath/gpu_check.log | tail -12; }
   echo "== unroll 16"; grep -v "^pass" $OUT/unroll16/gpu_check.log | tail -12
 elif [ "$PART" = compact ]; then
-  # everything that matters in one short run (little device time left): correctness and tuning,
-  # the unrolled kernels for comparison, Table I at 4 cameras with the CPU, 10,000 particles, the daemon
+  # everything that matters in one short run (little device time left), most important first; each
+  # log is copied to the output folder as soon as it is written (a run cut short keeps what it did)
+  trap 'tar czf $FINAL/$PART.tgz -C /tmp trackerd_$PART' TERM INT
   python3 scripts/gpu_check.py --quick --out $OUT 2>&1 | grep -v "$F" > $OUT/gpu_check.log
+  cp $OUT/gpu_check.log $OUT/card_$PART.txt $FINAL/
   cp $OUT/gpu_check.json /tmp/trackerd_best.json
   read BD CPB < <(best x)
-  mkdir -p $OUT/unroll16
-  TUNE_GRID=32x1 TRACKERD_MAX_UNROLL=16 python3 scripts/gpu_check.py --quick --out $OUT/unroll16 2>&1 | grep -v "$F" > $OUT/unroll16/gpu_check.log
   export TRACKERD_BLOCK_DIM=$BD TRACKERD_CAMS_PER_BLOCK=$CPB
   python3 scripts/bench.py --devices cpu,cuda:0 --cameras 4 --particles 300,1000 --cpu-frames 10 --frames 100 \
     --sweep-particles 10000 --sweep-sizes '' --json $OUT/bench.json 2>&1 | grep -v "$F" > $OUT/bench.log
+  cp $OUT/bench.log $OUT/bench.json $FINAL/
   for RUN in "1x|--speed 1" "max|--speed max"; do
     NAME=${RUN%%|*}; ARGS=${RUN#*|}
     timeout 100 python3 -m trackerd replay $REC $ARGS --lossless --particles 300 --iterations 10 --device cuda:0 \
       --timing $OUT/daemon_timing_$NAME.jsonl --endpoint tcp://127.0.0.1:5$((RANDOM % 1000 + 6000)) 2>&1 \
       | grep -v "INFO\|$F" | tail -24 > $OUT/daemon_$NAME.log
     python3 scripts/timing_after_warmup.py $OUT/daemon_timing_$NAME.jsonl --skip 25 >> $OUT/daemon_$NAME.log 2>&1
+    cp $OUT/daemon_$NAME.log $FINAL/
   done
+  mkdir -p $OUT/unroll16
+  TUNE_GRID=32x1 TRACKERD_MAX_UNROLL=16 python3 scripts/gpu_check.py --quick --out $OUT/unroll16 2>&1 | grep -v "$F" > $OUT/unroll16/gpu_check.log
   grep -v "^pass" $OUT/gpu_check.log | tail -12; echo "== unroll 16"; grep "pass\|CUDA" $OUT/unroll16/gpu_check.log
   grep "ms" $OUT/bench.log | head -8
   for N in 1x max; do echo "== $N"; grep "replay finished\|end_to_end  \|processing  \|estimation  \|deadline misses" $OUT/daemon_$N.log; grep -A3 end_to_end_ms $OUT/daemon_$N.log | head -4; done
