@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import random
 import shutil
 import signal
@@ -34,7 +33,7 @@ from trackerd.service import Pipeline, run_pipeline
 from trackerd.sources import OpenCVCameraSource, SyntheticSource
 from trackerd.timing import read_log, summarize
 
-from tiny import tiny_recording, tiny_tracker
+from tiny import env_for_subprocess, pipeline_doc, read_jsonl, tiny_recording, tiny_tracker
 
 ROOT = Path(__file__).resolve().parent.parent
 FRAMES = 16
@@ -97,34 +96,7 @@ def copy_recording(src: Path, dst: Path) -> Path:
 
 
 def base_doc(recording: Path, tmp: Path, **over) -> dict:
-    doc = {
-        "recording": str(recording),
-        "sources": {"pacing": "max"},
-        "ring_buffer": {"policy": "lossless", "capacity": 4},
-        "devices": {"use": ["cpu"]},
-        "tracker": dict(TINY_TRACKER),
-        "body": {"preset": "recording"},
-        "processing": {"tracking_size": list(SIZE), "workers": 2},
-        "publisher": {"endpoint": "tcp://127.0.0.1:*", "poses_jsonl": str(tmp / "poses.jsonl")},
-        "timing": {"log": str(tmp / "timing.jsonl")},
-    }
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(doc.get(k), dict):
-            doc[k] = {**doc[k], **v}
-        else:
-            doc[k] = v
-    return doc
-
-
-def read_jsonl(path: Path) -> list[dict]:
-    return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-
-
-def env_for_subprocess(**extra) -> dict:
-    env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
-    env["PYTHONUNBUFFERED"] = "1"
-    env.update(extra)
-    return env
+    return pipeline_doc(recording, tmp, TINY_TRACKER, SIZE, **over)
 
 
 class Subscriber:

@@ -25,7 +25,7 @@ from trackerd.errors import ConfigError, InputError
 from trackerd.publisher import Publisher
 from trackerd.service import Pipeline, build_rig
 
-from tiny import tiny_recording, tiny_tracker
+from tiny import env_for_subprocess, tiny_recording, tiny_tracker
 
 ROOT = Path(__file__).resolve().parent.parent
 PKG = ROOT / "trackerd"
@@ -38,13 +38,6 @@ pytestmark = pytest.mark.timeout(60)
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> Path:
     return tiny_recording(tmp_path_factory.mktemp("sec") / "rec", FRAMES, cameras=2, size=SIZE)
-
-
-def env_for_subprocess(**extra) -> dict:
-    env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
-    env["PYTHONUNBUFFERED"] = "1"
-    env.update(extra)
-    return env
 
 
 # ============================================================================ I1: listeners

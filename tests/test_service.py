@@ -3,7 +3,6 @@ trackerd.synth), real threads, a real ZeroMQ SUB, a real AF_UNIX notify socket, 
 from __future__ import annotations
 
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -24,7 +23,7 @@ from trackerd.recording import Recording
 from trackerd.service import Pipeline, run_pipeline
 from trackerd.timing import read_log
 
-from tiny import tiny_recording, tiny_tracker
+from tiny import env_for_subprocess, pipeline_doc, read_jsonl, tiny_recording, tiny_tracker
 
 ROOT = Path(__file__).resolve().parent.parent
 FRAMES = 12
@@ -39,40 +38,13 @@ def recording(tmp_path_factory) -> Path:
 
 
 def base_doc(recording: Path, tmp: Path, **over) -> dict:
-    doc = {
-        "recording": str(recording),
-        "sources": {"pacing": "max"},
-        "ring_buffer": {"policy": "lossless", "capacity": 4},
-        "devices": {"use": ["cpu"]},
-        "tracker": dict(TINY_TRACKER),
-        "body": {"preset": "recording"},
-        "processing": {"tracking_size": [120, 68], "workers": 2},
-        "publisher": {"endpoint": "tcp://127.0.0.1:*", "poses_jsonl": str(tmp / "poses.jsonl")},
-        "timing": {"log": str(tmp / "timing.jsonl")},
-    }
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(doc.get(k), dict):
-            doc[k] = {**doc[k], **v}
-        else:
-            doc[k] = v
-    return doc
+    return pipeline_doc(recording, tmp, TINY_TRACKER, (120, 68), **over)
 
 
 def write_yaml(path: Path, doc: dict) -> Path:
     import yaml
     path.write_text(yaml.safe_dump(doc))
     return path
-
-
-def read_poses(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
-def env_for_subprocess(**extra) -> dict:
-    env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
-    env["PYTHONUNBUFFERED"] = "1"
-    env.update(extra)
-    return env
 
 
 # ----------------------------------------------------------------------------------------------- lossless
@@ -112,7 +84,7 @@ def test_lossless_replay_publishes_one_pose_per_frame_set_in_order(recording, tm
     assert all(p["source"] == "replay" and all(p["valid"]) for p in poses)
     assert st.produced == st.tracked == st.published == FRAMES and st.drops_total == 0
     # the pose file and the timing log agree: one line per frame set, in order
-    assert [r["frame"] for r in read_poses(tmp_path / "poses.jsonl")] == list(range(FRAMES))
+    assert [r["frame"] for r in read_jsonl(tmp_path / "poses.jsonl")] == list(range(FRAMES))
     log = read_log(tmp_path / "timing.jsonl")
     assert [f["frame"] for f in log.frames] == list(range(FRAMES)) and not log.truncated
     for f in log.frames:
@@ -175,7 +147,7 @@ def test_live_replay_reports_drops_honestly(recording, tmp_path, slow_ms):
     assert st.unfinished == 0
     assert st.published == st.tracked == len(seen)
     assert seen == sorted(seen) and len(set(seen)) == len(seen)
-    poses = read_poses(tmp_path / "poses.jsonl")
+    poses = read_jsonl(tmp_path / "poses.jsonl")
     assert [r["frame"] for r in poses] == seen
     if slow_ms:
         assert st.drops_total > 0 and st.drops["ring_overwritten"] + st.drops["ring_skipped"] \
@@ -343,7 +315,7 @@ def test_record_input_replays_exactly(recording, tmp_path):
     out2.mkdir()
     res2 = run_pipeline(config_from_dict(base_doc(rec_out, out2), source="<test>"), notify=False)
     assert res2.stats.tracked == FRAMES
-    assert [r["frame"] for r in read_poses(out2 / "poses.jsonl")] == list(range(FRAMES))
+    assert [r["frame"] for r in read_jsonl(out2 / "poses.jsonl")] == list(range(FRAMES))
 
 
 # ----------------------------------------------------------------------------------------------- stop budget
@@ -442,7 +414,7 @@ def test_demo_smoke_small(tmp_path):
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     assert "8 frame sets produced, 8 tracked, 8 poses published" in r.stdout
     assert "end_to_end" in r.stdout and "mean joint error" in r.stdout and str(out) in r.stdout
-    assert len(read_poses(out / "poses.jsonl")) == 8
+    assert len(read_jsonl(out / "poses.jsonl")) == 8
     acc = json.loads((out / "accuracy.json").read_text())
     assert acc["frames"] == 8 and np.isfinite(acc["mean_mm"])
     assert len(read_log(out / "timing.jsonl").frames) == 8

@@ -16,3 +16,39 @@ def tiny_recording(folder: Path, frames: int, cameras: int = 3, size=(120, 68)) 
 
     synthesize(BVH, folder, cameras=cameras, size=size, fps=25.0, frames=frames, noise=1.0)
     return folder
+
+
+def pipeline_doc(recording: Path, tmp: Path, tracker: dict, size, **over) -> dict:
+    """A daemon configuration replaying ``recording`` losslessly as fast as possible on the CPU, with
+    the pose file and timing log in ``tmp``; each keyword replaces a section (a dict is merged into it)."""
+    doc = {
+        "recording": str(recording),
+        "sources": {"pacing": "max"},
+        "ring_buffer": {"policy": "lossless", "capacity": 4},
+        "devices": {"use": ["cpu"]},
+        "tracker": dict(tracker),
+        "body": {"preset": "recording"},
+        "processing": {"tracking_size": list(size), "workers": 2},
+        "publisher": {"endpoint": "tcp://127.0.0.1:*", "poses_jsonl": str(tmp / "poses.jsonl")},
+        "timing": {"log": str(tmp / "timing.jsonl")},
+    }
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(doc.get(k), dict):
+            doc[k] = {**doc[k], **v}
+        else:
+            doc[k] = v
+    return doc
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    import json
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def env_for_subprocess(**extra) -> dict:
+    """The test process's environment without systemd's notify/watchdog variables, unbuffered."""
+    import os
+    env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
+    env["PYTHONUNBUFFERED"] = "1"
+    env.update(extra)
+    return env

@@ -279,7 +279,7 @@ class FrameSource(abc.ABC):
     def _await_credit(self) -> bool:
         """On-demand reading: wait for a credit from :attr:`gate` (if any); False if stopped meanwhile."""
         g = self.gate
-        if g is None or getattr(self, "pacing", "realtime") != "max":
+        if g is None:
             return True
         while not self._stop.is_set():
             if g.acquire(timeout=0.1):

@@ -175,9 +175,8 @@ def schedule_stages(schedule, iterations: int):
         return stages
     if schedule == "flat" or iterations < 2:
         return None
-    groups = np.array(DOF_GROUPS)
-    first = np.isin(groups, ["position", "orientation", "spine", "legs"]).astype(float)
-    second = np.isin(groups, ["arms", "spine"]).astype(float)
+    first = group_mask(["position", "orientation", "spine", "legs"])
+    second = group_mask(["arms", "spine"])
     n1 = (iterations + 1) // 2
     return [(n1, first), (iterations - n1, second)]
 

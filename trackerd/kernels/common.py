@@ -14,10 +14,18 @@ from __future__ import annotations
 
 import warp as wp
 
+from ..body import DOF_INDEX as _DOF_INDEX
+
 wp.config.enable_backward = False
 
 NDOF = 26
 NSEG = 11
+
+# the limbs' DOFs in the body's table (trackerd/body.py): four per limb (flex, abduction, twist,
+# elbow/knee), left arm, right arm, left leg, right leg in a row from l_shoulder_flex on
+LIMB_DOF0 = wp.constant(_DOF_INDEX["l_shoulder_flex"])
+LIMB_DOFS = wp.constant(_DOF_INDEX["r_shoulder_flex"] - _DOF_INDEX["l_shoulder_flex"])
+LIMB_ABD = wp.constant(_DOF_INDEX["l_shoulder_abd"] - _DOF_INDEX["l_shoulder_flex"])
 
 vec11i = wp.types.vector(length=NSEG, dtype=wp.int32)
 

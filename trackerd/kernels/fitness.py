@@ -95,55 +95,54 @@ def edge_cross(ya: float, xa: float, yb: float, xb: float, y: float, lo: float, 
 
 
 @wp.func
-def model_rows(quad_y: wp.array3d(dtype=wp.vec2), p: int, c: int, height: int) -> wp.vec2i:
-    """First and last image row the particle's model can cover in camera c (empty: first > last)."""
-    ymin = float(1.0e30)
-    ymax = float(-1.0e30)
+def model_extent(ext: wp.array3d(dtype=wp.vec2), p: int, c: int, limit: int) -> wp.vec2i:
+    """First and last image row (``ext``: the quads' row extents, ``limit`` the height) or column
+    (column extents, the width) the particle's model can cover in camera c (empty: first > last)."""
+    lo = float(1.0e30)
+    hi = float(-1.0e30)
     for s in range(NSEG):
-        e = quad_y[p, c, s]
-        ymin = wp.min(ymin, e[0])
-        ymax = wp.max(ymax, e[1])
+        e = ext[p, c, s]
+        lo = wp.min(lo, e[0])
+        hi = wp.max(hi, e[1])
     r0 = int(0)
     r1 = int(-1)
-    if ymax >= ymin:
-        r0 = wp.max(int(wp.ceil(wp.max(ymin, -1.0))), 0)
-        r1 = wp.min(int(wp.floor(wp.min(ymax, float(height)))), height - 1)
+    if hi >= lo:
+        r0 = wp.max(int(wp.ceil(wp.max(lo, -1.0))), 0)
+        r1 = wp.min(int(wp.floor(wp.min(hi, float(limit)))), limit - 1)
     return wp.vec2i(r0, r1)
 
 
 @wp.func
-def raster_row(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
-               pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
-               p: int, c: int, v: int, width: int) -> wp.vec4:
-    """(model pixels, overlap pixels, outline pixels, summed distance at the outline) for one row.
+def line_spans(quads: wp.array4d(dtype=wp.vec2), ext: wp.array3d(dtype=wp.vec2), p: int, c: int,
+               t: float, axis: int, limit: int):
+    """The sorted pixel-centre spans of the trapezoids on one image line: the row y = t (``axis`` 1,
+    ``ext`` the quads' row extents) or the column x = t (``axis`` 0, their column extents). Returns
+    (spans packed as l * 65536 + r, sorted by l; their number).
 
-    The spans are kept sorted by insertion (a sorting network with constant indices, all in
-    registers, was measured slower on the H200 at 1000 and 10,000 particles: docs/benchmarks.md)."""
-    y = float(v)
+    The trapezoid is convex, so the union of its two triangles' spans on a line is the span between
+    the crossings of its four edges (the shared diagonal is interior). The spans are kept sorted by
+    insertion into one packed array (half the local-memory traffic of two; a sorting network with
+    constant indices, all in registers, was measured slower on the H200 at 1000 and 10,000
+    particles: docs/benchmarks.md)."""
+    a = 1 - axis                # the coordinate along the line
     spans = vec11i()
     n = int(0)
     for s in range(NSEG):
-        ext = quad_y[p, c, s]      # empty for a cone behind the camera
-        if y >= ext[0] and y <= ext[1]:
-            # the trapezoid is convex, so the union of its two triangles' spans on this row is the
-            # span of the quad: the crossings of its four edges (the shared diagonal is interior)
+        e = ext[p, c, s]        # empty for a cone behind the camera
+        if t >= e[0] and t <= e[1]:
             q0 = quads[p, c, s, 0]
             q1 = quads[p, c, s, 1]
             q2 = quads[p, c, s, 2]
             q3 = quads[p, c, s, 3]
             sp = wp.vec2(1.0e30, -1.0e30)
-            sp = edge_cross(q0[1], q0[0], q1[1], q1[0], y, sp[0], sp[1])
-            sp = edge_cross(q1[1], q1[0], q2[1], q2[0], y, sp[0], sp[1])
-            sp = edge_cross(q2[1], q2[0], q3[1], q3[0], y, sp[0], sp[1])
-            sp = edge_cross(q3[1], q3[0], q0[1], q0[0], y, sp[0], sp[1])
+            sp = edge_cross(q0[axis], q0[a], q1[axis], q1[a], t, sp[0], sp[1])
+            sp = edge_cross(q1[axis], q1[a], q2[axis], q2[a], t, sp[0], sp[1])
+            sp = edge_cross(q2[axis], q2[a], q3[axis], q3[a], t, sp[0], sp[1])
+            sp = edge_cross(q3[axis], q3[a], q0[axis], q0[a], t, sp[0], sp[1])
             if sp[1] >= sp[0]:
-                l = int(wp.ceil(wp.max(sp[0], -1.0)))
-                r = int(wp.floor(wp.min(sp[1], float(width))))
-                l = wp.max(l, 0)
-                r = wp.min(r, width - 1)
+                l = wp.max(int(wp.ceil(wp.max(sp[0], -1.0))), 0)
+                r = wp.min(int(wp.floor(wp.min(sp[1], float(limit)))), limit - 1)
                 if l <= r:
-                    # insertion into the sorted list of spans, packed as l * 65536 + r (one array,
-                    # half the local-memory traffic of two; sorted by l)
                     key = l * 65536 + r
                     j = n
                     while j > 0 and spans[j - 1] > key:
@@ -151,6 +150,16 @@ def raster_row(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec
                         j -= 1
                     spans[j] = key
                     n += 1
+    return spans, n
+
+
+@wp.func
+def raster_row(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
+               pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
+               p: int, c: int, v: int, width: int) -> wp.vec4:
+    """(model pixels, overlap pixels, outline pixels, summed distance at the outline) for one row:
+    its spans merged into runs (pixels covered by several cones count once)."""
+    spans, n = line_spans(quads, quad_y, p, c, float(v), 1, width)
     model = int(0)
     overlap = int(0)
     outline = int(0)
@@ -189,32 +198,7 @@ def col_outline(quads: wp.array4d(dtype=wp.vec2), quad_x: wp.array3d(dtype=wp.ve
     """(outline pixels, summed distance) of column u: the first and last pixel of every vertical run
     of model pixels, so horizontal parts of the model's outline (a raised arm, the head, the feet)
     are sampled too. Same spans as the rows with x and y exchanged."""
-    x = float(u)
-    spans = vec11i()
-    n = int(0)
-    for s in range(NSEG):
-        ext = quad_x[p, c, s]
-        if x >= ext[0] and x <= ext[1]:
-            q0 = quads[p, c, s, 0]
-            q1 = quads[p, c, s, 1]
-            q2 = quads[p, c, s, 2]
-            q3 = quads[p, c, s, 3]
-            sp = wp.vec2(1.0e30, -1.0e30)
-            sp = edge_cross(q0[0], q0[1], q1[0], q1[1], x, sp[0], sp[1])
-            sp = edge_cross(q1[0], q1[1], q2[0], q2[1], x, sp[0], sp[1])
-            sp = edge_cross(q2[0], q2[1], q3[0], q3[1], x, sp[0], sp[1])
-            sp = edge_cross(q3[0], q3[1], q0[0], q0[1], x, sp[0], sp[1])
-            if sp[1] >= sp[0]:
-                l = wp.max(int(wp.ceil(wp.max(sp[0], -1.0))), 0)
-                r = wp.min(int(wp.floor(wp.min(sp[1], float(height)))), height - 1)
-                if l <= r:
-                    key = l * 65536 + r
-                    j = n
-                    while j > 0 and spans[j - 1] > key:
-                        spans[j] = spans[j - 1]
-                        j -= 1
-                    spans[j] = key
-                    n += 1
+    spans, n = line_spans(quads, quad_x, p, c, float(u), 0, height)
     outline = int(0)
     dsum = float(0.0)
     if n > 0:
@@ -244,22 +228,6 @@ def col_outline(quads: wp.array4d(dtype=wp.vec2), quad_x: wp.array3d(dtype=wp.ve
 
 
 @wp.func
-def model_cols(quad_x: wp.array3d(dtype=wp.vec2), p: int, c: int, width: int) -> wp.vec2i:
-    xmin = float(1.0e30)
-    xmax = float(-1.0e30)
-    for s in range(NSEG):
-        e = quad_x[p, c, s]
-        xmin = wp.min(xmin, e[0])
-        xmax = wp.max(xmax, e[1])
-    r0 = int(0)
-    r1 = int(-1)
-    if xmax >= xmin:
-        r0 = wp.max(int(wp.ceil(wp.max(xmin, -1.0))), 0)
-        r1 = wp.min(int(wp.floor(wp.min(xmax, float(width)))), width - 1)
-    return wp.vec2i(r0, r1)
-
-
-@wp.func
 def camera_fitness(model: float, overlap: float, outline: float, dsum: float, area: float,
                    w1: float, w2: float) -> float:
     f1 = float(0.0)
@@ -279,7 +247,7 @@ def camera_counts(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.
     """This thread's share (rows sub, sub + lanes, ...) of (model, overlap, outline, distance sum)."""
     height = dist.shape[1]
     width = dist.shape[2]
-    rows = model_rows(quad_y, p, c, height)
+    rows = model_extent(quad_y, p, c, height)
     model = int(0)
     overlap = int(0)
     outline = int(0)
@@ -291,7 +259,7 @@ def camera_counts(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.
         outline += int(r[2])
         dsum += r[3]
     if columns != 0:
-        cols = model_cols(quad_x, p, c, width)
+        cols = model_extent(quad_x, p, c, width)
         for u in range(cols[0] + sub, cols[1] + 1, lanes):
             q = col_outline(quads, quad_x, dist, p, c, u, height)
             outline += int(q[0])

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .common import NDOF
+from .common import LIMB_ABD, LIMB_DOF0, LIMB_DOFS, NDOF
 
 KEY_NONE = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
 FIT_SCALE = wp.constant(1.0e6)
@@ -222,10 +222,10 @@ def reset_limb(p: int, reset_every: int) -> int:
 
 @wp.func
 def limb_of(d: int) -> int:
-    """The limb of DOF ``d`` in the body's DOF table (4 DOFs per limb from index 10 on), or -1."""
+    """The limb of DOF ``d`` in the body's DOF table (LIMB_DOFS DOFs per limb from LIMB_DOF0 on), or -1."""
     limb = int(-1)
-    if d >= 10:
-        limb = (d - 10) // 4
+    if d >= LIMB_DOF0:
+        limb = (d - LIMB_DOF0) // LIMB_DOFS
     return limb
 
 
@@ -258,7 +258,7 @@ def reset_limbs(stage: int, masks: wp.array2d(dtype=float), rest: wp.array(dtype
                     # abduction (each limb's second DOF) not below 0: an arm or leg drawn across the
                     # body's midline lands on the other limb's silhouette, and the swap then holds
                     a = lo[d]
-                    if (d - 10) % 4 == 1:
+                    if (d - LIMB_DOF0) % LIMB_DOFS == LIMB_ABD:
                         a = wp.max(a, 0.0)
                     xd = a + u * (hi[d] - a)
                 x[p, d] = wp.clamp(xd, lo[d], hi[d])
