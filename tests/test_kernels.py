@@ -7,7 +7,7 @@ import pytest
 import warp as wp
 
 from trackerd import fitness_ref as ref
-from trackerd.body import (DOF_LOWER, DOF_UPPER, NDOF, BodyDims, forward_kinematics, neutral_pose)
+from trackerd.body import (DOF_INDEX, DOF_LOWER, DOF_UPPER, NDOF, BodyDims, forward_kinematics, neutral_pose)
 from trackerd.camera import Camera
 from trackerd.kernels import fitness as kfit
 from trackerd.kernels import project as kproj
@@ -123,6 +123,83 @@ def test_fitness_kernel_matches_reference_exact_counts(w1, w2):
     assert np.abs(F - cf.mean(axis=1)).max() < 1e-6
     assert np.abs(iou - iour).max() < 1e-2
     assert F[0] < np.median(F)   # the true pose explains the silhouettes best
+
+
+ARMS = sum(1 << i for i in (3, 4, 5, 6))
+
+
+@pytest.mark.parametrize("samples,mask", [(5, ref.ALL_CONES), (8, ARMS)])
+def test_inner_edges_kernel_matches_reference_exact_counts(samples, mask):
+    rng = np.random.default_rng(40 + samples)
+    body = BodyDims()
+    cams = random_rig(rng, 3)
+    truth = random_states(rng, 1, body)[0]
+    sils, dists = observations_for(rng, cams, body, truth)
+    states = np.concatenate([truth[None], random_states(rng, 31, body, spread=1.0)])
+    eng = SwarmEngine(cams, body, len(states), 1, params=PSOParams(inner_edges=samples, inner_cones=mask),
+                      device=DEV, use_graph=False)
+    eng.set_observations(sils, dists, np.ones(3))
+    F, cf, counts, _ = eng.evaluate_states(states)
+    quads, ok, depth = eng.projected(depth=True)
+    inner_total = 0
+    for p in range(len(states)):
+        for c in range(3):
+            m, o, e, ds = ref.rasterize_counts(quads[p, c], ok[p, c], sils[c], dists[c], depth=depth[p, c],
+                                               inner=samples, inner_mask=mask)
+            assert tuple(counts[p, c]) == (m, o, e), (p, c)
+            assert cf[p, c] == pytest.approx(ref.camera_fitness(m, o, e, ds, int(sils[c].sum()), 1.0, 1.0),
+                                             abs=1e-5)
+            inner_total += ref.inner_edge_samples(quads[p, c], ok[p, c], depth[p, c], dists[c], samples, mask)[0]
+    assert inner_total > 50          # the random poses do put cones in front of others
+    # the depths are the cameras' z of the cone axis ends
+    fk = forward_kinematics(states, body)
+    for c, cam in enumerate(cams):
+        assert np.abs(depth[:, c, :, 0] - cam.world_to_camera(fk.A)[..., 2]).max() < 1e-4
+    # end to end against the float64 reference
+    Fr = ref.fitness(states, body, cams, sils, dists, inner=samples, inner_mask=mask)[0]
+    assert np.abs(F - Fr).max() < 1e-3
+
+
+def _arm_across_torso(body, elbow):
+    s = neutral_pose(body)
+    s[3] = 0.0                                    # facing +x
+    s[DOF_INDEX["l_shoulder_flex"]] = 0.5
+    s[DOF_INDEX["l_elbow_flex"]] = elbow
+    s[DOF_INDEX["l_shoulder_twist"]] = -1.2   # the forearm swings in front of the belly
+    s[DOF_INDEX["l_shoulder_abd"]] = 0.0
+    return s
+
+
+def test_inner_edges_see_a_forearm_in_front_of_the_torso():
+    """The silhouette cannot tell where a forearm in front of the torso is; the inner edges can.
+    Observation: the silhouette of the true pose and a distance map of every cone's own outline (what
+    Canny finds on clothes of different colours)."""
+    body = BodyDims()
+    cam = Camera.looking_at("front", [3.5, 0.3, 1.2], [0.0, 0.0, 1.0], 160, 120, 50.0)
+    truth = _arm_across_torso(body, 1.6)
+    wrong = _arm_across_torso(body, 2.1)
+    quads, ok, depth = ref.project_trapezoids(np.stack([truth, wrong]), body, [cam], return_depth=True)
+    sil = ref.model_mask(quads[0, 0], ok[0, 0], cam.width, cam.height)[0].astype(np.uint8)
+    sil_w = ref.model_mask(quads[1, 0], ok[1, 0], cam.width, cam.height)[0].astype(np.uint8)
+    assert int((sil != sil_w).sum()) <= 3         # the two poses have (almost) the same silhouette
+    edges = np.zeros_like(sil)
+    for s in range(11):
+        one = np.zeros(11, bool)
+        one[s] = True
+        m = ref.model_mask(quads[0, 0], one, cam.width, cam.height)[0].astype(np.uint8)
+        edges |= m - cv2.erode(m, np.ones((3, 3), np.uint8))
+    d = cv2.distanceTransform((1 - edges).astype(np.uint8), cv2.DIST_L2, 3)
+    dist = np.clip(d / 15.0, 0, 1).astype(np.float32)
+    fit = {}
+    for inner in (0, 8):
+        eng = SwarmEngine([cam], body, 2, 1, params=PSOParams(inner_edges=inner), device=DEV, use_graph=False)
+        eng.set_observations(sil[None], dist[None], [1])
+        fit[inner] = eng.evaluate_states(np.stack([truth, wrong]))[0]
+    n_true = ref.inner_edge_samples(quads[0, 0], ok[0, 0], depth[0, 0], dist, 8)[0]
+    assert n_true >= 8                            # the forearm's sides are sampled
+    gap0 = fit[0][1] - fit[0][0]
+    gap8 = fit[8][1] - fit[8][0]
+    assert gap8 > 0.002 and gap8 > 5 * abs(gap0), (fit[0], fit[8])
 
 
 def test_fitness_counts_pixels_once_and_uses_only_valid_cameras():

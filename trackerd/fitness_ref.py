@@ -29,16 +29,20 @@ def trapezoid_corners(A, B, radii, cam: Camera):
     return np.stack([A + r1 * side, A - r1 * side, B - r2 * side, B + r2 * side], axis=-2)
 
 
-def project_trapezoids(state, body: BodyDims, cameras: list[Camera], min_depth: float = 0.05):
-    """(quads (N, C, 11, 4, 2) pixels, ok (N, C, 11) bool) for poses ``state`` (N, 26)."""
+def project_trapezoids(state, body: BodyDims, cameras: list[Camera], min_depth: float = 0.05,
+                       return_depth: bool = False):
+    """(quads (N, C, 11, 4, 2) pixels, ok (N, C, 11) bool) for poses ``state`` (N, 26); with
+    ``return_depth`` also the camera depth of each cone's axis ends A, B (N, C, 11, 2)."""
     fk = forward_kinematics(np.atleast_2d(state), body)
-    quads, oks = [], []
+    quads, oks, depths = [], [], []
     for cam in cameras:
         corners = trapezoid_corners(fk.A, fk.B, fk.radii, cam)
         uv, z = cam.project(corners, return_depth=True)
         quads.append(uv)
         oks.append(np.all(z >= min_depth, axis=-1))
-    return np.stack(quads, axis=1), np.stack(oks, axis=1)
+        depths.append(np.stack([cam.world_to_camera(fk.A)[..., 2], cam.world_to_camera(fk.B)[..., 2]], -1))
+    out = np.stack(quads, axis=1), np.stack(oks, axis=1)
+    return out + (np.stack(depths, axis=1),) if return_depth else out
 
 
 def _triangle_spans(tri: np.ndarray, ys: np.ndarray):
@@ -97,11 +101,79 @@ def column_outline(quads: np.ndarray, ok: np.ndarray, width: int, height: int) -
     return model_mask(quads[..., ::-1], ok, height, width)[1].T
 
 
-def rasterize_counts(quads, ok, silhouette, distance, columns: bool = True):
+INNER_T0 = f32(0.1)
+INNER_MARGIN = f32(0.05)
+ALL_CONES = (1 << 11) - 1
+
+
+def _inside_quad(q: np.ndarray, pt: np.ndarray) -> bool:
+    pos = neg = False
+    for k in range(4):
+        a, b = q[k], q[(k + 1) % 4]
+        cr = (b[0] - a[0]) * (pt[1] - a[1]) - (b[1] - a[1]) * (pt[0] - a[0])
+        pos |= bool(cr > 0)
+        neg |= bool(cr < 0)
+    return not (pos and neg)
+
+
+def _axis_depth(q: np.ndarray, z: np.ndarray, pt: np.ndarray) -> np.float32:
+    a = f32(0.5) * (q[0] + q[1])
+    b = f32(0.5) * (q[2] + q[3])
+    d = b - a
+    l2 = d[0] * d[0] + d[1] * d[1]
+    t = f32(0.5)
+    if l2 > 0:
+        e = pt - a
+        t = f32(min(max((e[0] * d[0] + e[1] * d[1]) / l2, f32(0.0)), f32(1.0)))
+    return z[0] + t * (z[1] - z[0])
+
+
+def inner_edge_samples(quads, ok, depth, distance, samples: int, cone_mask: int = ALL_CONES):
+    """(samples counted, distance sum) of the inner edges for one particle in one camera.
+
+    ``samples`` points on each side of each cone (t in [0.1, 0.9] from A to B); a point counts when
+    its pixel is in the image, it lies on another cone whose axis is over ``INNER_MARGIN`` farther
+    from the camera, and no cone whose axis is that much nearer covers it. ``depth`` (11, 2): the
+    cones' axis-end depths."""
+    q = np.asarray(quads, dtype=f32)
+    z = np.asarray(depth, dtype=f32)
+    h, w = distance.shape
+    n, dsum = 0, 0.0
+    for s in range(q.shape[0]):
+        if not ok[s] or not (cone_mask >> s) & 1:
+            continue
+        for ia, ib in ((0, 3), (1, 2)):
+            a, b = q[s, ia], q[s, ib]
+            for k in range(samples):
+                t = INNER_T0 + (f32(1.0) - f32(2.0) * INNER_T0) * (f32(k) + f32(0.5)) / f32(samples)
+                pt = a + t * (b - a)
+                u, v = int(np.floor(pt[0] + f32(0.5))), int(np.floor(pt[1] + f32(0.5)))
+                if not (0 <= u < w and 0 <= v < h):
+                    continue
+                zs = z[s, 0] + t * (z[s, 1] - z[s, 0])
+                front = hidden = False
+                for j in range(q.shape[0]):
+                    if j == s or not ok[j] or not (q[j, :, 1].min() <= pt[1] <= q[j, :, 1].max()):
+                        continue
+                    if _inside_quad(q[j], pt):
+                        zj = _axis_depth(q[j], z[j], pt)
+                        if zs < zj - INNER_MARGIN:
+                            front = True
+                        elif zj < zs - INNER_MARGIN:
+                            hidden = True
+                if front and not hidden:
+                    n += 1
+                    dsum += float(distance[v, u])
+    return n, dsum
+
+
+def rasterize_counts(quads, ok, silhouette, distance, columns: bool = True, depth=None, inner: int = 0,
+                     inner_mask: int = ALL_CONES):
     """(model, overlap, outline, distance sum) for one particle in one camera.
 
     The outline samples are the run ends along rows, plus (``columns``) along columns; a pixel that
-    ends a run both ways is sampled twice, as in the kernel."""
+    ends a run both ways is sampled twice, as in the kernel. With ``inner`` > 0 the inner-edge
+    samples (:func:`inner_edge_samples`, ``depth`` the axis-end depths) are outline samples too."""
     h, w = silhouette.shape
     mask, outline = model_mask(quads, ok, w, h)
     sil = silhouette != 0
@@ -111,6 +183,10 @@ def rasterize_counts(quads, ok, silhouette, distance, columns: bool = True):
         col = column_outline(quads, ok, w, h)
         n_out += int(col.sum())
         dsum += float(d[col].sum())
+    if inner > 0:
+        ni, di = inner_edge_samples(quads, ok, depth, distance, inner, inner_mask)
+        n_out += ni
+        dsum += di
     return int(mask.sum()), int((mask & sil).sum()), n_out, dsum
 
 
@@ -121,9 +197,10 @@ def camera_fitness(model, overlap, outline, dsum, area, w1, w2):
 
 
 def fitness(state, body: BodyDims, cameras: list[Camera], silhouettes, distances, w1=1.0, w2=1.0,
-            valid=None, min_depth: float = 0.05, columns: bool = True):
+            valid=None, min_depth: float = 0.05, columns: bool = True, inner: int = 0,
+            inner_mask: int = ALL_CONES):
     """Swarm fitness F (N,) = mean over valid cameras of 1 - f1^w1 f2^w2, plus per-camera details."""
-    quads, oks = project_trapezoids(state, body, cameras, min_depth)
+    quads, oks, depths = project_trapezoids(state, body, cameras, min_depth, return_depth=True)
     n, ncam = quads.shape[:2]
     valid = np.ones(ncam, bool) if valid is None else np.asarray(valid, bool)
     cam_fit = np.zeros((n, ncam))
@@ -132,7 +209,8 @@ def fitness(state, body: BodyDims, cameras: list[Camera], silhouettes, distances
     for c in range(ncam):
         area = int((silhouettes[c] != 0).sum())
         for p in range(n):
-            m, o, e, ds = rasterize_counts(quads[p, c], oks[p, c], silhouettes[c], distances[c], columns)
+            m, o, e, ds = rasterize_counts(quads[p, c], oks[p, c], silhouettes[c], distances[c], columns,
+                                           depths[p, c], inner, inner_mask)
             counts[p, c] = (m, o, e)
             cam_fit[p, c] = camera_fitness(m, o, e, ds, area, w1, w2)
             union = m + area - o

@@ -80,6 +80,9 @@ class PSOParams:
     reset_uniform: bool = False  # True: uniformly within the DOF limits instead
     outline: str = "rows+columns"  # where the edge term samples the model outline: run ends along
                                # rows and columns, or along rows only ("rows")
+    inner_edges: int = 0       # inner-edge samples per cone side (0: off): where a cone lies in front
+                               # of another, its sides are sampled in the edge distance map too
+    inner_cones: int = (1 << 11) - 1  # bit s: cone s (trackerd.body.SEGMENTS order) has inner samples
 
     def stage_plan(self, iterations: int) -> list[tuple[int, np.ndarray]]:
         if not self.stages:
@@ -181,6 +184,7 @@ class SwarmEngine:
         self.quad_ok = wp.zeros((P, C, NSEG), dtype=wp.int32, device=d)
         self.quad_y = wp.zeros((P, C, NSEG), dtype=wp.vec2, device=d)
         self.quad_x = wp.zeros((P, C, NSEG), dtype=wp.vec2, device=d)
+        self.quad_z = wp.zeros((P, C, NSEG), dtype=wp.vec2, device=d)
         self.counts = wp.zeros((P, C, 3), dtype=wp.int32, device=d)
         self.cam_fit = wp.zeros((P, C), dtype=float, device=d)
         self.cam_iou = wp.zeros((P, C), dtype=float, device=d)
@@ -213,12 +217,13 @@ class SwarmEngine:
         self._launch(kproj.project_trapezoids, (P, C, NSEG),
                      [self.cones_a, self.cones_b, self.body, self.cam_R, self.cam_t, self.cam_K, self.cam_dist,
                       self.cam_center, float(self.params.min_depth), self.quads, self.quad_ok, self.quad_y,
-                      self.quad_x])
+                      self.quad_x, self.quad_z])
         cpb = self.cams_per_block
         wp.launch_tiled(kfit.rasterize_fitness, dim=[P, (C + cpb - 1) // cpb],
-                        inputs=[self.quads, self.quad_y, self.quad_x, self.pref, self.dist, self.sil_area,
-                                float(self.params.w1), float(self.params.w2),
-                                int(self.params.outline == "rows+columns"), cpb, self.counts, self.cam_fit,
+                        inputs=[self.quads, self.quad_y, self.quad_x, self.quad_z, self.pref, self.dist,
+                                self.sil_area, float(self.params.w1), float(self.params.w2),
+                                int(self.params.outline == "rows+columns"), int(self.params.inner_edges),
+                                int(self.params.inner_cones), cpb, self.counts, self.cam_fit,
                                 self.cam_iou],
                         block_dim=self.block_dim * cpb, device=self.device, stream=self.stream)
         self._launch(kswarm.update_pbest, P, [self.cam_fit, self.cam_iou, self.cam_valid, self.x, self.fit,
@@ -358,8 +363,10 @@ class SwarmEngine:
         wp.copy(self.x, wp.array(saved, dtype=float, device="cpu"), stream=self.stream)
         return res
 
-    def projected(self) -> tuple[np.ndarray, np.ndarray]:
-        """(quads (P, C, 11, 4, 2), ok (P, C, 11)) of the last evaluation (tests)."""
+    def projected(self, depth: bool = False):
+        """(quads (P, C, 11, 4, 2), ok (P, C, 11)) of the last evaluation, with ``depth`` also the
+        axis-end depths (P, C, 11, 2) (tests)."""
         if self.stream is not None:
             wp.synchronize_stream(self.stream)
-        return self.quads.numpy().copy(), self.quad_ok.numpy().astype(bool)
+        out = (self.quads.numpy().copy(), self.quad_ok.numpy().astype(bool))
+        return out + (self.quad_z.numpy().copy(),) if depth else out

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .body import (DOF_GROUPS, DOF_INDEX, DOF_LOWER, DOF_NAMES, DOF_UPPER, NDOF, BodyDims, forward_kinematics, get_body, neutral_pose)
+from .body import (DOF_GROUPS, DOF_INDEX, DOF_LOWER, DOF_NAMES, DOF_UPPER, NDOF, SEGMENTS, BodyDims, forward_kinematics, get_body, neutral_pose)
 from .camera import Camera
 from .errors import ConfigError
 from .pso import PSOParams, SwarmEngine
@@ -68,6 +68,12 @@ class TrackerConfig:
     limb_reset_every: int = 8
     limb_reset_uniform: bool = True
     limb_reset_scale: float = 3.0
+    # inner edges (kernels/fitness.py inner_sample): where a cone lies in front of another (an arm
+    # across the torso), inner_edges points on each of its two sides are sampled in the edge distance
+    # map as well; needs image edges inside the silhouette (processing edge_method
+    # "silhouette+canny"). 0: off. inner_cones: the cones (trackerd.body.SEGMENTS) that are sampled
+    inner_edges: int = 0
+    inner_cones: tuple = tuple(SEGMENTS)
     seed: int = 0
     # automatic start
     init_particles: int = 300
@@ -111,7 +117,7 @@ class TrackerConfig:
                 schedule_stages(self.schedule, self.iterations)
             except ValueError as e:
                 raise ConfigError(source, f"{prefix}.schedule", str(e), self.schedule) from None
-        for n in ("wide_every", "limb_reset_every"):
+        for n in ("wide_every", "limb_reset_every", "inner_edges"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(source, f"{prefix}.{n}", "an integer >= 0 (0: off)", v)
@@ -123,6 +129,10 @@ class TrackerConfig:
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ConfigError(source, f"{prefix}.{n}", "a finite number >= 0", v)
+        if (isinstance(self.inner_cones, str) or not isinstance(self.inner_cones, (list, tuple))
+                or not set(self.inner_cones) <= set(SEGMENTS)):
+            raise ConfigError(source, f"{prefix}.inner_cones", f"a list of cones among {', '.join(SEGMENTS)}",
+                              self.inner_cones)
         if not isinstance(self.limb_reset_uniform, bool):
             raise ConfigError(source, f"{prefix}.limb_reset_uniform", "true or false", self.limb_reset_uniform)
         if self.fps <= 0:
@@ -132,6 +142,11 @@ class TrackerConfig:
         for g, v in self.speed.items():
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
                 raise ConfigError(source, f"{prefix}.speed.{g}", "a speed > 0", v)
+
+    def edge_params(self) -> dict:
+        """The edge term's PSOParams fields: inner-edge samples per side and the cone bit mask."""
+        return {"inner_edges": int(self.inner_edges),
+                "inner_cones": sum(1 << SEGMENTS.index(n) for n in set(self.inner_cones))}
 
     def sigma(self) -> np.ndarray:
         speeds = {**TrackerConfig().speed, **self.speed}
@@ -253,7 +268,7 @@ class Tracker:
                                 wide_every=cfg.wide_every, wide_scale=cfg.wide_scale,
                                 rest=neutral_pose(self.body), reset_every=cfg.limb_reset_every,
                                 reset_scale=cfg.limb_reset_scale, reset_uniform=cfg.limb_reset_uniform,
-                                stages=schedule_stages(cfg.schedule, cfg.iterations))
+                                stages=schedule_stages(cfg.schedule, cfg.iterations), **cfg.edge_params())
         self.engine = SwarmEngine(self.cameras, self.body, cfg.particles, cfg.iterations, self.params,
                                   device=device, seed=cfg.seed, use_graph=cfg.use_graph)
         self._init_engine: SwarmEngine | None = None
@@ -290,7 +305,7 @@ class Tracker:
             cfg = self.config
             sig = _init_sigma()
             params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, sigma=sig,
-                               sigma_v=0.25 * sig, vmax=sig, motion=np.zeros(NDOF))
+                               sigma_v=0.25 * sig, vmax=sig, motion=np.zeros(NDOF), **cfg.edge_params())
             self._init_engine = SwarmEngine(self.cameras, self.body, cfg.init_particles, cfg.init_iterations,
                                             params, device=self.device, seed=cfg.seed + 1, use_graph=cfg.use_graph)
         return self._init_engine

@@ -30,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=None, help="number of frames")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--tracker", default=None, help="JSON object of extra TrackerConfig fields")
+    p.add_argument("--processing", default=None,
+                   help="JSON object of extra image-processing fields (the config file's imaging keys), "
+                        "e.g. '{\"edge_method\": \"silhouette+canny\"}'")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     try:
         from ..viewer import add_rerun_argument
@@ -38,23 +41,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         pass
 
 
+def _json_option(text, option: str, what: str) -> dict:
+    if not text:
+        return {}
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ConfigError(option, "(json)", f"a JSON object of {what}", str(e)) from None
+    if not isinstance(d, dict):
+        raise ConfigError(option, "(json)", f"a JSON object of {what}", d)
+    return d
+
+
 def run(args) -> int:
     from ..offline import default_tracking_size, track_recording
     from ..processing import ProcessingConfig
     from ..recording import Recording
     from ..tracker import TrackerConfig
     rec = Recording.open(args.recording)
-    extra = {}
-    if args.tracker:
-        try:
-            extra = json.loads(args.tracker)
-        except json.JSONDecodeError as e:
-            raise ConfigError("--tracker", "(json)", "a JSON object of TrackerConfig fields", str(e)) from None
+    extra = _json_option(args.tracker, "--tracker", "TrackerConfig fields")
+    proc_extra = _json_option(args.processing, "--processing", "image-processing fields")
     cfg = TrackerConfig.from_dict({"particles": args.particles, "iterations": args.iterations, "seed": args.seed,
                                    "fps": float(rec.fps), **extra}, source="command line")
     has_plates = all(rec.background(i) is not None for i in range(len(rec.entries)))
     method = args.background or ("plate" if has_plates else "median")
-    proc = ProcessingConfig(tracking_size=args.size or default_tracking_size(rec), background=method)
+    proc = ProcessingConfig.from_dict({"tracking_size": args.size or default_tracking_size(rec),
+                                       "background": method, **proc_extra}, source="--processing")
     viewer = None
     if getattr(args, "rerun", None):
         from ..body import get_body

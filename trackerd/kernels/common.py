@@ -7,6 +7,7 @@ Layouts (device arrays, one set per swarm; P particles, C cameras, H x W trackin
   quads                vec2    (P, C, 11, 4) projected trapezoid corners A+, A-, B-, B+ (pixels)
   quad_ok              int32   (P, C, 11)    1 where all four corners are in front of the camera
   quad_y, quad_x       vec2    (P, C, 11)    vertical / horizontal extent of each trapezoid
+  quad_z               vec2    (P, C, 11)    camera depth (m) of each cone's axis ends A, B
   pref                 int32   (C, H, W+1)   per-row prefix sums of the silhouette
   dist                 float32 (C, H, W)     normalised edge distance map in [0, 1]
 """

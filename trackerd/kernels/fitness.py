@@ -239,11 +239,97 @@ def camera_fitness(model: float, overlap: float, outline: float, dsum: float, ar
     return 1.0 - wp.pow(f1, w1) * wp.pow(f2, w2)
 
 
+# Inner edges: a cone's side in front of another cone (an arm across the torso, a leg before the
+# other) is an edge of the image that the outline of the union of the cones does not show.
+INNER_T0 = wp.constant(0.1)       # samples on t in [0.1, 0.9] of each side (not at the joints)
+INNER_MARGIN = wp.constant(0.05)  # m: a cone is in front of another when its axis is this much nearer
+
+
+@wp.func
+def inside_quad(quads: wp.array4d(dtype=wp.vec2), p: int, c: int, j: int, pt: wp.vec2) -> int:
+    """1 when pt lies in the convex trapezoid j (either winding; on an edge counts as inside)."""
+    pos = int(0)
+    neg = int(0)
+    for k in range(4):
+        a = quads[p, c, j, k]
+        b = quads[p, c, j, (k + 1) % 4]
+        cr = (b[0] - a[0]) * (pt[1] - a[1]) - (b[1] - a[1]) * (pt[0] - a[0])
+        if cr > 0.0:
+            pos = 1
+        elif cr < 0.0:
+            neg = 1
+    inside = int(1)
+    if pos == 1 and neg == 1:
+        inside = 0
+    return inside
+
+
+@wp.func
+def axis_depth(quads: wp.array4d(dtype=wp.vec2), quad_z: wp.array3d(dtype=wp.vec2), p: int, c: int,
+               j: int, pt: wp.vec2) -> float:
+    """Depth of cone j's axis at the image point pt: pt projected on the axis's image A-B (clamped)."""
+    a = 0.5 * (quads[p, c, j, 0] + quads[p, c, j, 1])
+    b = 0.5 * (quads[p, c, j, 2] + quads[p, c, j, 3])
+    d = b - a
+    l2 = wp.dot(d, d)
+    t = float(0.5)
+    if l2 > 0.0:
+        t = wp.clamp(wp.dot(pt - a, d) / l2, 0.0, 1.0)
+    z = quad_z[p, c, j]
+    return z[0] + t * (z[1] - z[0])
+
+
+@wp.func
+def inner_sample(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
+                 quad_z: wp.array3d(dtype=wp.vec2), dist: wp.array3d(dtype=float), p: int, c: int,
+                 i: int, samples: int, cone_mask: int) -> wp.vec2:
+    """(1, distance) when inner-edge sample i of this (particle, camera) counts, else (0, 0).
+
+    Sample i is point k of side h (A+ B+ or A- B-) of cone s, i = (s * 2 + h) * samples + k. It counts
+    when its pixel is in the image, it lies on another cone that it is in front of, and no cone in
+    front of it covers it."""
+    per = 2 * samples
+    s = i // per
+    h = (i - s * per) // samples
+    k = i - s * per - h * samples
+    ey = quad_y[p, c, s]
+    ok = ((cone_mask >> s) & 1) != 0 and ey[0] <= ey[1]
+    t = INNER_T0 + (1.0 - 2.0 * INNER_T0) * (float(k) + 0.5) / float(samples)
+    a = quads[p, c, s, 0]
+    b = quads[p, c, s, 3]
+    if h == 1:
+        a = quads[p, c, s, 1]
+        b = quads[p, c, s, 2]
+    pt = a + t * (b - a)
+    u = int(wp.floor(pt[0] + 0.5))
+    v = int(wp.floor(pt[1] + 0.5))
+    if u < 0 or v < 0 or u >= dist.shape[2] or v >= dist.shape[1]:
+        ok = False
+    zs = quad_z[p, c, s]
+    z = zs[0] + t * (zs[1] - zs[0])
+    front = int(0)
+    hidden = int(0)
+    if ok:
+        for j in range(NSEG):
+            ej = quad_y[p, c, j]
+            if j != s and ej[0] <= ej[1] and pt[1] >= ej[0] and pt[1] <= ej[1]:
+                if inside_quad(quads, p, c, j, pt) == 1:
+                    zj = axis_depth(quads, quad_z, p, c, j, pt)
+                    if z < zj - INNER_MARGIN:
+                        front = 1
+                    elif zj < z - INNER_MARGIN:
+                        hidden = 1
+    out = wp.vec2(0.0, 0.0)
+    if front == 1 and hidden == 0:
+        out = wp.vec2(1.0, dist[c, v, u])
+    return out
+
+
 @wp.func
 def camera_counts(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
                   quad_x: wp.array3d(dtype=wp.vec2), pref: wp.array3d(dtype=wp.int32),
-                  dist: wp.array3d(dtype=float), columns: int, p: int, c: int, sub: int,
-                  lanes: int) -> wp.vec4:
+                  quad_z: wp.array3d(dtype=wp.vec2), dist: wp.array3d(dtype=float), columns: int,
+                  inner: int, inner_mask: int, p: int, c: int, sub: int, lanes: int) -> wp.vec4:
     """This thread's share (rows sub, sub + lanes, ...) of (model, overlap, outline, distance sum)."""
     height = dist.shape[1]
     width = dist.shape[2]
@@ -264,16 +350,21 @@ def camera_counts(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.
             q = col_outline(quads, quad_x, dist, p, c, u, height)
             outline += int(q[0])
             dsum += q[1]
+    if inner > 0:
+        for i in range(sub, NSEG * 2 * inner, lanes):
+            e = inner_sample(quads, quad_y, quad_z, dist, p, c, i, inner, inner_mask)
+            outline += int(e[0])
+            dsum += e[1]
     # counts are < 2^24, so they are exact as floats: one vector reduction serves all four sums
     return wp.vec4(float(model), float(overlap), float(outline), dsum)
 
 
 @wp.kernel
 def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
-                      quad_x: wp.array3d(dtype=wp.vec2),
+                      quad_x: wp.array3d(dtype=wp.vec2), quad_z: wp.array3d(dtype=wp.vec2),
                       pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
                       sil_area: wp.array(dtype=wp.int32), w1: float, w2: float, columns: int,
-                      cams_per_block: int,
+                      inner: int, inner_mask: int, cams_per_block: int,
                       counts: wp.array3d(dtype=wp.int32), cam_fit: wp.array2d(dtype=float),
                       cam_iou: wp.array2d(dtype=float)):
     """A block per particle and group of ``cams_per_block`` cameras (launch_tiled, dim [P, groups]):
@@ -287,7 +378,8 @@ def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype
     c = g * cams_per_block + k
     acc = wp.vec4(0.0)
     if c < ncam and k < cams_per_block:
-        acc = camera_counts(quads, quad_y, quad_x, pref, dist, columns, p, c, lane - k * lanes, lanes)
+        acc = camera_counts(quads, quad_y, quad_x, pref, quad_z, dist, columns, inner, inner_mask, p, c,
+                            lane - k * lanes, lanes)
     for j in range(cams_per_block):
         part = wp.vec4(0.0)
         if k == j:

@@ -157,9 +157,11 @@ def project_trapezoids(cones_a: wp.array2d(dtype=wp.vec3), cones_b: wp.array2d(d
                        cam_dist: wp.array2d(dtype=float), cam_center: wp.array(dtype=wp.vec3),
                        min_depth: float,
                        quads: wp.array4d(dtype=wp.vec2), quad_ok: wp.array3d(dtype=wp.int32),
-                       quad_y: wp.array3d(dtype=wp.vec2), quad_x: wp.array3d(dtype=wp.vec2)):
+                       quad_y: wp.array3d(dtype=wp.vec2), quad_x: wp.array3d(dtype=wp.vec2),
+                       quad_z: wp.array3d(dtype=wp.vec2)):
     """One thread per (particle, camera, cone): the four trapezoid corners in pixels, whether they are
-    usable, and their vertical and horizontal extents (empty where unusable) for the rasteriser."""
+    usable, their vertical and horizontal extents (empty where unusable) for the rasteriser, and the
+    camera depth of the axis ends A and B (for the occlusion test of the inner edges)."""
     p, c, s = wp.tid()
     A = cones_a[p, s]
     B = cones_b[p, s]
@@ -207,3 +209,6 @@ def project_trapezoids(cones_a: wp.array2d(dtype=wp.vec3), cones_b: wp.array2d(d
         ext_x = wp.vec2(wp.min(wp.min(q0[0], q1[0]), wp.min(q2[0], q3[0])),
                         wp.max(wp.max(q0[0], q1[0]), wp.max(q2[0], q3[0])))
     quad_x[p, c, s] = ext_x
+    ca = R * A + t
+    cb = R * B + t
+    quad_z[p, c, s] = wp.vec2(ca[2], cb[2])
