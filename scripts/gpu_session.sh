@@ -60,10 +60,14 @@ elif [ "$PART" = compact ]; then
     python3 scripts/timing_after_warmup.py $OUT/daemon_timing_$NAME.jsonl --skip 25 >> $OUT/daemon_$NAME.log 2>&1
     cp $OUT/daemon_$NAME.log $FINAL/
   done
+  # the inner-edge term (tracker option inner_edges): its cost on the GPU
+  python3 scripts/bench.py --devices cuda:0 --cameras 4 --particles 300,1000 --frames 100 --inner-edges 8 \
+    --sweep-particles 10000 --sweep-sizes '' --json $OUT/bench_inner8.json 2>&1 | grep -v "$F" > $OUT/bench_inner8.log
+  cp $OUT/bench_inner8.log $FINAL/
   mkdir -p $OUT/unroll16
   TUNE_GRID=32x1 TRACKERD_MAX_UNROLL=16 python3 scripts/gpu_check.py --quick --out $OUT/unroll16 2>&1 | grep -v "$F" > $OUT/unroll16/gpu_check.log
   grep -v "^pass" $OUT/gpu_check.log | tail -12; echo "== unroll 16"; grep "pass\|CUDA" $OUT/unroll16/gpu_check.log
-  grep "ms" $OUT/bench.log | head -8
+  grep "ms" $OUT/bench.log | head -8; echo "== inner edges 8"; grep "ms" $OUT/bench_inner8.log | head -4
   for N in 1x max; do echo "== $N"; grep "replay finished\|end_to_end  \|processing  \|estimation  \|deadline misses" $OUT/daemon_$N.log; grep -A3 end_to_end_ms $OUT/daemon_$N.log | head -4; done
 elif [ "$PART" = gpubench ]; then
   read BD CPB < <(best y) || { BD=32; CPB=1; }

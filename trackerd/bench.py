@@ -73,13 +73,15 @@ class BenchResult:
 
 def run_one(device: str, ncam: int, particles: int, iterations: int, width: int, height: int,
             frames: int, warmup: int = 3, use_graph: bool | None = None, block_dim: int | None = None,
-            seed: int = 0, outline: str | None = None) -> BenchResult:
+            seed: int = 0, outline: str | None = None, inner_edges: int = 0) -> BenchResult:
     body = BodyDims()
     cams = bench_rig(ncam, width, height)
     pose = bench_pose(body)
     sils, dists = bench_observations(cams, body, pose)
     sig = np.full(NDOF, 0.05)
     extra = {} if outline is None else {"outline": outline}
+    if inner_edges:
+        extra["inner_edges"] = int(inner_edges)
     eng = SwarmEngine(cams, body, particles, iterations, PSOParams(sigma=sig, sigma_v=0.25 * sig, vmax=sig, **extra),
                       device=device, seed=seed, use_graph=use_graph, block_dim=block_dim)
     start = pose + 0.02
@@ -152,7 +154,7 @@ def sweep_table(results: list[BenchResult], key: str) -> str:
 
 def main_bench(devices: list[str], frames: int, cpu_frames: int, cameras=(1, 2, 4), particles=(100, 300, 1000),
                iterations: int = 10, sweep_particles=(), sweep_sizes=(), out_json: str | None = None,
-               log=print, outline: str | None = None) -> dict:
+               log=print, outline: str | None = None, inner_edges: int = 0) -> dict:
     results: list[BenchResult] = []
     cpu = next((d for d in devices if d == "cpu"), None)
     gpus = [d for d in devices if d != "cpu"]
@@ -160,18 +162,18 @@ def main_bench(devices: list[str], frames: int, cpu_frames: int, cameras=(1, 2, 
         n = cpu_frames if dev == "cpu" else frames
         for ncam in cameras:
             for p in particles:
-                r = run_one(dev, ncam, p, iterations, 480, 270, n, outline=outline)
+                r = run_one(dev, ncam, p, iterations, 480, 270, n, outline=outline, inner_edges=inner_edges)
                 log(f"{r.device:8s} cams={ncam} particles={p:5d} {fmt(r)} ms (p50 {r.p50_ms:.2f}, max {r.max_ms:.2f})")
                 results.append(r)
     sweeps = []
     for dev in gpus:
         for p in sweep_particles:
-            r = run_one(dev, 4, p, iterations, 480, 270, frames, outline=outline)
+            r = run_one(dev, 4, p, iterations, 480, 270, frames, outline=outline, inner_edges=inner_edges)
             log(f"{r.device:8s} sweep particles={p:6d} {fmt(r)} ms")
             sweeps.append(r)
         for (w, h) in sweep_sizes:
             for p in (300, 1000):
-                r = run_one(dev, 4, p, iterations, w, h, frames, outline=outline)
+                r = run_one(dev, 4, p, iterations, w, h, frames, outline=outline, inner_edges=inner_edges)
                 log(f"{r.device:8s} sweep size={w}x{h} particles={p} {fmt(r)} ms")
                 sweeps.append(r)
     cpu_name = None
@@ -181,7 +183,7 @@ def main_bench(devices: list[str], frames: int, cpu_frames: int, cameras=(1, 2, 
     if gpus:
         gpu_name = next((r.device for r in results if not r.device.startswith("cpu")), None)
     doc = {"environment": environment(), "iterations": iterations,
-           "outline": outline or PSOParams().outline,
+           "outline": outline or PSOParams().outline, "inner_edges": int(inner_edges),
            "results": [asdict(r) for r in results], "sweeps": [asdict(r) for r in sweeps],
            "cpu_path": "Warp CPU device (LLVM-compiled kernels, one core per launch), whole frame as a Warp CPU graph"}
     md = ["## Table I (4/2/1 cameras, 480x270, %d iterations)" % iterations, "",

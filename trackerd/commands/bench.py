@@ -24,6 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sweep-sizes", default="480x270,960x540,1920x1080", help="GPU resolution sweep ('' for none)")
     p.add_argument("--outline", choices=("rows", "rows+columns"), default=None,
                    help="outline samples of the edge term (default: the tracker's, rows+columns)")
+    p.add_argument("--inner-edges", type=int, default=0,
+                   help="inner-edge samples per cone side of the edge term (default 0: off)")
     p.add_argument("--json", default="bench.json", help="write all results here (default bench.json)")
 
 
@@ -41,7 +43,7 @@ def run(args) -> int:
                      particles=ints(args.particles), iterations=args.iterations,
                      sweep_particles=ints(args.sweep_particles),
                      sweep_sizes=[_size(s) for s in args.sweep_sizes.split(",") if s.strip()],
-                     out_json=args.json, outline=args.outline)
+                     out_json=args.json, outline=args.outline, inner_edges=args.inner_edges)
     print()
     print(doc["environment"])
     print(doc["markdown"])
