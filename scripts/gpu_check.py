@@ -12,7 +12,7 @@ import warp as wp
 
 from trackerd.bench import bench_observations, bench_pose, bench_rig
 from trackerd.body import DOF_LOWER, DOF_UPPER, NDOF, BodyDims
-from trackerd.pso import SwarmEngine
+from trackerd.pso import PSOParams, SwarmEngine
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--out", default=".")
@@ -49,6 +49,18 @@ res["cuda_vs_cpu_per_cams_per_block"] = {str(k): {"max_abs_fitness_diff": v[0], 
 print("CUDA vs CPU:", res["cuda_vs_cpu"])
 for k, v in per_variant.items():
     print(f"  cams_per_block {k}: max |dfitness| {v[0]:.2e}, pairs with a count mismatch {v[1]} of {n_total}")
+
+# the inner-edge term (tracker option inner_edges) on CUDA against the CPU device
+states = np.clip(bench_pose(body) + rng.normal(0, 0.6, (256, NDOF)), DOF_LOWER, DOF_UPPER)
+inner = []
+for dev in ("cpu", a.device):
+    eng = SwarmEngine(cams, body, 256, 1, PSOParams(inner_edges=8), device=dev, use_graph=False)
+    eng.set_observations(sils, dists)
+    inner.append(eng.evaluate_states(states))
+res["inner_edges_cuda_vs_cpu"] = {"max_abs_fitness_diff": float(np.abs(inner[0][0] - inner[1][0]).max()),
+                                  "count_mismatches": int((inner[0][2] != inner[1][2]).any(axis=-1).sum()),
+                                  "pairs": int(inner[0][2].shape[0] * inner[0][2].shape[1])}
+print("inner edges, CUDA vs CPU:", res["inner_edges_cuda_vs_cpu"])
 
 cams = bench_rig(4, 480, 270)
 pose = bench_pose(body)
