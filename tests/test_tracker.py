@@ -125,7 +125,7 @@ def test_reset_limbs_resamples_one_limb_per_chosen_particle_around_the_rest_pose
         x = wp.array(np.tile(centre, (P, 1)), dtype=float, device="cpu")
         v = wp.zeros((P, NDOF), dtype=float, device="cpu")
         wp.launch(kswarm.reset_limbs, dim=P,
-                  inputs=[stage, wp.array(masks, dtype=float, device="cpu"), arr(rest), every, scale, 0, arr(sigma),
+                  inputs=[stage, wp.array(masks, dtype=float, device="cpu"), arr(rest), every, scale, 0, 1.0, arr(sigma),
                           arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), rng, x, v], device="cpu")
         xs, vs = x.numpy().copy(), v.numpy().copy()
         chosen = np.arange(P) % every == 1
@@ -162,7 +162,7 @@ def test_reset_limbs_uniform_mode_covers_the_joint_range():
     v = wp.zeros((P, NDOF), dtype=float, device="cpu")
     sigma = np.full(NDOF, 0.05, np.float32)
     wp.launch(kswarm.reset_limbs, dim=P,
-              inputs=[0, wp.array(np.ones((1, NDOF), np.float32), dtype=float, device="cpu"), arr(rest), every, 3.0, 1,
+              inputs=[0, wp.array(np.ones((1, NDOF), np.float32), dtype=float, device="cpu"), arr(rest), every, 3.0, 1, 1.0,
                       arr(sigma), arr(sigma), arr(DOF_LOWER), arr(DOF_UPPER), rng, x, v], device="cpu")
     xs = x.numpy().copy()
     ps = np.nonzero((np.arange(P) % every == 1) & ((np.arange(P) // every) % 4 == 3))[0]   # right leg
@@ -174,3 +174,41 @@ def test_reset_limbs_uniform_mode_covers_the_joint_range():
     assert np.all(np.abs(got.mean(axis=0) - 0.5) < 0.06) and np.all(np.abs(got.std(axis=0) - 12 ** -0.5) < 0.04)
     assert np.array_equal(xs[ps][:, :22], np.tile(rest[:22], (len(ps), 1)))
 
+
+
+def test_reset_limbs_fraction_redraws_only_some_of_the_limbs_dofs():
+    """limb_reset_fraction q: each DOF of the reset limb is re-drawn with probability q, else kept."""
+    import warp as wp
+
+    from trackerd.body import DOF_LOWER, DOF_UPPER, NDOF, neutral_pose
+    from trackerd.kernels import swarm as kswarm
+    P, every, q = 8 * 4 * 1500, 8, 0.5
+    arr = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device="cpu")
+    rest = neutral_pose(get_body("medium")).astype(np.float32)
+    sigma = np.full(NDOF, 0.05, np.float32)
+
+    def run(fraction):
+        rng = wp.zeros(P, dtype=wp.uint32, device="cpu")
+        wp.launch(kswarm.seed_rng, dim=P, inputs=[9, rng], device="cpu")
+        x = wp.array(np.tile(rest, (P, 1)), dtype=float, device="cpu")
+        v = wp.zeros((P, NDOF), dtype=float, device="cpu")
+        wp.launch(kswarm.reset_limbs, dim=P,
+                  inputs=[0, wp.array(np.ones((1, NDOF), np.float32), dtype=float, device="cpu"), arr(rest), every,
+                          3.0, 1, fraction, arr(sigma), arr(sigma), arr(DOF_LOWER), arr(DOF_UPPER), rng, x, v],
+                  device="cpu")
+        return x.numpy().copy()
+
+    full, part = run(1.0), run(q)
+    singles = []
+    for limb in range(4):
+        ps = np.nonzero((np.arange(P) % every == 1) & ((np.arange(P) // every) % 4 == limb))[0]
+        dofs = np.arange(10 + 4 * limb, 14 + 4 * limb)
+        kept_full = (full[np.ix_(ps, dofs)] == rest[dofs]).mean(axis=0)
+        kept_part = (part[np.ix_(ps, dofs)] == rest[dofs]).mean(axis=0)
+        assert np.all(kept_full < 0.01)                     # fraction 1: every DOF of the limb is re-drawn
+        assert np.all(np.abs(kept_part - (1 - q)) < 0.05)   # fraction q: each kept with probability 1 - q
+        singles.append(((part[np.ix_(ps, dofs)] != rest[dofs]).sum(axis=1) == 1).mean())
+        others = np.setdiff1d(np.arange(NDOF), dofs)
+        assert np.array_equal(part[np.ix_(ps, others)], np.tile(rest[others], (len(ps), 1)))
+    # one DOF alone re-drawn in 4 q (1 - q)^3 = 25 % of the resets (1500 resets per limb)
+    assert abs(np.mean(singles) - 4 * q * (1 - q) ** 3) < 0.03

@@ -78,6 +78,7 @@ class PSOParams:
     reset_every: int = 0
     reset_scale: float = 3.0
     reset_uniform: bool = False  # True: uniformly within the DOF limits instead
+    reset_fraction: float = 1.0  # probability that each of the reset limb's DOFs is re-drawn
     outline: str = "rows+columns"  # where the edge term samples the model outline: run ends along
                                # rows and columns, or along rows only ("rows")
     inner_edges: int = 0       # inner-edge samples per cone side (0: off): where a cone lies in front
@@ -275,7 +276,8 @@ class SwarmEngine:
         p = self.params
         if p.reset_every > 0:
             self._launch(kswarm.reset_limbs, self.P, [int(stage), self.masks, self.rest, int(p.reset_every),
-                                                      float(p.reset_scale), int(p.reset_uniform), self.sigma,
+                                                      float(p.reset_scale), int(p.reset_uniform),
+                                                      float(p.reset_fraction), self.sigma,
                                                       self.sigma_v, self.lo,
                                                       self.hi, self.rng, self.x, self.v])
 

@@ -68,6 +68,7 @@ class TrackerConfig:
     limb_reset_every: int = 8
     limb_reset_uniform: bool = True
     limb_reset_scale: float = 3.0
+    limb_reset_fraction: float = 1.0  # each of the reset limb's DOFs is re-drawn with this probability
     # inner edges (kernels/fitness.py inner_sample): where a cone lies in front of another (an arm
     # across the torso), inner_edges points on each of its two sides are sampled in the edge distance
     # map as well; needs image edges inside the silhouette (processing edge_method
@@ -133,6 +134,9 @@ class TrackerConfig:
                 or not set(self.inner_cones) <= set(SEGMENTS)):
             raise ConfigError(source, f"{prefix}.inner_cones", f"a list of cones among {', '.join(SEGMENTS)}",
                               self.inner_cones)
+        f = self.limb_reset_fraction
+        if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0.0 < f <= 1.0:
+            raise ConfigError(source, f"{prefix}.limb_reset_fraction", "a probability in (0, 1]", f)
         if not isinstance(self.limb_reset_uniform, bool):
             raise ConfigError(source, f"{prefix}.limb_reset_uniform", "true or false", self.limb_reset_uniform)
         if self.fps <= 0:
@@ -268,6 +272,7 @@ class Tracker:
                                 wide_every=cfg.wide_every, wide_scale=cfg.wide_scale,
                                 rest=neutral_pose(self.body), reset_every=cfg.limb_reset_every,
                                 reset_scale=cfg.limb_reset_scale, reset_uniform=cfg.limb_reset_uniform,
+                                reset_fraction=cfg.limb_reset_fraction,
                                 stages=schedule_stages(cfg.schedule, cfg.iterations), **cfg.edge_params())
         self.engine = SwarmEngine(self.cameras, self.body, cfg.particles, cfg.iterations, self.params,
                                   device=device, seed=cfg.seed, use_graph=cfg.use_graph)

@@ -231,7 +231,8 @@ def limb_of(d: int) -> int:
 
 @wp.kernel
 def reset_limbs(stage: int, masks: wp.array2d(dtype=float), rest: wp.array(dtype=float),
-                reset_every: int, reset_scale: float, reset_uniform: int, sigma: wp.array(dtype=float),
+                reset_every: int, reset_scale: float, reset_uniform: int, reset_fraction: float,
+                sigma: wp.array(dtype=float),
                 sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
                 rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float), v: wp.array2d(dtype=float)):
     """Launched right after :func:`rediversify` (stage 0) or :func:`restage`: the limb-reset
@@ -242,7 +243,10 @@ def reset_limbs(stage: int, masks: wp.array2d(dtype=float), rest: wp.array(dtype
     still down when it was raised sideways) is too far from the truth for any spread around the
     centre, and the fitness has a barrier between (a limb moved off the body into the background
     costs before it meets the observed limb). A global hypothesis lets the swarm jump there. The
-    other particles and DOFs are untouched."""
+    other particles and DOFs are untouched. With ``reset_fraction`` < 1 each of the limb's DOFs is
+    re-drawn only with that probability and otherwise kept: a limb that is wrong in one or two of its
+    angles (an elbow folded while the shoulder is right) is found far more often than by drawing all
+    four at once."""
     p = wp.tid()
     limb = reset_limb(p, reset_every)
     if limb >= 0:
@@ -252,7 +256,12 @@ def reset_limbs(stage: int, masks: wp.array2d(dtype=float), rest: wp.array(dtype
             nv = wp.randn(state)
             u = wp.randf(state)
             m = masks[stage, d]
-            if limb_of(d) == limb and m > 0.0:
+            redraw = limb_of(d) == limb and m > 0.0
+            if reset_fraction < 1.0:
+                # one more draw only in this mode, so that reset_fraction 1 keeps the random stream
+                if wp.randf(state) >= reset_fraction:
+                    redraw = False
+            if redraw:
                 xd = rest[d] + m * reset_scale * sigma[d] * nx
                 if reset_uniform != 0:
                     # abduction (each limb's second DOF) not below 0: an arm or leg drawn across the
