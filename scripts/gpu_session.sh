@@ -7,6 +7,8 @@
 #   PART=gpubench: Table I on CPU and GPU in one run (speed-up) and the GPU sweeps with the best
 #                variant (default and rows-only outline)
 #   PART=cpu:    the Table I grid on CPU and GPU in one run (speed-up column)
+#   PART=mini:   a few minutes' lease: speed-up at 1000, the 300 / 10,000 sweep, correctness, the
+#                daemon as fast as possible, the inner-edge term
 #   PART=daemon: the image-processing pool (1..8 workers) and the daemon on recording REC: paced at
 #                its own frame rate (1x), and as fast as possible (lossless: on-demand reading)
 set -uo pipefail
@@ -69,6 +71,26 @@ elif [ "$PART" = compact ]; then
   grep -v "^pass" $OUT/gpu_check.log | tail -12; echo "== unroll 16"; grep "pass\|CUDA" $OUT/unroll16/gpu_check.log
   grep "ms" $OUT/bench.log | head -8; echo "== inner edges 8"; grep "ms" $OUT/bench_inner8.log | head -4
   for N in 1x max; do echo "== $N"; grep "replay finished\|end_to_end  \|processing  \|estimation  \|deadline misses" $OUT/daemon_$N.log; grep -A3 end_to_end_ms $OUT/daemon_$N.log | head -4; done
+elif [ "$PART" = mini ]; then
+  # the least that answers the open targets, for a lease of a few minutes: speed-up at 1000 and the
+  # 300 / 10,000 sweep (default block), correctness of every variant, the daemon as fast as possible
+  trap 'tar czf $FINAL/$PART.tgz -C /tmp trackerd_$PART' TERM INT
+  python3 scripts/bench.py --devices cpu,cuda:0 --cameras 4 --particles 1000 --cpu-frames 5 --frames 100 \
+    --sweep-particles 300,10000 --sweep-sizes '' --json $OUT/bench.json 2>&1 | grep -v "$F" > $OUT/bench.log
+  cp $OUT/bench.log $OUT/card_$PART.txt $FINAL/
+  TUNE_GRID=32x1,32x2 python3 scripts/gpu_check.py --quick --out $OUT 2>&1 | grep -v "$F" > $OUT/gpu_check.log
+  cp $OUT/gpu_check.log $FINAL/
+  [ -n "$REC" ] && { timeout 80 python3 -m trackerd replay $REC --speed max --lossless --particles 300 --iterations 10 \
+      --device cuda:0 --timing $OUT/daemon_timing_max.jsonl --endpoint tcp://127.0.0.1:5$((RANDOM % 1000 + 6000)) 2>&1 \
+      | grep -v "INFO\|$F" | tail -24 > $OUT/daemon_max.log
+    python3 scripts/timing_after_warmup.py $OUT/daemon_timing_max.jsonl --skip 25 >> $OUT/daemon_max.log 2>&1
+    cp $OUT/daemon_max.log $FINAL/; }
+  python3 scripts/bench.py --devices cuda:0 --cameras 4 --particles 1000 --frames 100 --inner-edges 8 \
+    --sweep-particles 10000 --sweep-sizes '' --json $OUT/bench_inner8.json 2>&1 | grep -v "$F" > $OUT/bench_inner8.log
+  cp $OUT/bench_inner8.log $FINAL/
+  grep "ms\|speed" $OUT/bench.log | head -12; grep -v "^pass" $OUT/gpu_check.log | tail -10
+  grep "replay finished\|end_to_end  \|deadline misses" $OUT/daemon_max.log; grep -A3 end_to_end_ms $OUT/daemon_max.log | head -4
+  grep "ms" $OUT/bench_inner8.log | head -3
 elif [ "$PART" = gpubench ]; then
   read BD CPB < <(best y) || { BD=32; CPB=1; }
   TRACKERD_BLOCK_DIM=$BD TRACKERD_CAMS_PER_BLOCK=$CPB python3 scripts/bench.py --devices cpu,cuda:0 --frames 100 \
