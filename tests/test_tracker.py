@@ -212,3 +212,28 @@ def test_reset_limbs_fraction_redraws_only_some_of_the_limbs_dofs():
         assert np.array_equal(part[np.ix_(ps, others)], np.tile(rest[others], (len(ps), 1)))
     # one DOF alone re-drawn in 4 q (1 - q)^3 = 25 % of the resets (1500 resets per limb)
     assert abs(np.mean(singles) - 4 * q * (1 - q) ** 3) < 0.03
+
+
+def test_track_command_takes_processing_and_inner_edge_options(tmp_path, capsys):
+    """trackerd track --processing JSON sets image-processing keys (here Canny edges inside the
+    silhouette, which the inner-edge term needs); bad keys or values name the option and the field."""
+    import json
+
+    from tiny import tiny_recording, tiny_tracker
+    from trackerd.cli import main
+
+    rec = tiny_recording(tmp_path / "rec", frames=3)
+    out = tmp_path / "p.jsonl"
+    tracker = json.dumps({**tiny_tracker(1), "inner_edges": 4, "inner_cones": ["l_lower_arm", "r_lower_arm"]})
+    assert main(["track", str(rec), "--out", str(out), "--quiet", "--tracker", tracker,
+                 "--processing", '{"edge_method": "silhouette+canny", "canny_dilate": 3}']) == 0
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["frame"] for r in rows] == [0, 1, 2] and all(np.isfinite(r["fitness"]) for r in rows)
+    capsys.readouterr()
+    assert main(["track", str(rec), "--out", str(out), "--quiet", "--processing", '{"edge_method": "sobel"}']) != 0
+    err = capsys.readouterr().err
+    assert "--processing" in err and "edge_method" in err and "sobel" in err
+    assert main(["track", str(rec), "--out", str(out), "--quiet", "--processing", '["x"]']) != 0
+    assert "--processing" in capsys.readouterr().err
+    assert main(["track", str(rec), "--out", str(out), "--quiet", "--tracker", '{"inner_cones": ["tail"]}']) != 0
+    assert "tracker.inner_cones" in capsys.readouterr().err
