@@ -20,6 +20,13 @@ export PYTHONUNBUFFERED=1
 F='^Module\|took\|^Warp\|CUDA Toolkit\|Devices:\|"c\|Kernel cache\|cache/warp'
 nvidia-smi --query-gpu=name,driver_version,clocks.sm,clocks.max.sm,temperature.gpu --format=csv | tee $OUT/card_$PART.txt
 best() { python3 -c "import json; d=json.load(open('$OUT/gpu_check.json' if '$1'=='x' else '/tmp/trackerd_best.json')); print(d['best_block_dim'], d['best_cams_per_block'])"; }
+# the daemon on recording REC, 300 x 10 on cuda:0: replay NAME "ARGS" TIMEOUT_S (log and timing in $OUT)
+replay() {
+  timeout $3 python3 -m trackerd replay $REC $2 --lossless --particles 300 --iterations 10 --device cuda:0 \
+    --timing $OUT/daemon_timing_$1.jsonl --endpoint tcp://127.0.0.1:5$((RANDOM % 1000 + 6000)) 2>&1 \
+    | grep -v "INFO\|$F" | tail -24 > $OUT/daemon_$1.log
+  python3 scripts/timing_after_warmup.py $OUT/daemon_timing_$1.jsonl --skip 25 >> $OUT/daemon_$1.log 2>&1
+}
 if [ "$PART" = gpu ]; then
   python3 scripts/gpu_check.py --out $OUT 2>&1 | grep -v "$F" > $OUT/gpu_check.log
   cp $OUT/gpu_check.json /tmp/trackerd_best.json
@@ -54,14 +61,8 @@ elif [ "$PART" = compact ]; then
   python3 scripts/bench.py --devices cpu,cuda:0 --cameras 4 --particles 300,1000 --cpu-frames 10 --frames 100 \
     --sweep-particles 10000 --sweep-sizes '' --json $OUT/bench.json 2>&1 | grep -v "$F" > $OUT/bench.log
   cp $OUT/bench.log $OUT/bench.json $FINAL/
-  for RUN in "1x|--speed 1" "max|--speed max"; do
-    NAME=${RUN%%|*}; ARGS=${RUN#*|}
-    timeout 100 python3 -m trackerd replay $REC $ARGS --lossless --particles 300 --iterations 10 --device cuda:0 \
-      --timing $OUT/daemon_timing_$NAME.jsonl --endpoint tcp://127.0.0.1:5$((RANDOM % 1000 + 6000)) 2>&1 \
-      | grep -v "INFO\|$F" | tail -24 > $OUT/daemon_$NAME.log
-    python3 scripts/timing_after_warmup.py $OUT/daemon_timing_$NAME.jsonl --skip 25 >> $OUT/daemon_$NAME.log 2>&1
-    cp $OUT/daemon_$NAME.log $FINAL/
-  done
+  replay 1x "--speed 1" 100; cp $OUT/daemon_1x.log $FINAL/
+  replay max "--speed max" 100; cp $OUT/daemon_max.log $FINAL/
   # the inner-edge term (tracker option inner_edges): its cost on the GPU
   python3 scripts/bench.py --devices cuda:0 --cameras 4 --particles 300,1000 --frames 100 --inner-edges 8 \
     --sweep-particles 10000 --sweep-sizes '' --json $OUT/bench_inner8.json 2>&1 | grep -v "$F" > $OUT/bench_inner8.log
@@ -80,11 +81,7 @@ elif [ "$PART" = mini ]; then
   cp $OUT/bench.log $OUT/card_$PART.txt $FINAL/
   TUNE_GRID=32x1,32x2 python3 scripts/gpu_check.py --quick --out $OUT 2>&1 | grep -v "$F" > $OUT/gpu_check.log
   cp $OUT/gpu_check.log $FINAL/
-  [ -n "$REC" ] && { timeout 80 python3 -m trackerd replay $REC --speed max --lossless --particles 300 --iterations 10 \
-      --device cuda:0 --timing $OUT/daemon_timing_max.jsonl --endpoint tcp://127.0.0.1:5$((RANDOM % 1000 + 6000)) 2>&1 \
-      | grep -v "INFO\|$F" | tail -24 > $OUT/daemon_max.log
-    python3 scripts/timing_after_warmup.py $OUT/daemon_timing_max.jsonl --skip 25 >> $OUT/daemon_max.log 2>&1
-    cp $OUT/daemon_max.log $FINAL/; }
+  [ -n "$REC" ] && { replay max "--speed max" 80; cp $OUT/daemon_max.log $FINAL/; }
   python3 scripts/bench.py --devices cuda:0 --cameras 4 --particles 1000 --frames 100 --inner-edges 8 \
     --sweep-particles 10000 --sweep-sizes '' --json $OUT/bench_inner8.json 2>&1 | grep -v "$F" > $OUT/bench_inner8.log
   cp $OUT/bench_inner8.log $FINAL/
@@ -108,11 +105,7 @@ else
   python3 scripts/bench_processing.py --recording $REC --tracking-size 480x270 \
     --workers 1 2 4 8 --num-frames 300 --json $OUT/processing.json 2>&1 | grep -v "$F" | tee $OUT/processing.log
   for RUN in "1x|--speed 1" "max|--speed max"; do
-    NAME=${RUN%%|*}; ARGS=${RUN#*|}
-    timeout 150 python3 -m trackerd replay $REC $ARGS --lossless --particles 300 --iterations 10 --device cuda:0 \
-      --timing $OUT/daemon_timing_$NAME.jsonl --endpoint tcp://127.0.0.1:5$((RANDOM % 1000 + 6000)) 2>&1 \
-      | grep -v "INFO\|$F" | tail -24 > $OUT/daemon_$NAME.log
-    python3 scripts/timing_after_warmup.py $OUT/daemon_timing_$NAME.jsonl --skip 25 >> $OUT/daemon_$NAME.log 2>&1
+    NAME=${RUN%%|*}; replay $NAME "${RUN#*|}" 150
     echo "== $NAME"; grep "replay finished\|end_to_end  \|processing  \|estimation  \|deadline misses\|drops:" $OUT/daemon_$NAME.log
   done
 fi

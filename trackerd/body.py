@@ -59,6 +59,7 @@ DOF_INDEX = {n: i for i, n in enumerate(DOF_NAMES)}
 SEGMENTS = ["pelvis", "torso", "head", "l_upper_arm", "l_lower_arm", "r_upper_arm", "r_lower_arm",
             "l_upper_leg", "l_lower_leg", "r_upper_leg", "r_lower_leg"]
 NSEG = len(SEGMENTS)
+ALL_CONES = (1 << NSEG) - 1   # a bit mask of cones (bit s: SEGMENTS[s]) that selects all of them
 
 JOINTS = ["pelvis", "thorax", "neck", "head", "l_shoulder", "l_elbow", "l_wrist", "r_shoulder",
           "r_elbow", "r_wrist", "l_hip", "l_knee", "l_ankle", "r_hip", "r_knee", "r_ankle"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .body import BodyDims, forward_kinematics
+from .body import ALL_CONES, BodyDims, forward_kinematics
 from .camera import Camera
 
 f32 = np.float32
@@ -103,7 +103,6 @@ def column_outline(quads: np.ndarray, ok: np.ndarray, width: int, height: int) -
 
 INNER_T0 = f32(0.1)
 INNER_MARGIN = f32(0.05)
-ALL_CONES = (1 << 11) - 1
 
 
 def _inside_quad(q: np.ndarray, pt: np.ndarray) -> bool:

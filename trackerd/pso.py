@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import warp as wp
 
-from .body import DOF_LOWER, DOF_UPPER, NDOF, NSEG, BodyDims
+from .body import ALL_CONES, DOF_LOWER, DOF_UPPER, NDOF, NSEG, BodyDims
 from .camera import Camera
 from .errors import DeviceError
 from .kernels import fitness as kfit
@@ -83,7 +83,7 @@ class PSOParams:
                                # rows and columns, or along rows only ("rows")
     inner_edges: int = 0       # inner-edge samples per cone side (0: off): where a cone lies in front
                                # of another, its sides are sampled in the edge distance map too
-    inner_cones: int = (1 << 11) - 1  # bit s: cone s (trackerd.body.SEGMENTS order) has inner samples
+    inner_cones: int = ALL_CONES  # bit s: cone s (trackerd.body.SEGMENTS order) has inner samples
 
     def stage_plan(self, iterations: int) -> list[tuple[int, np.ndarray]]:
         if not self.stages:

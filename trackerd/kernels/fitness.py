@@ -292,36 +292,34 @@ def inner_sample(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.v
     s = i // per
     h = (i - s * per) // samples
     k = i - s * per - h * samples
-    ey = quad_y[p, c, s]
-    ok = ((cone_mask >> s) & 1) != 0 and ey[0] <= ey[1]
-    t = INNER_T0 + (1.0 - 2.0 * INNER_T0) * (float(k) + 0.5) / float(samples)
-    a = quads[p, c, s, 0]
-    b = quads[p, c, s, 3]
-    if h == 1:
-        a = quads[p, c, s, 1]
-        b = quads[p, c, s, 2]
-    pt = a + t * (b - a)
-    u = int(wp.floor(pt[0] + 0.5))
-    v = int(wp.floor(pt[1] + 0.5))
-    if u < 0 or v < 0 or u >= dist.shape[2] or v >= dist.shape[1]:
-        ok = False
-    zs = quad_z[p, c, s]
-    z = zs[0] + t * (zs[1] - zs[0])
-    front = int(0)
-    hidden = int(0)
-    if ok:
-        for j in range(NSEG):
-            ej = quad_y[p, c, j]
-            if j != s and ej[0] <= ej[1] and pt[1] >= ej[0] and pt[1] <= ej[1]:
-                if inside_quad(quads, p, c, j, pt) == 1:
-                    zj = axis_depth(quads, quad_z, p, c, j, pt)
-                    if z < zj - INNER_MARGIN:
-                        front = 1
-                    elif zj < z - INNER_MARGIN:
-                        hidden = 1
     out = wp.vec2(0.0, 0.0)
-    if front == 1 and hidden == 0:
-        out = wp.vec2(1.0, dist[c, v, u])
+    ey = quad_y[p, c, s]
+    if ((cone_mask >> s) & 1) != 0 and ey[0] <= ey[1]:
+        t = INNER_T0 + (1.0 - 2.0 * INNER_T0) * (float(k) + 0.5) / float(samples)
+        a = quads[p, c, s, 0]
+        b = quads[p, c, s, 3]
+        if h == 1:
+            a = quads[p, c, s, 1]
+            b = quads[p, c, s, 2]
+        pt = a + t * (b - a)
+        u = int(wp.floor(pt[0] + 0.5))
+        v = int(wp.floor(pt[1] + 0.5))
+        if u >= 0 and v >= 0 and u < dist.shape[2] and v < dist.shape[1]:
+            zs = quad_z[p, c, s]
+            z = zs[0] + t * (zs[1] - zs[0])
+            front = int(0)
+            hidden = int(0)
+            for j in range(NSEG):
+                ej = quad_y[p, c, j]
+                if j != s and ej[0] <= ej[1] and pt[1] >= ej[0] and pt[1] <= ej[1]:
+                    if inside_quad(quads, p, c, j, pt) == 1:
+                        zj = axis_depth(quads, quad_z, p, c, j, pt)
+                        if z < zj - INNER_MARGIN:
+                            front = 1
+                        elif zj < z - INNER_MARGIN:
+                            hidden = 1
+            if front == 1 and hidden == 0:
+                out = wp.vec2(1.0, dist[c, v, u])
     return out
 
 
