@@ -1,0 +1,58 @@
+"""scripts/diagnose_track.py on a small synthetic recording: fitness of the track against the truth,
+and silhouette recall per cone."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from trackerd.body import DOF_INDEX
+from trackerd.recording import Recording
+from trackerd.synth import synthesize
+
+ROOT = Path(__file__).resolve().parent.parent
+CLIP = ROOT / "trackerd" / "data" / "cmu_131_01.bvh"
+
+
+@pytest.fixture(scope="module")
+def rec_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("diag") / "rec"
+    synthesize(CLIP, out, cameras=3, size=(256, 144), fps=25, frames=3, start=2.0, seed=2, fmt="png", shadow=0.0)
+    return out
+
+
+def _run(*args):
+    r = subprocess.run([sys.executable, str(ROOT / "scripts" / "diagnose_track.py"), *map(str, args)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r.stdout
+
+
+def test_fitness_tells_a_wrong_arm_from_the_truth(rec_dir, tmp_path):
+    truth = Recording.open(rec_dir).ground_truth_states()
+    poses = tmp_path / "poses.jsonl"
+    d0 = DOF_INDEX["r_shoulder_flex"]
+    with open(poses, "w") as fh:
+        for f, s in enumerate(truth):
+            wrong = s.copy()
+            wrong[d0:d0 + 4] = [1.5, 1.2, 0.0, 1.5]      # the right arm somewhere else
+            fh.write(json.dumps({"frame": f, "state": wrong.tolist(), "body": "medium"}) + "\n")
+    out = _run("fitness", rec_dir, poses, "--frames", "1,2", "--body", "recording", "--json",
+               "--tracker", '{"particles": 40, "iterations": 2}')
+    rows = [json.loads(l) for l in out.splitlines() if l.startswith("{")]
+    assert [r["frame"] for r in rows] == [1, 2]
+    for r in rows:
+        assert r["truth"] < r["track"] - 0.01                  # the wrong arm costs fitness
+        assert r["track_true_right_arm"] == pytest.approx(r["truth"], abs=1e-6)   # putting it back is the truth
+        assert r["track_true_left_arm"] == pytest.approx(r["track"], abs=0.002)
+        assert r["track_error_mm"] > 10                       # one arm off: about 15 mm over 16 joints
+
+
+def test_recall_covers_every_cone_and_the_silhouette_outside_the_model(rec_dir):
+    out = _run("recall", rec_dir, "--step", "1").splitlines()
+    cones = dict(zip(out[0].split()[::2], map(float, out[0].split()[1::2])))
+    assert len(cones) == 11 and cones["torso"] > 0.9 and all(0.0 <= v <= 1.0 for v in cones.values())
+    outside = float(out[1].split(": ")[1])
+    assert 0.0 <= outside < 0.15
