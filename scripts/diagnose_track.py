@@ -38,13 +38,8 @@ ARMS = {"left arm": DOF_INDEX["l_shoulder_flex"], "right arm": DOF_INDEX["r_shou
 
 
 def body_of(name: str, rec: Recording):
-    if name == "recording":
-        return rec.body_dims
-    base, _, scale = name.rpartition("x")        # "xsmallx1.03": preset xsmall scaled by 1.03
-    try:
-        return get_body(base).scaled(float(scale), name=name)
-    except ValueError:
-        return get_body(name)
+    """'recording': the manifest's dimensions; else a preset, scaled preset ("xsmallx1.03") or path."""
+    return rec.body_dims if name == "recording" else get_body(name)
 
 
 def observations(rec, proc, frames):
