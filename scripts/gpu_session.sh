@@ -85,8 +85,10 @@ elif [ "$PART" = mini ]; then
   python3 scripts/bench.py --devices cuda:0 --cameras 4 --particles 1000 --frames 100 --inner-edges 8 \
     --sweep-particles 10000 --sweep-sizes '' --json $OUT/bench_inner8.json 2>&1 | grep -v "$F" > $OUT/bench_inner8.log
   cp $OUT/bench_inner8.log $FINAL/
+  # the automatic start spread over frames (tracker.init_slice): its worst frame against the whole start
+  [ -n "$REC" ] && { replay slice2 "--speed max --tracker {\"init_slice\":2}" 80; cp $OUT/daemon_slice2.log $FINAL/; }
   grep "ms\|speed" $OUT/bench.log | head -12; grep -v "^pass" $OUT/gpu_check.log | tail -10
-  grep "replay finished\|end_to_end  \|deadline misses" $OUT/daemon_max.log; grep -A3 end_to_end_ms $OUT/daemon_max.log | head -4
+  for N in max slice2; do echo "== $N"; grep "replay finished\|end_to_end  \|deadline misses" $OUT/daemon_$N.log; grep -A3 end_to_end_ms $OUT/daemon_$N.log | head -4; done
   grep "ms" $OUT/bench_inner8.log | head -3
 elif [ "$PART" = gpubench ]; then
   read BD CPB < <(best y) || { BD=32; CPB=1; }

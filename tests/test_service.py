@@ -293,6 +293,28 @@ def test_plate_background_missing_is_a_config_error(recording, tmp_path):
 
 
 # ----------------------------------------------------------------------------------------------- record_input
+def test_a_sliced_start_reports_initializing_frames_then_tracks_and_publishes_every_set(recording, tmp_path):
+    """tracker.init_slice 1 in the daemon (set through replay's --tracker): the automatic start's four
+    searches (one body, one heading, front/back, polish) take one frame set each; every set is still
+    published, in order, the first four as initializing."""
+    import argparse
+
+    from trackerd.commands.replay import add_replay_arguments, replay_doc
+    ap = argparse.ArgumentParser()
+    add_replay_arguments(ap)
+    args = ap.parse_args([str(recording), "--tracker", '{"init_slice": 1}', "--seed", "3"])
+    base = base_doc(recording, tmp_path)
+    doc = replay_doc(args, base)
+    assert doc["tracker"] == {**TINY_TRACKER, "init_slice": 1, "seed": 3}
+    res = run_pipeline(config_from_dict(doc, source="<test>"), notify=False)
+    assert res.reason == "eos" and res.stats.tracked == res.stats.published == FRAMES
+    poses = read_jsonl(tmp_path / "poses.jsonl")
+    assert [p["frame"] for p in poses] == list(range(FRAMES))
+    assert [p["tracking_state"] for p in poses[:5]] == ["initializing"] * 4 + ["tracking"]
+    with pytest.raises(ConfigError, match="--tracker"):
+        replay_doc(ap.parse_args([str(recording), "--tracker", "[1]"]), base)
+
+
 def test_record_input_replays_exactly(recording, tmp_path):
     rec_out = tmp_path / "recorded"
     doc = base_doc(recording, tmp_path, record_input={"path": str(rec_out)})

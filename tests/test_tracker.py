@@ -237,3 +237,47 @@ def test_track_command_takes_processing_and_inner_edge_options(tmp_path, capsys)
     assert "--processing" in capsys.readouterr().err
     assert main(["track", str(rec), "--out", str(out), "--quiet", "--tracker", '{"inner_cones": ["tail"]}']) != 0
     assert "tracker.inner_cones" in capsys.readouterr().err
+
+
+def test_a_sliced_start_spreads_the_searches_over_frames_and_ends_where_the_whole_start_does():
+    """init_slice k: each frame runs at most k of the automatic start's searches and reports
+    "initializing" with the best pose so far; on the same observations the sliced start ends with
+    exactly the pose and body of the start made in one frame."""
+    body = get_body("medium")
+    cams = rig()
+    s = walking_pose(body, 0.0)
+    obs = model_observations(s, body, cams)
+    whole = Tracker(cams, "auto", TrackerConfig(**FAST))
+    first = whole.step(obs, 0)
+    sliced = Tracker(cams, "auto", TrackerConfig(**{**FAST, "init_slice": 3}))
+    calls = []
+    search = sliced._search
+    sliced._search = lambda *a, **k: calls.append(1) or search(*a, **k)
+    searches = len(FAST["init_bodies"]) * FAST["init_headings"] + 3     # + flip, keep, refine (no scales)
+    per_frame, f = [], 0
+    while not sliced.initialized:
+        n0 = len(calls)
+        est = sliced.step(obs, f)
+        per_frame.append(len(calls) - n0)
+        assert est.tracking_state == "initializing" and np.all(np.isfinite(est.joints))
+        f += 1
+    assert per_frame == [3] * (searches // 3) + ([searches % 3] if searches % 3 else [])
+    assert np.array_equal(sliced.last_state, whole.last_state) and sliced.body.name == whole.body.name
+    assert est.fitness == first.fitness
+    # then it tracks like the other
+    nxt = walking_pose(body, 1 / 25)
+    a, b = whole.step(model_observations(nxt, body, cams), f), sliced.step(model_observations(nxt, body, cams), f)
+    assert a.tracking_state == b.tracking_state == "tracking"
+    assert joint_error_mm(b, nxt, body) < 60
+
+
+def test_a_sliced_start_begins_again_when_the_person_is_gone():
+    body = get_body("medium")
+    cams = rig()
+    obs = model_observations(walking_pose(body, 0.0), body, cams)
+    trk = Tracker(cams, "auto", TrackerConfig(**{**FAST, "init_slice": 2}))
+    trk.step(obs, 0)
+    assert trk._start is not None
+    empty = [Observation(np.zeros_like(o.silhouette), np.zeros_like(o.edges), np.ones_like(o.distance)) for o in obs]
+    est = trk.step(empty, 1)
+    assert est.tracking_state == "initializing" and trk._start is None and not trk.initialized

@@ -85,6 +85,8 @@ class TrackerConfig:
     init_scales: tuple = (0.94, 0.97, 1.03, 1.06)
     init_scale_margin: float = 0.02  # relative fitness gain a scaled body needs over the preset
     init_min_cameras: int = 2
+    init_slice: int = 0              # > 0: at most this many of the start's searches per frame (the start
+                                     # then spans several frames, reported "initializing"); 0: all at once
     # lost track
     lost_fitness: float = 0.6
     lost_frames: int = 3
@@ -118,7 +120,7 @@ class TrackerConfig:
                 schedule_stages(self.schedule, self.iterations)
             except ValueError as e:
                 raise ConfigError(source, f"{prefix}.schedule", str(e), self.schedule) from None
-        for n in ("wide_every", "limb_reset_every", "inner_edges"):
+        for n in ("wide_every", "limb_reset_every", "inner_edges", "init_slice"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(source, f"{prefix}.{n}", "an integer >= 0 (0: off)", v)
@@ -277,6 +279,8 @@ class Tracker:
         self.engine = SwarmEngine(self.cameras, self.body, cfg.particles, cfg.iterations, self.params,
                                   device=device, seed=cfg.seed, use_graph=cfg.use_graph)
         self._init_engine: SwarmEngine | None = None
+        self._start = None          # the automatic start in progress (init_slice > 0), a generator
+        self._start_center = None
         self.initialized = False
         self.lost_count = 0
         self.last_state: np.ndarray | None = None
@@ -328,29 +332,30 @@ class Tracker:
         eng.set_center(best.state)
         return best
 
-    def initialize(self, sils, dists, valid, observations) -> tuple | None:
-        """Automatic start: (FrameResult, body) or None when the person can't be located."""
+    def _start_searches(self, eng: SwarmEngine, center_of):
+        """The automatic start as a sequence of short searches on the init engine, with whatever
+        observations it holds: yields (best FrameResult so far, its body) after each search and
+        returns the final (FrameResult, body). ``center_of()`` gives the person's latest position."""
         cfg = self.config
-        center = silhouette_center(self.cameras, observations, cfg.init_min_cameras)
-        if center is None:
-            return None
-        eng = self._get_init_engine()
-        eng.set_observations(sils, dists, valid)
         bodies = [get_body(n) for n in cfg.init_bodies] if self.body_mode == "auto" else [self.body]
         best, best_body = None, None
         for body in bodies:
             for h in range(cfg.init_headings):
                 yaw = -np.pi + (h + 0.5) * 2 * np.pi / cfg.init_headings
+                center = center_of()
                 start = neutral_pose(body, center[0], center[1], yaw)
                 r = self._search(eng, body, start, cfg.init_rounds)
                 if best is None or r.fitness < best.fitness:
                     best, best_body = r, body
+                yield best, best_body
         # front/back: cones are symmetric about their axes, so a body turned by a half turn with
         # mirrored limbs casts nearly the same silhouettes; only knees and elbows (which bend one
         # way) tell them apart. Give both the same polishing search and keep the better.
         flip = self._search(eng, best_body, flipped_pose(best.state), cfg.init_rounds, sigma_scale=0.5)
+        yield best, best_body
         keep = self._search(eng, best_body, best.state, cfg.init_rounds, sigma_scale=0.5)
         best = flip if flip.fitness < keep.fitness else keep
+        yield best, best_body
         # scale: the chosen preset and its scaled variants get the same short search from the same
         # pose; a variant must beat the preset by a margin (the comparison is noisy)
         r = self._search(eng, best_body, best.state, cfg.init_rounds, sigma_scale=0.3)
@@ -359,6 +364,7 @@ class Tracker:
         if self.body_mode != "fixed":
             base, base_fit = best_body, best.fitness
             for s in cfg.init_scales:
+                yield best, best_body
                 body = base.scaled(s, name=f"{base.name}x{s:.2f}")
                 start = best.state.copy()
                 start[DOF_INDEX["root_z"]] *= s   # the feet stay on the floor
@@ -367,10 +373,36 @@ class Tracker:
                     best, best_body = r, body
         return best, best_body
 
+    def initialize(self, sils, dists, valid, observations) -> tuple | None:
+        """Automatic start on this frame: (FrameResult, body), None when the person can't be located,
+        or, with ``init_slice`` > 0, ``(best so far, body, False)`` while the start is still going on:
+        each frame runs at most ``init_slice`` of its searches on that frame's observations, so no
+        frame waits for the whole start (the daemon's worst-case latency)."""
+        cfg = self.config
+        center = silhouette_center(self.cameras, observations, cfg.init_min_cameras)
+        if center is None:
+            self._start = None      # the person is gone: a later start begins again
+            return None
+        eng = self._get_init_engine()
+        eng.set_observations(sils, dists, valid)
+        self._start_center = center
+        if self._start is None:
+            self._start = self._start_searches(eng, lambda: self._start_center)
+        n = 0
+        while cfg.init_slice == 0 or n < cfg.init_slice:
+            try:
+                best, body = next(self._start)
+            except StopIteration as done:
+                self._start = None
+                return done.value
+            n += 1
+        return best, body, False
+
     def reset(self) -> None:
         self.initialized = False
         self.lost_count = 0
         self.last_state = None
+        self._start = None
 
     def _inside_volume(self, state) -> bool:
         lo, hi = np.asarray(self.config.volume_min), np.asarray(self.config.volume_max)
@@ -387,6 +419,8 @@ class Tracker:
                 state = self.last_state if self.last_state is not None else neutral_pose(self.body)
                 return self._estimate(frame, state, 1.0, np.full(ncam, np.nan), np.full(ncam, np.nan),
                                       "initializing", [], t0)
+            if len(found) == 3:     # a sliced start still going on: its best pose so far
+                return self._masked(frame, found[0], valid, "initializing", t0, body=found[1])
             res, body = found
             self.body = body
             self.engine.set_body(body)
@@ -426,16 +460,17 @@ class Tracker:
             self.last_state = state
         return self._masked(frame, res, valid, status, t0)
 
-    def _masked(self, frame, res, valid, status, t0):
+    def _masked(self, frame, res, valid, status, t0, body=None):
         cf = np.where(valid > 0, res.camera_fitness, np.nan)
         ci = np.where(valid > 0, res.camera_iou, np.nan)
-        return self._estimate(frame, res.state, res.fitness, cf, ci, status, list(res.history), t0)
+        return self._estimate(frame, res.state, res.fitness, cf, ci, status, list(res.history), t0, body)
 
-    def _estimate(self, frame, state, fit, cam_fit, cam_iou, status, history, t0) -> PoseEstimate:
+    def _estimate(self, frame, state, fit, cam_fit, cam_iou, status, history, t0, body=None) -> PoseEstimate:
         state = np.asarray(state, dtype=np.float64)
-        joints = forward_kinematics(state, self.body).joints
+        body = body or self.body
+        joints = forward_kinematics(state, body).joints
         return PoseEstimate(frame=int(frame), state=state, joints=joints, fitness=float(fit),
                             camera_fitness=[float(v) for v in cam_fit], camera_overlap=[float(v) for v in cam_iou],
-                            tracking_state=status, body=self.body.name, iterations=self.config.iterations,
+                            tracking_state=status, body=body.name, iterations=self.config.iterations,
                             particles=self.config.particles, gbest_history=[float(h) for h in history],
                             timings={"pso": (time.perf_counter() - t0) * 1000.0})

@@ -56,6 +56,9 @@ def add_replay_arguments(parser, *, recording: bool = True) -> None:
     parser.add_argument("--particles", type=int, default=None, metavar="N", help="PSO particles per device")
     parser.add_argument("--iterations", type=int, default=None, metavar="K", help="PSO iterations per frame")
     parser.add_argument("--seed", type=int, default=None, help="random seed of the swarm")
+    parser.add_argument("--tracker", default=None, metavar="JSON",
+                        help="JSON object of extra tracker settings (TrackerConfig fields), e.g. "
+                             "'{\"init_slice\": 2}'")
     parser.add_argument("--device", action="append", default=None, metavar="DEV",
                         help="compute device: cpu, cuda, cuda:N (repeat for several)")
     parser.add_argument("--fallback-to-cpu", action="store_true", default=None,
@@ -119,6 +122,9 @@ def replay_doc(args, base: dict | None = None, recording=None) -> dict:
     elif getattr(args, "live", None):
         doc["ring_buffer"] = {**(doc.get("ring_buffer") or {}), "policy": "live"}
     trk = dict(doc.get("tracker") or {})
+    if getattr(args, "tracker", None):
+        from .track import _json_option
+        trk.update(_json_option(args.tracker, "--tracker", "TrackerConfig fields"))
     for k in ("particles", "iterations", "seed"):
         if getattr(args, k) is not None:
             trk[k] = getattr(args, k)
