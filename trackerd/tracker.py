@@ -374,10 +374,10 @@ class Tracker:
         return best, best_body
 
     def initialize(self, sils, dists, valid, observations) -> tuple | None:
-        """Automatic start on this frame: (FrameResult, body), None when the person can't be located,
-        or, with ``init_slice`` > 0, ``(best so far, body, False)`` while the start is still going on:
-        each frame runs at most ``init_slice`` of its searches on that frame's observations, so no
-        frame waits for the whole start (the daemon's worst-case latency)."""
+        """Automatic start on this frame: (FrameResult, body, finished), or None when the person can't
+        be located. With ``init_slice`` > 0 each frame runs at most that many of the start's searches
+        on its own observations, so no frame waits for the whole start (the daemon's worst-case
+        latency); until the last one, ``finished`` is False and the result is the best so far."""
         cfg = self.config
         center = silhouette_center(self.cameras, observations, cfg.init_min_cameras)
         if center is None:
@@ -394,7 +394,7 @@ class Tracker:
                 best, body = next(self._start)
             except StopIteration as done:
                 self._start = None
-                return done.value
+                return (*done.value, True)
             n += 1
         return best, body, False
 
@@ -419,9 +419,9 @@ class Tracker:
                 state = self.last_state if self.last_state is not None else neutral_pose(self.body)
                 return self._estimate(frame, state, 1.0, np.full(ncam, np.nan), np.full(ncam, np.nan),
                                       "initializing", [], t0)
-            if len(found) == 3:     # a sliced start still going on: its best pose so far
-                return self._masked(frame, found[0], valid, "initializing", t0, body=found[1])
-            res, body = found
+            res, body, finished = found
+            if not finished:        # a sliced start still going on: its best pose so far
+                return self._masked(frame, res, valid, "initializing", t0, body=body)
             self.body = body
             self.engine.set_body(body)
             self.engine.set_center(res.state)
