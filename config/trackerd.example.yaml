@@ -26,6 +26,8 @@ tracker:                         # PSO settings (trackerd.tracker.TrackerConfig 
   particles: 300
   iterations: 10
   seed: 0
+  init_slice: 2                  # the automatic start spread over frames, 2 of its 39 searches each
+                                 # (the whole start: 84 ms in one frame, H200; docs/benchmarks.md)
 
 devices:
   use: [cuda:0]                  # one evaluation thread per device
