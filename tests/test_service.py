@@ -315,6 +315,22 @@ def test_a_sliced_start_reports_initializing_frames_then_tracks_and_publishes_ev
         replay_doc(ap.parse_args([str(recording), "--tracker", "[1]"]), base)
 
 
+def test_start_moves_the_start_up_heap_out_of_the_collectors_way(recording, tmp_path):
+    """After start-up every live object is in the collector's permanent generation, so a full
+    collection while tracking walks only what tracking made (docs/benchmarks.md: 56-63 ms stalls)."""
+    import gc
+    gc.unfreeze()
+    assert gc.get_freeze_count() == 0
+    pipe = Pipeline(config_from_dict(base_doc(recording, tmp_path), source="<test>"))
+    try:
+        pipe.start(hold_sources=True)
+        frozen = gc.get_freeze_count()
+        assert frozen > 10_000 and len(gc.get_objects()) < frozen     # Warp, numpy, the pipeline, ...
+    finally:
+        pipe.stop()
+        gc.unfreeze()
+
+
 def test_record_input_replays_exactly(recording, tmp_path):
     rec_out = tmp_path / "recorded"
     doc = base_doc(recording, tmp_path, record_input={"path": str(rec_out)})

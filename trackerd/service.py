@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import gc
 import json
 import logging
 import math
@@ -63,6 +64,16 @@ ON_DEMAND_CREDITS = 2      # frame sets between reading and estimation in max-sp
 _STOP_SHARES = {"acquisition": 0.25, "processing": 0.15, "evaluation": 0.25, "publisher": 0.2, "rest": 0.15}
 _SLICE = 0.05                 # longest uninterrupted wait of any pipeline thread
 _MAX_CONSECUTIVE_ERRORS = 25  # estimation failures in a row after which the pipeline is "failed"
+
+
+def _freeze_heap() -> None:
+    """Collect once, then move every object alive after start-up (the imported modules, the kernels'
+    host state, the buffers) into the garbage collector's permanent generation. A full collection
+    must otherwise walk all of them while it holds the GIL, which stops every pipeline thread: on
+    the H100 machine one such pause was 56-63 ms in the first 20 frames of each run
+    (docs/benchmarks.md). Objects made while tracking are still collected as usual."""
+    gc.collect()
+    gc.freeze()
 
 
 # ================================================================================ the rig
@@ -794,6 +805,7 @@ class Pipeline:
         """
         try:
             self._start()
+            _freeze_heap()
             if not hold_sources:
                 self.release_sources()
         except BaseException:
