@@ -180,6 +180,20 @@ def test_rejects_files_that_are_not_timing_logs(tmp_path):
         summarize(tmp_path / "missing.jsonl")
 
 
+def test_a_gzip_compressed_log_reads_the_same(tmp_path):
+    import gzip
+    path = tmp_path / "t.jsonl"
+    write_log(path, n=50)
+    gz = tmp_path / "t.jsonl.gz"
+    gz.write_bytes(gzip.compress(path.read_bytes()))
+    a, b = read_log(path), read_log(gz)
+    assert len(b.frames) == 50 and a.frames == b.frames and a.headers == b.headers
+    bad = tmp_path / "bad.jsonl.gz"
+    bad.write_bytes(path.read_bytes()[:200])           # not gzip at all
+    with pytest.raises(InputError, match="gzip"):
+        read_log(bad)
+
+
 def test_bad_period_is_rejected(tmp_path):
     with pytest.raises(InputError):
         TimingLog(tmp_path / "t.jsonl", 0)

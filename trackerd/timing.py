@@ -204,13 +204,19 @@ def _check_frame(path, lineno, rec) -> None:
 
 
 def read_log(path) -> TimingData:
-    """Parse a timing log. A cut last line (the process was killed) is skipped with a warning; any
+    """Parse a timing log (``.gz``: gzip-compressed). A cut last line (the process was killed) is skipped with a warning; any
     other malformed line raises :class:`InputError` naming the line."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "file", "an existing timing log", "not found")
     data = TimingData(path)
     raw = path.read_bytes()
+    if path.suffix == ".gz":        # an archived log (docs/bench keeps them compressed)
+        import gzip
+        try:
+            raw = gzip.decompress(raw)
+        except (OSError, EOFError) as e:
+            raise InputError(path, "file", "a gzip-compressed timing log", str(e)) from None
     lines = raw.split(b"\n")
     ends_clean = raw.endswith(b"\n")
     if ends_clean:
