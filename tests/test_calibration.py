@@ -662,6 +662,24 @@ def test_opencv_wrong_matrix_shape(tmp_path):
         load_calibration(tmp_path / "c.yaml")
 
 
+def test_opencv_matrix_fields_are_checked_before_opencv_reads_them(tmp_path):
+    """A matrix without ``cols`` made OpenCV's FileNode.mat() abort the process (found by the fuzz
+    test below); now each field is read and checked, and the error names it."""
+    base = _opencv_base()
+    cases = {"no cols": (base.replace("cols: 1", "colz: 1", 1), r"tvec\.cols|\.cols: expected"),
+             "short data": (base.replace("rows: 3", "rows: 4", 1), r"\.data: expected rows x cols"),
+             "huge": (base.replace("rows: 3", "rows: 100000", 1), r"\.rows: expected a whole number from 0 to 64")}
+    for name, (text, pattern) in cases.items():
+        assert text != base, name
+        path = tmp_path / f"{name.replace(' ', '_')}.yaml"
+        path.write_text(text)
+        with pytest.raises(CalibrationError, match=pattern):
+            load_calibration(path)
+    good = tmp_path / "good.yaml"
+    good.write_text(base)
+    assert len(load_calibration(good)) == 2
+
+
 # fuzzing: whatever the bytes, the loaders raise CalibrationError or return validated cameras
 @st.composite
 def mutated(draw, base: str):

@@ -355,17 +355,39 @@ def _cv_child(node, keys: tuple[str, ...]):
     return None, None
 
 
+_CV_MATRIX = "an opencv-matrix (rows, cols, dt, data) or a list of numbers"
+
+
+def _cv_matrix(node, source, fieldname: str) -> np.ndarray:
+    """An ``!!opencv-matrix`` map, read field by field. OpenCV's own ``FileNode.mat()`` aborts the whole
+    process on some malformed matrices (a missing ``cols``, found by the fuzz test), so it is never
+    called: rows and cols must be whole numbers, dt a one-channel type, data rows x cols numbers."""
+    dims = []
+    for key in ("rows", "cols"):
+        ch = node.getNode(key)
+        if ch.empty() or ch.isNone() or not (ch.isInt() or ch.isReal()):
+            raise CalibrationError(source, f"{fieldname}.{key}", f"{_CV_MATRIX}: a whole number", "missing or not a number")
+        v = float(ch.real())
+        if not np.isfinite(v) or v != round(v) or not 0 <= v <= 64:
+            raise CalibrationError(source, f"{fieldname}.{key}", "a whole number from 0 to 64", v)
+        dims.append(int(v))
+    dt = node.getNode("dt")
+    if not dt.empty() and not dt.isNone() and (not dt.isString() or dt.string() not in ("u", "c", "w", "s", "i", "f", "d")):
+        raise CalibrationError(source, f"{fieldname}.dt", "a one-channel element type (u, c, w, s, i, f or d)",
+                               dt.string() if dt.isString() else f"node type {dt.type()}")
+    data = node.getNode("data")
+    if data.empty() or data.isNone() or not data.isSeq():
+        raise CalibrationError(source, f"{fieldname}.data", f"{_CV_MATRIX}: a list of numbers", "missing")
+    vals = _cv_numbers(data, source, f"{fieldname}.data").reshape(-1)
+    if vals.size != dims[0] * dims[1]:
+        raise CalibrationError(source, f"{fieldname}.data", f"rows x cols = {dims[0] * dims[1]} numbers", vals.size)
+    return vals.reshape(dims)
+
+
 def _cv_numbers(node, source, fieldname: str) -> np.ndarray:
     """A matrix (``!!opencv-matrix``) or a plain sequence of numbers, as a float array (matrix shape kept)."""
     if node.isMap():
-        try:
-            m = node.mat()
-        except Exception:
-            m = None
-        if m is None:
-            raise CalibrationError(source, fieldname, "an opencv-matrix (rows, cols, dt, data) or a list of numbers",
-                                   "a map that is not a matrix")
-        return np.asarray(m, dtype=np.float64)
+        return _cv_matrix(node, source, fieldname)
     if node.isSeq():
         vals = []
         for i in range(node.size()):
