@@ -317,7 +317,7 @@ def test_a_sliced_start_reports_initializing_frames_then_tracks_and_publishes_ev
 
 def test_start_moves_the_start_up_heap_out_of_the_collectors_way(recording, tmp_path):
     """After start-up every live object is in the collector's permanent generation, so a full
-    collection while tracking walks only what tracking made (docs/benchmarks.md: 56-63 ms stalls)."""
+    collection while tracking walks only what tracking made (docs/benchmarks.md)."""
     import gc
     gc.unfreeze()
     assert gc.get_freeze_count() == 0

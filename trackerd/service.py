@@ -69,9 +69,9 @@ _MAX_CONSECUTIVE_ERRORS = 25  # estimation failures in a row after which the pip
 def _freeze_heap() -> None:
     """Collect once, then move every object alive after start-up (the imported modules, the kernels'
     host state, the buffers) into the garbage collector's permanent generation. A full collection
-    must otherwise walk all of them while it holds the GIL, which stops every pipeline thread: on
-    the H100 machine one such pause was 56-63 ms in the first 20 frames of each run
-    (docs/benchmarks.md). Objects made while tracking are still collected as usual."""
+    must otherwise walk all of them while it holds the GIL, which stops every pipeline thread (14.9 ms
+    in a 60-frame CPU replay on the 2-core machine; docs/benchmarks.md). Objects made while tracking
+    are still collected as usual."""
     gc.collect()
     gc.freeze()
 
