@@ -204,8 +204,8 @@ def _check_frame(path, lineno, rec) -> None:
 
 
 def read_log(path) -> TimingData:
-    """Parse a timing log (``.gz``: gzip-compressed). A cut last line (the process was killed) is skipped with a warning; any
-    other malformed line raises :class:`InputError` naming the line."""
+    """Parse a timing log (``.gz``: gzip-compressed). A cut last line (the process was killed) is
+    skipped with a warning; any other malformed line raises :class:`InputError` naming the line."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "file", "an existing timing log", "not found")
