@@ -12,6 +12,8 @@ import logging
 import sys
 from pathlib import Path
 
+from . import json_option
+
 log = logging.getLogger("trackerd.replay")
 
 
@@ -123,8 +125,7 @@ def replay_doc(args, base: dict | None = None, recording=None) -> dict:
         doc["ring_buffer"] = {**(doc.get("ring_buffer") or {}), "policy": "live"}
     trk = dict(doc.get("tracker") or {})
     if getattr(args, "tracker", None):
-        from .track import _json_option
-        trk.update(_json_option(args.tracker, "--tracker", "TrackerConfig fields"))
+        trk.update(json_option(args.tracker, "--tracker", "TrackerConfig fields"))
     for k in ("particles", "iterations", "seed"):
         if getattr(args, k) is not None:
             trk[k] = getattr(args, k)

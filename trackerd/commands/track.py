@@ -2,9 +2,8 @@
 from __future__ import annotations
 
 import argparse
-import json
 
-from ..errors import ConfigError
+from . import json_option
 
 
 def _size(s: str):
@@ -41,26 +40,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         pass
 
 
-def _json_option(text, option: str, what: str) -> dict:
-    if not text:
-        return {}
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise ConfigError(option, "(json)", f"a JSON object of {what}", str(e)) from None
-    if not isinstance(d, dict):
-        raise ConfigError(option, "(json)", f"a JSON object of {what}", d)
-    return d
-
-
 def run(args) -> int:
     from ..offline import default_tracking_size, track_recording
     from ..processing import ProcessingConfig
     from ..recording import Recording
     from ..tracker import TrackerConfig
     rec = Recording.open(args.recording)
-    extra = _json_option(args.tracker, "--tracker", "TrackerConfig fields")
-    proc_extra = _json_option(args.processing, "--processing", "image-processing fields")
+    extra = json_option(args.tracker, "--tracker", "TrackerConfig fields")
+    proc_extra = json_option(args.processing, "--processing", "image-processing fields")
     cfg = TrackerConfig.from_dict({"particles": args.particles, "iterations": args.iterations, "seed": args.seed,
                                    "fps": float(rec.fps), **extra}, source="command line")
     has_plates = all(rec.background(i) is not None for i in range(len(rec.entries)))
