@@ -9,6 +9,10 @@
 #   PART=cpu:    the Table I grid on CPU and GPU in one run (speed-up column)
 #   PART=mini:   a few minutes' lease: speed-up at 1000, the 300 / 10,000 sweep, correctness, the
 #                daemon as fast as possible, the inner-edge term
+#   PART=accuracy: many seeds of many tracker configurations (scripts/accuracy_sweep.py) on REC,
+#                a recording with ground truth; the rows go straight to OUTDIR/accuracy_sweep.jsonl
+#   PART=daemoncfg: the daemon on REC as fast as possible with the default and with config file CFG
+#                (environment), and paced at 1x with CFG
 #   PART=daemon: the image-processing pool (1..8 workers) and the daemon on recording REC: paced at
 #                its own frame rate (1x), and as fast as possible (lossless: on-demand reading)
 set -uo pipefail
@@ -90,6 +94,52 @@ elif [ "$PART" = mini ]; then
   grep "ms\|speed" $OUT/bench.log | head -12; grep -v "^pass" $OUT/gpu_check.log | tail -10
   for N in max slice2; do echo "== $N"; grep "replay finished\|end_to_end  \|deadline misses" $OUT/daemon_$N.log; grep -A3 end_to_end_ms $OUT/daemon_$N.log | head -4; done
   grep "ms" $OUT/bench_inner8.log | head -3
+elif [ "$PART" = accuracy ]; then
+  # many seeds of many tracker configurations on recording REC (docs/accuracy.md, Session 5): the
+  # opt-in best configuration ("best": inner edges on the arms, faster trunk sampling, Canny edges)
+  # and one change to it per label; default and best also get a backward pass (passes 2)
+  RUNS=(
+    --run 'default={"passes":2}'
+    --run 'best={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0}},"processing":{"edge_method":"silhouette+canny"},"passes":2}'
+    --run 'arms3={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0,"arms":3.0}},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'arms6={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0,"arms":6.0}},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'legs3={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0,"legs":3.0}},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'legs6={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0,"legs":6.0}},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'orient18={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.8,"spine":1.0}},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'spine15={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.5}},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'pos05={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0,"position":0.5}},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'wide2={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"wide_every":2},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'wide8={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"wide_every":8},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'widescale5={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"wide_scale":5.0},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'reset4={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"limb_reset_every":4},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'reset16={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"limb_reset_every":16},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'reset0={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"limb_reset_every":0},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'resetrest={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"limb_reset_uniform":false},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'w05={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"w":0.5},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'w09={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"w":0.9},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'social={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"c1":1.0,"c2":2.0},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'cognitive={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"c1":2.0,"c2":1.0},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'vclamp2={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"velocity_clamp":2.0},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'nomotion={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"motion_gain":0.0,"joint_motion_gain":0.0},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'jmotion09={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"joint_motion_gain":0.9},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'flat={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"schedule":"flat"},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'lost025={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"lost_fitness":0.25},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'w1_15={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"w1":1.5},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'p150i20={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"particles":150,"iterations":20},"processing":{"edge_method":"silhouette+canny"}}'
+    --run 'exactbody={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0}},"processing":{"edge_method":"silhouette+canny"},"body":"recording"}'
+  )
+  python3 scripts/accuracy_sweep.py $REC --device ${DEVICE:-cuda:0} --seeds 1-2 --frames 3 --out $OUT/warmup.jsonl \
+    --run 'default={}' --run 'best={"tracker":{"inner_edges":8},"processing":{"edge_method":"silhouette+canny"}}' 2>&1 | grep -v "$F" | tail -3
+  python3 scripts/accuracy_sweep.py $REC --device ${DEVICE:-cuda:0} --seeds ${SEEDS:-1-12} --workers ${WORKERS:-6} \
+    --time-limit ${LIMIT:-400} --out $FINAL/accuracy_sweep.jsonl "${RUNS[@]}" 2>&1 | grep -v "$F" > $OUT/sweep.log
+  tail -40 $OUT/sweep.log
+elif [ "$PART" = daemoncfg ]; then
+  # the daemon on REC with the configuration file CFG against the default, on the same card
+  for RUN in "def_max|--speed max" "cfg_max|--speed max -c ${CFG:?CFG=config.yaml}" "cfg_1x|--speed 1 -c $CFG"; do
+    NAME=${RUN%%|*}; replay $NAME "${RUN#*|}" 150
+    echo "== $NAME"; grep "replay finished\|end_to_end  \|processing  \|estimation  \|deadline misses" $OUT/daemon_$NAME.log
+    grep -A3 end_to_end_ms $OUT/daemon_$NAME.log | head -4
+  done
 elif [ "$PART" = gpubench ]; then
   read BD CPB < <(best y) || { BD=32; CPB=1; }
   TRACKERD_BLOCK_DIM=$BD TRACKERD_CAMS_PER_BLOCK=$CPB python3 scripts/bench.py --devices cpu,cuda:0 --frames 100 \

@@ -63,6 +63,31 @@ class Progress:
             sys.stderr.write("\n")
 
 
+def recording_observations(rec: Recording, proc: ProcessingConfig, start: int = 0, stop: int | None = None):
+    """Yield (frame index, images, observations, processing ms) for frames ``start`` to ``stop`` of
+    ``rec``, each camera's background model kept across frames (the recording's plates, if any)."""
+    backgrounds = [make_background(proc, rec.background(i), source=e.media) for i, e in enumerate(rec.entries)]
+    for i, images in enumerate(rec.iter_frames(start, stop)):
+        t0 = time.perf_counter()
+        obs = [build_observation(im, bg, proc) for im, bg in zip(images, backgrounds)]
+        yield start + i, images, obs, (time.perf_counter() - t0) * 1e3
+
+
+def track_observations(tracker: Tracker, seq) -> list:
+    """Run ``tracker`` over ``seq``, (frame index, observations) pairs in the order given (reversed
+    for a backward pass): the list of PoseEstimates, in that order."""
+    return [tracker.step(obs, idx) for idx, obs in seq]
+
+
+def merge_by_fitness(a: list, b: list) -> list:
+    """Per frame, the estimate of lower fitness from two passes over the same frames (lists of
+    PoseEstimates in the same frame order): both passes scored the same observations, so their
+    fitnesses compare, and a stretch one pass lost is taken from the other."""
+    if [e.frame for e in a] != [e.frame for e in b]:
+        raise ValueError("merge_by_fitness: the two passes cover different frames")
+    return [x if x.fitness <= y.fitness else y for x, y in zip(a, b)]
+
+
 def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = None,
                     processing: ProcessingConfig | None = None, device: str = "cpu", body="auto",
                     start: int = 0, frames: int | None = None, viewer=None, progress: bool = True,
@@ -80,8 +105,6 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
             from .errors import RecordingError
             raise RecordingError(rec.manifest_path, "body", "body dimensions in the manifest for --body recording")
         body = rec.body_dims
-    backgrounds = [make_background(proc, rec.background(i), source=e.media)
-                   for i, e in enumerate(rec.entries)]
     tracker = Tracker(cams, body, cfg, device=device)
     stop = None if frames is None else start + frames
     total = rec.frames - start if rec.frames is not None else None
@@ -92,14 +115,11 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
     out_path.parent.mkdir(parents=True, exist_ok=True)
     n, t_all, states = 0, time.perf_counter(), {}
     with open(out_path, "w", encoding="utf-8") as fh:
-        for i, images in enumerate(rec.iter_frames(start, stop)):
-            idx = start + i
-            t0 = time.perf_counter()
-            obs = [build_observation(im, bg, proc) for im, bg in zip(images, backgrounds)]
+        for idx, images, obs, ms in recording_observations(rec, proc, start, stop):
             t1 = time.perf_counter()
             est = tracker.step(obs, idx)
             t2 = time.perf_counter()
-            est.timings.update(processing=(t1 - t0) * 1e3, estimation=(t2 - t1) * 1e3)
+            est.timings.update(processing=ms, estimation=(t2 - t1) * 1e3)
             rec_line = est.to_record()
             rec_line["fps"] = float(rec.fps)
             fh.write(json.dumps(rec_line) + "\n")
@@ -151,18 +171,24 @@ def evaluate(recording, poses_path) -> Accuracy:
     rec = recording if isinstance(recording, Recording) else Recording.open(recording, check_media=False)
     if not rec.has_ground_truth:
         raise RecordingError(rec.manifest_path, "ground_truth", "a recording with ground truth to evaluate against")
-    gt = rec.ground_truth_joints()
-    gt_frames = list(rec.ground_truth_frames())
-    index = {int(f): i for i, f in enumerate(gt_frames)}
     pf = read_poses(poses_path)
+    return accuracy_of(rec, [e.frame for e in pf.estimates], [e.joints for e in pf.estimates], poses_path)
+
+
+def accuracy_of(rec: Recording, frames, joints, source=None) -> Accuracy:
+    """Joint errors of estimated ``joints`` ((16, 3) each, metres) at recording ``frames`` against
+    the ground truth; frames the ground truth lacks are skipped. ``source`` names the estimates."""
+    from .errors import RecordingError
+    gt = rec.ground_truth_joints()
+    index = {int(f): i for i, f in enumerate(rec.ground_truth_frames())}
     est_j, gt_j, fr = [], [], []
-    for e in pf.estimates:
-        if e.frame in index:
-            est_j.append(e.joints)
-            gt_j.append(gt[index[e.frame]])
-            fr.append(e.frame)
+    for f, j in zip(frames, joints):
+        if f in index:
+            est_j.append(j)
+            gt_j.append(gt[index[f]])
+            fr.append(f)
     if not fr:
-        raise RecordingError(poses_path, "frame", "frames that the recording's ground truth covers")
+        raise RecordingError(source, "frame", "frames that the recording's ground truth covers")
     err = np.linalg.norm(np.asarray(est_j) - np.asarray(gt_j), axis=2) * 1000.0   # (F, J) mm
     frame_err = err.mean(axis=1)
     first = np.asarray(fr) >= int(round(rec.fps))

@@ -1,0 +1,213 @@
+#!/usr/bin/env python3
+"""Accuracy sweep: many seeds of several tracker configurations on one device, the observations of
+each image-processing configuration computed once and shared by all runs that use it.
+
+The outcome of one run is chaotic in the seed (docs/accuracy.md), so configurations are compared as
+distributions over seeds. On a GPU one 207-frame run of 300 x 10 takes about a second, so a sweep of
+dozens of configurations x a dozen seeds fits one device call; ``--time-limit`` stops starting runs
+in time and every finished run is already in ``--out`` (one JSON line each; a rerun skips the
+(label, seed) pairs it finds there).
+
+A ``--run LABEL=JSON`` holds ``tracker`` (TrackerConfig fields, as ``trackerd track --tracker``),
+``processing`` (image-processing fields, as ``--processing``), ``body`` (as ``--body``, default
+auto) and ``passes`` (1; 2 adds a backward pass over the same frames from an automatic start on the
+last frame, and per frame the estimate of lower fitness: ``trackerd.offline.merge_by_fitness``).
+
+Example (the figures of docs/accuracy.md, Session 5)::
+
+    python scripts/accuracy_sweep.py /tmp/acc_rec --device cuda:0 --seeds 1-12 --out sweep.jsonl \\
+        --run 'default={}' --run 'slow_arms={"tracker": {"speed": {"arms": 3.0}}}' --workers 4
+    python scripts/accuracy_sweep.py /tmp/acc_rec --out sweep.jsonl --summary   # the table again
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+_CACHE: dict = {}      # per worker process: the recording and its observations per processing key
+
+
+def parse_seeds(text: str) -> list[int]:
+    """"1-4,9" -> [1, 2, 3, 4, 9]."""
+    out = []
+    for part in text.split(","):
+        part = part.strip()
+        if not part:
+            continue
+        a, _, b = part.partition("-")
+        out.extend(range(int(a), int(b or a) + 1))
+    if not out:
+        raise argparse.ArgumentTypeError(f"seeds like 1-10 or 1,3,5 (got {text!r})")
+    return out
+
+
+def parse_run(text: str) -> tuple[str, dict]:
+    label, eq, js = text.partition("=")
+    if not eq or not label:
+        raise argparse.ArgumentTypeError(f"LABEL=JSON (got {text!r})")
+    try:
+        spec = json.loads(js)
+    except json.JSONDecodeError as e:
+        raise argparse.ArgumentTypeError(f"--run {label}: invalid JSON ({e})") from None
+    if not isinstance(spec, dict) or set(spec) - {"tracker", "processing", "body", "passes"}:
+        raise argparse.ArgumentTypeError(f"--run {label}: an object with keys among tracker, processing, "
+                                         f"body, passes (got {js})")
+    if spec.get("passes", 1) not in (1, 2):
+        raise argparse.ArgumentTypeError(f"--run {label}: passes 1 or 2 (got {spec['passes']!r})")
+    return label, spec
+
+
+def _observations(recording: str, processing: dict, frames: int | None):
+    """(rec, cameras, [(frame, observations)]) for one processing configuration, cached per process."""
+    from trackerd.offline import default_tracking_size, recording_observations, tracking_cameras
+    from trackerd.processing import ProcessingConfig
+    from trackerd.recording import Recording
+    key = (recording, json.dumps(processing, sort_keys=True), frames)
+    if key not in _CACHE:
+        rec = Recording.open(recording)
+        has_plates = all(rec.background(i) is not None for i in range(len(rec.entries)))
+        proc = ProcessingConfig.from_dict({"tracking_size": default_tracking_size(rec),
+                                           "background": "plate" if has_plates else "median", **processing},
+                                          source="--run processing")
+        seq = [(idx, obs) for idx, _, obs, _ in recording_observations(rec, proc, 0, frames)]
+        _CACHE[key] = (rec, tracking_cameras(rec, proc.tracking_size), seq)
+    return _CACHE[key]
+
+
+def run_one(task: dict) -> dict:
+    """Track (and evaluate) one (label, seed); a task past its deadline comes back ``skipped``."""
+    if task["deadline"] and time.time() > task["deadline"]:
+        return {**_ident(task), "skipped": True}
+    import warp as wp
+    wp.config.quiet = True
+    from trackerd.offline import accuracy_of, merge_by_fitness, track_observations
+    from trackerd.tracker import Tracker, TrackerConfig
+    spec = task["spec"]
+    rec, cams, seq = _observations(task["recording"], spec.get("processing", {}), task["frames"])
+    cfg = TrackerConfig.from_dict({**spec.get("tracker", {}), "seed": task["seed"], "fps": float(rec.fps)},
+                                  source=f"--run {task['label']}")
+    body = spec.get("body", "auto")
+    if body == "recording":
+        body = rec.body_dims
+    t0 = time.perf_counter()
+    passes = {"forward": track_observations(Tracker(cams, body, cfg, device=task["device"]), seq)}
+    if spec.get("passes", 1) == 2:
+        back = track_observations(Tracker(cams, body, cfg, device=task["device"]), seq[::-1])[::-1]
+        passes["backward"] = back
+        passes["merged"] = merge_by_fitness(passes["forward"], back)
+    seconds = time.perf_counter() - t0
+    out = {**_ident(task), "device": task["device"], "seconds": round(seconds, 2), "frames": len(seq)}
+    for name, ests in passes.items():
+        acc = accuracy_of(rec, [e.frame for e in ests], [e.joints for e in ests], f"run {task['label']}")
+        out[name] = {"mean_mm": round(acc.mean_mm, 2), "after_mean_mm": round(acc.after_first_second_mean_mm, 2),
+                     "after_max_mm": round(acc.max_after_first_second_mm, 1),
+                     "after_over_100": round(acc.after_first_second_over_100mm, 4),
+                     "per_joint_mm": {k: round(v, 1) for k, v in acc.per_joint_mm.items()},
+                     "mean_fitness": round(sum(e.fitness for e in ests) / len(ests), 5),
+                     "lost": sum(e.tracking_state == "lost" for e in ests)}
+    return out
+
+
+def _ident(task: dict) -> dict:
+    return {"label": task["label"], "seed": task["seed"], "spec": task["spec"]}
+
+
+def load_done(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            rows.append(json.loads(line))
+    return rows
+
+
+def summarize(rows: list[dict]) -> str:
+    """Markdown: per label and pass, the mean / median / worst of the runs' mean errors over seeds,
+    the seeds over 100 mm, the mean of the runs' worst frame after the first second and the mean
+    share of frames over 100 mm after it."""
+    groups: dict = {}
+    for r in rows:
+        for name in ("forward", "backward", "merged"):
+            if name in r:
+                groups.setdefault((r["label"], name), []).append(r)
+    lines = ["| run | pass | seeds | mean | median | worst | seeds > 100 mm | worst frame after 1 s (mean) "
+             "| frames > 100 mm after 1 s | s per run |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for (label, name), rs in groups.items():
+        m = [r[name]["mean_mm"] for r in rs]
+        lines.append(f"| {label} | {name} | {len(rs)} | {statistics.fmean(m):.1f} | {statistics.median(m):.1f} "
+                     f"| {max(m):.1f} | {sum(v > 100 for v in m)} "
+                     f"| {statistics.fmean(r[name]['after_max_mm'] for r in rs):.0f} "
+                     f"| {100 * statistics.fmean(r[name]['after_over_100'] for r in rs):.1f} % "
+                     f"| {statistics.fmean(r['seconds'] for r in rs):.1f} |")
+    return "\n".join(lines)
+
+
+def _init_worker():
+    import logging
+    logging.basicConfig(level=logging.ERROR)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("recording")
+    ap.add_argument("--out", type=Path, required=True, help="JSONL of finished runs (appended; resumed)")
+    ap.add_argument("--run", type=parse_run, action="append", default=[], metavar="LABEL=JSON")
+    ap.add_argument("--seeds", type=parse_seeds, default=parse_seeds("1-10"))
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--frames", type=int, default=None, help="only the first N frames")
+    ap.add_argument("--workers", type=int, default=1, help="processes sharing the device (1: this one)")
+    ap.add_argument("--time-limit", type=float, default=0.0, help="start no run after this many seconds (0: no limit)")
+    ap.add_argument("--summary", action="store_true", help="print the table of --out and exit")
+    args = ap.parse_args(argv)
+    done = load_done(args.out)
+    if args.summary:
+        print(summarize(done))
+        return 0
+    if not args.run:
+        ap.error("at least one --run LABEL=JSON")
+    have = {(r["label"], r["seed"]) for r in done}
+    deadline = time.time() + args.time_limit if args.time_limit > 0 else 0.0
+    # seeds outermost, so that a sweep cut short by --time-limit has every label on about as many seeds
+    tasks = [{"label": label, "seed": seed, "spec": spec, "recording": str(args.recording), "frames": args.frames,
+              "device": args.device, "deadline": deadline}
+             for seed in args.seeds for label, spec in args.run if (label, seed) not in have]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    new, skipped = [], 0
+    with open(args.out, "a", encoding="utf-8") as fh:
+        if args.workers > 1:
+            pool = mp.get_context("spawn").Pool(args.workers, initializer=_init_worker)
+            results = pool.imap_unordered(run_one, tasks)
+        else:
+            pool, results = None, map(run_one, tasks)
+        for r in results:
+            if r.get("skipped"):
+                skipped += 1
+                continue
+            fh.write(json.dumps(r) + "\n")
+            fh.flush()
+            new.append(r)
+            print(f"{r['label']} seed {r['seed']}: {r['forward']['mean_mm']:.1f} mm"
+                  + (f", merged {r['merged']['mean_mm']:.1f}" if "merged" in r else "") + f" ({r['seconds']:.1f} s)",
+                  flush=True)
+        if pool is not None:
+            pool.close()
+            pool.join()
+    if skipped:
+        print(f"{skipped} runs not started (--time-limit)")
+    labels = {label for label, _ in args.run}
+    print(summarize([r for r in load_done(args.out) if r["label"] in labels]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

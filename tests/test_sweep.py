@@ -1,0 +1,103 @@
+"""scripts/accuracy_sweep.py and the two-pass merge (trackerd.offline.merge_by_fitness) on a small
+synthetic recording, on Warp's CPU device."""
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from trackerd.offline import accuracy_of, merge_by_fitness, recording_observations, track_observations, tracking_cameras
+from trackerd.processing import ProcessingConfig
+from trackerd.recording import Recording
+from trackerd.synth import synthesize
+from trackerd.tracker import Tracker, TrackerConfig
+
+from tiny import tiny_tracker
+
+ROOT = Path(__file__).resolve().parent.parent
+CLIP = ROOT / "trackerd" / "data" / "cmu_131_01.bvh"
+SIZE = (160, 90)
+
+
+def _sweep_module():
+    spec = importlib.util.spec_from_file_location("accuracy_sweep", ROOT / "scripts" / "accuracy_sweep.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def rec_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "rec"
+    synthesize(CLIP, out, cameras=3, size=SIZE, fps=25, frames=8, seed=3, fmt="png", shadow=0.0)
+    return out
+
+
+def _passes(rec_dir, seed=1):
+    rec = Recording.open(rec_dir)
+    proc = ProcessingConfig(tracking_size=SIZE)
+    seq = [(i, obs) for i, _, obs, _ in recording_observations(rec, proc)]
+    cams = tracking_cameras(rec, SIZE)
+    cfg = TrackerConfig.from_dict({**tiny_tracker(seed), "fps": 25.0})
+    fwd = track_observations(Tracker(cams, "auto", cfg), seq)
+    back = track_observations(Tracker(cams, "auto", cfg), seq[::-1])[::-1]
+    return rec, seq, fwd, back
+
+
+def test_merge_takes_the_lower_fitness_of_each_frame(rec_dir):
+    rec, seq, fwd, back = _passes(rec_dir)
+    assert [e.frame for e in fwd] == [e.frame for e in back] == list(range(8))
+    # the backward pass started on the last frame: its first estimate is there
+    assert back[-1].tracking_state == "initializing" and fwd[0].tracking_state == "initializing"
+    merged = merge_by_fitness(fwd, back)
+    fit = np.array([[a.fitness, b.fitness] for a, b in zip(fwd, back)])
+    np.testing.assert_array_equal([m.fitness for m in merged], fit.min(axis=1))
+    assert any(m is b for m, b in zip(merged, back)) and any(m is a for m, a in zip(merged, fwd))
+    accs = [accuracy_of(rec, [e.frame for e in p], [e.joints for e in p]) for p in (fwd, back, merged)]
+    assert all(a.frames == 8 and np.isfinite(a.mean_mm) for a in accs)
+    with pytest.raises(ValueError, match="different frames"):
+        merge_by_fitness(fwd, back[1:])
+
+
+def test_sweep_runs_resumes_and_summarises(rec_dir, tmp_path, capsys):
+    mod = _sweep_module()
+    out = tmp_path / "sweep.jsonl"
+    tiny = {k: v for k, v in tiny_tracker(0).items() if k != "seed"}
+    runs = ["--run", "one=" + json.dumps({"tracker": tiny, "processing": {"tracking_size": list(SIZE)}}),
+            "--run", "two=" + json.dumps({"tracker": tiny, "processing": {"tracking_size": list(SIZE)}, "passes": 2})]
+    assert mod.main([str(rec_dir), "--out", str(out), "--seeds", "1-2", *runs]) == 0
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert sorted((r["label"], r["seed"]) for r in rows) == [("one", 1), ("one", 2), ("two", 1), ("two", 2)]
+    for r in rows:
+        assert r["frames"] == 8 and r["device"] == "cpu"
+        assert 0 < r["forward"]["mean_mm"] < 2000
+        assert set(r["forward"]["per_joint_mm"]) >= {"pelvis", "l_wrist"}
+    # the same seed and configuration give the same forward pass, whichever run it belongs to
+    by = {(r["label"], r["seed"]): r for r in rows}
+    assert by["one", 1]["forward"] == by["two", 1]["forward"]
+    for s in (1, 2):
+        two = by["two", s]
+        assert two["merged"]["mean_fitness"] <= min(two["forward"]["mean_fitness"], two["backward"]["mean_fitness"]) + 1e-5
+    # resumed: nothing done twice, only the new seed runs
+    assert mod.main([str(rec_dir), "--out", str(out), "--seeds", "1-3", *runs[:2]]) == 0
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(rows) == 5 and rows[-1]["label"] == "one" and rows[-1]["seed"] == 3
+    capsys.readouterr()
+    assert mod.main([str(rec_dir), "--out", str(out), "--summary"]) == 0
+    table = capsys.readouterr().out
+    assert "| one | forward | 3 |" in table and "| two | merged | 2 |" in table
+
+
+def test_sweep_deadline_and_bad_runs(rec_dir, tmp_path, capsys):
+    mod = _sweep_module()
+    out = tmp_path / "sweep.jsonl"
+    task = {"label": "x", "seed": 1, "spec": {}, "recording": str(rec_dir), "frames": 2, "device": "cpu",
+            "deadline": 1.0}    # long past
+    assert mod.run_one(task) == {"label": "x", "seed": 1, "spec": {}, "skipped": True}
+    for bad, msg in (("x={", "--run x: invalid JSON"), ('x={"trackr": {}}', "keys among tracker"),
+                     ('x={"passes": 3}', "passes 1 or 2"), ("nolabel", "LABEL=JSON")):
+        with pytest.raises(SystemExit):
+            mod.main([str(rec_dir), "--out", str(out), "--run", bad])
+        assert msg in capsys.readouterr().err
+    assert not out.exists()
