@@ -85,8 +85,8 @@ def test_projection_kernel_matches_reference():
     assert np.abs(q[ok] - qr[ok]).max() < 2e-3   # pixels, float32 vs float64
 
 
-@pytest.mark.parametrize("w1,w2", [(1.0, 1.0), (0.7, 0.3), (2.0, 0.5)])
-def test_fitness_kernel_matches_reference_exact_counts(w1, w2):
+@pytest.mark.parametrize("w1,w2,cov", [(1.0, 1.0, 0.5), (0.7, 0.3, 0.5), (2.0, 0.5, 0.8), (1.0, 1.0, 0.2)])
+def test_fitness_kernel_matches_reference_exact_counts(w1, w2, cov):
     rng = np.random.default_rng(int(w1 * 10 + w2 * 100))
     body = BodyDims()
     cams = random_rig(rng, 3)
@@ -94,7 +94,8 @@ def test_fitness_kernel_matches_reference_exact_counts(w1, w2):
     sils, dists = observations_for(rng, cams, body, truth)
     states = np.concatenate([truth[None], truth + rng.normal(0, 0.05, (11, NDOF)), random_states(rng, 12, body)])
     states = np.clip(states, DOF_LOWER, DOF_UPPER)
-    eng = SwarmEngine(cams, body, len(states), 1, params=PSOParams(w1=w1, w2=w2), device=DEV, use_graph=False)
+    eng = SwarmEngine(cams, body, len(states), 1, params=PSOParams(w1=w1, w2=w2, coverage=cov), device=DEV,
+                       use_graph=False)
     valid = np.array([1, 1, 1])
     eng.set_observations(sils, dists, valid)
     F, cf, counts, iou = eng.evaluate_states(states)
@@ -106,9 +107,10 @@ def test_fitness_kernel_matches_reference_exact_counts(w1, w2):
             m, o, e, ds = ref.rasterize_counts(quads[p, c], ok[p, c], sils[c], dists[c])
             assert tuple(counts[p, c]) == (m, o, e), (p, c)
             area = int(sils[c].sum())
-            assert cf[p, c] == pytest.approx(ref.camera_fitness(m, o, e, ds, area, w1, w2), abs=1e-5)
+            assert cf[p, c] == pytest.approx(ref.camera_fitness(m, o, e, ds, area, w1, w2, cov), abs=1e-5)
     # outline sampled along rows only (the edge term without the column pass)
-    rows = SwarmEngine(cams, body, len(states), 1, params=PSOParams(w1=w1, w2=w2, outline="rows"), device=DEV,
+    rows = SwarmEngine(cams, body, len(states), 1, params=PSOParams(w1=w1, w2=w2, coverage=cov, outline="rows"),
+                       device=DEV,
                        use_graph=False)
     rows.set_observations(sils, dists, valid)
     _, cf3, counts3, _ = rows.evaluate_states(states)
@@ -116,9 +118,10 @@ def test_fitness_kernel_matches_reference_exact_counts(w1, w2):
         for c in range(3):
             m, o, e, ds = ref.rasterize_counts(quads[p, c], ok[p, c], sils[c], dists[c], columns=False)
             assert tuple(counts3[p, c]) == (m, o, e)
-            assert cf3[p, c] == pytest.approx(ref.camera_fitness(m, o, e, ds, int(sils[c].sum()), w1, w2), abs=1e-5)
+            assert cf3[p, c] == pytest.approx(ref.camera_fitness(m, o, e, ds, int(sils[c].sum()), w1, w2, cov),
+                                                   abs=1e-5)
     # and the end-to-end reference (float64 projection) agrees on fitness
-    Fr, cfr, countsr, iour = ref.fitness(states, body, cams, sils, dists, w1, w2)
+    Fr, cfr, countsr, iour = ref.fitness(states, body, cams, sils, dists, w1, w2, coverage=cov)
     assert np.abs(F - Fr).max() < 1e-3
     assert np.abs(F - cf.mean(axis=1)).max() < 1e-6
     assert np.abs(iou - iour).max() < 1e-2

@@ -189,15 +189,17 @@ def rasterize_counts(quads, ok, silhouette, distance, columns: bool = True, dept
     return int(mask.sum()), int((mask & sil).sum()), n_out, dsum
 
 
-def camera_fitness(model, overlap, outline, dsum, area, w1, w2):
-    f1 = 0.5 * (overlap / model + overlap / area) if model > 0 and area > 0 else 0.0
+def camera_fitness(model, overlap, outline, dsum, area, w1, w2, coverage=0.5):
+    """1 - f1^w1 f2^w2 with f1 = (1 - coverage) overlap/model + coverage overlap/silhouette (the
+    paper's two directions of overlap, equally weighted at coverage 1/2) and f2 the edge term."""
+    f1 = (1.0 - coverage) * (overlap / model) + coverage * (overlap / area) if model > 0 and area > 0 else 0.0
     f2 = max(1.0 - dsum / outline, 0.0) if outline > 0 else 0.0
     return 1.0 - (f1 ** w1) * (f2 ** w2)
 
 
 def fitness(state, body: BodyDims, cameras: list[Camera], silhouettes, distances, w1=1.0, w2=1.0,
             valid=None, min_depth: float = 0.05, columns: bool = True, inner: int = 0,
-            inner_mask: int = ALL_CONES):
+            inner_mask: int = ALL_CONES, coverage: float = 0.5):
     """Swarm fitness F (N,) = mean over valid cameras of 1 - f1^w1 f2^w2, plus per-camera details."""
     quads, oks, depths = project_trapezoids(state, body, cameras, min_depth, return_depth=True)
     n, ncam = quads.shape[:2]
@@ -211,7 +213,7 @@ def fitness(state, body: BodyDims, cameras: list[Camera], silhouettes, distances
             m, o, e, ds = rasterize_counts(quads[p, c], oks[p, c], silhouettes[c], distances[c], columns,
                                            depths[p, c], inner, inner_mask)
             counts[p, c] = (m, o, e)
-            cam_fit[p, c] = camera_fitness(m, o, e, ds, area, w1, w2)
+            cam_fit[p, c] = camera_fitness(m, o, e, ds, area, w1, w2, coverage)
             union = m + area - o
             cam_iou[p, c] = o / union if union > 0 else 0.0
     F = cam_fit[:, valid].mean(axis=1) if valid.any() else np.ones(n)

@@ -62,6 +62,7 @@ class PSOParams:
     c2: float = 1.5            # social
     w1: float = 1.0            # exponent of the silhouette overlap term f1
     w2: float = 1.0            # exponent of the edge term f2
+    coverage: float = 0.5      # f1 = (1 - coverage) overlap/model + coverage overlap/silhouette
     sigma: np.ndarray = field(default_factory=lambda: np.full(NDOF, 0.05))     # re-diversification sd
     sigma_v: np.ndarray = field(default_factory=lambda: np.full(NDOF, 0.02))   # initial velocity sd
     vmax: np.ndarray = field(default_factory=lambda: np.full(NDOF, 0.1))       # velocity clamp
@@ -223,6 +224,7 @@ class SwarmEngine:
         wp.launch_tiled(kfit.rasterize_fitness, dim=[P, (C + cpb - 1) // cpb],
                         inputs=[self.quads, self.quad_y, self.quad_x, self.quad_z, self.pref, self.dist,
                                 self.sil_area, float(self.params.w1), float(self.params.w2),
+                                float(self.params.coverage),
                                 int(self.params.outline == "rows+columns"), int(self.params.inner_edges),
                                 int(self.params.inner_cones), cpb, self.counts, self.cam_fit,
                                 self.cam_iou],

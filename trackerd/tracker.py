@@ -47,6 +47,9 @@ class TrackerConfig:
     c2: float = 1.5
     w1: float = 1.0
     w2: float = 1.0
+    coverage: float = 0.5            # share of f1 that is silhouette coverage (overlap / silhouette); the
+                                     # rest is overlap / model. The paper: 1/2. More penalises limbs the
+                                     # model hides (a forearm or shank folded into its parent cone)
     fps: float = 25.0
     # expected speed of each DOF group (m/s for position, rad/s for angles): sigma = speed / fps
     speed: dict = field(default_factory=lambda: {"position": 0.3, "orientation": 0.6, "spine": 0.6,
@@ -136,6 +139,9 @@ class TrackerConfig:
                 or not set(self.inner_cones) <= set(SEGMENTS)):
             raise ConfigError(source, f"{prefix}.inner_cones", f"a list of cones among {', '.join(SEGMENTS)}",
                               self.inner_cones)
+        c = self.coverage
+        if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0.0 <= c <= 1.0:
+            raise ConfigError(source, f"{prefix}.coverage", "a share between 0 and 1", c)
         f = self.limb_reset_fraction
         if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0.0 < f <= 1.0:
             raise ConfigError(source, f"{prefix}.limb_reset_fraction", "a probability in (0, 1]", f)
@@ -269,7 +275,7 @@ class Tracker:
         motion = np.zeros(NDOF)
         motion[:] = cfg.joint_motion_gain
         motion[:3] = cfg.motion_gain
-        self.params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, sigma=sigma,
+        self.params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, coverage=cfg.coverage, sigma=sigma,
                                 sigma_v=cfg.velocity_init * sigma, vmax=cfg.velocity_clamp * sigma, motion=motion,
                                 wide_every=cfg.wide_every, wide_scale=cfg.wide_scale,
                                 rest=neutral_pose(self.body), reset_every=cfg.limb_reset_every,
@@ -313,7 +319,7 @@ class Tracker:
         if self._init_engine is None:
             cfg = self.config
             sig = _init_sigma()
-            params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, sigma=sig,
+            params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, coverage=cfg.coverage, sigma=sig,
                                sigma_v=0.25 * sig, vmax=sig, motion=np.zeros(NDOF), **cfg.edge_params())
             self._init_engine = SwarmEngine(self.cameras, self.body, cfg.init_particles, cfg.init_iterations,
                                             params, device=self.device, seed=cfg.seed + 1, use_graph=cfg.use_graph)

@@ -13,7 +13,8 @@ Per merged run [l, r]: model pixels r - l + 1, overlap pref[r + 1] - pref[l], an
 pixels are outline pixels of the model, where the edge distance map is sampled. The block reduces
 its threads' counts with a tile sum (no atomics), and thread 0 writes the camera's fitness
 
-    f1 = (overlap / model + overlap / silhouette) / 2,   f2 = 1 - mean(distance at model outline)
+    f1 = (1 - coverage) overlap / model + coverage overlap / silhouette   (the paper: coverage 1/2),
+    f2 = 1 - mean(distance at model outline)
     f  = 1 - f1^w1 * f2^w2.
 
 A pixel (u, v) is covered by a triangle when its centre (u, v) lies inside it: on row v the span
@@ -229,10 +230,10 @@ def col_outline(quads: wp.array4d(dtype=wp.vec2), quad_x: wp.array3d(dtype=wp.ve
 
 @wp.func
 def camera_fitness(model: float, overlap: float, outline: float, dsum: float, area: float,
-                   w1: float, w2: float) -> float:
+                   w1: float, w2: float, coverage: float) -> float:
     f1 = float(0.0)
     if model > 0.0 and area > 0.0:
-        f1 = 0.5 * (overlap / model + overlap / area)
+        f1 = (1.0 - coverage) * (overlap / model) + coverage * (overlap / area)
     f2 = float(0.0)
     if outline > 0.0:
         f2 = wp.max(1.0 - dsum / outline, 0.0)
@@ -361,7 +362,7 @@ def camera_counts(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.
 def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
                       quad_x: wp.array3d(dtype=wp.vec2), quad_z: wp.array3d(dtype=wp.vec2),
                       pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
-                      sil_area: wp.array(dtype=wp.int32), w1: float, w2: float, columns: int,
+                      sil_area: wp.array(dtype=wp.int32), w1: float, w2: float, coverage: float, columns: int,
                       inner: int, inner_mask: int, cams_per_block: int,
                       counts: wp.array3d(dtype=wp.int32), cam_fit: wp.array2d(dtype=float),
                       cam_iou: wp.array2d(dtype=float)):
@@ -393,7 +394,7 @@ def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype
             counts[p, cj, 0] = m
             counts[p, cj, 1] = o
             counts[p, cj, 2] = e
-            cam_fit[p, cj] = camera_fitness(float(m), float(o), float(e), t[3], float(area), w1, w2)
+            cam_fit[p, cj] = camera_fitness(float(m), float(o), float(e), t[3], float(area), w1, w2, coverage)
             union = m + area - o
             iou = float(0.0)
             if union > 0:
