@@ -281,3 +281,36 @@ def test_a_sliced_start_begins_again_when_the_person_is_gone():
     empty = [Observation(np.zeros_like(o.silhouette), np.zeros_like(o.edges), np.ones_like(o.distance)) for o in obs]
     est = trk.step(empty, 1)
     assert est.tracking_state == "initializing" and trk._start is None and not trk.initialized
+
+
+def test_adaptive_spread_widens_the_sampling_of_the_dofs_that_moved():
+    """tracker.adaptive_spread: after each frame the engine samples each DOF with
+    sigma x clip(k |change| / sigma, 1, adaptive_max); off, it keeps the configured sigma."""
+    body = get_body("medium")
+    cams = rig(3, 160, 90)
+    cfg = TrackerConfig(**{**FAST, "init_bodies": ("medium",), "adaptive_spread": 2.0, "adaptive_max": 2.5})
+    trk = Tracker(cams, body, cfg)
+    base = cfg.sigma()
+    prev, widened = None, 0
+    for f in range(6):
+        s = walking_pose(body, f / 8)          # a fast walk: legs and arms swing quickly
+        est = trk.step(model_observations(s, body, cams), f)
+        sig = trk.engine.sigma.numpy()
+        if prev is None:
+            np.testing.assert_allclose(sig, base, rtol=1e-6)   # the start: the configured spread
+        else:
+            change = np.abs(est.state - prev)
+            want = base * np.clip(2.0 * change / base, 1.0, 2.5)
+            np.testing.assert_allclose(sig, want, rtol=1e-5)
+            widened += int((want > base * 1.01).sum())
+            np.testing.assert_allclose(trk.engine.vmax.numpy(), cfg.velocity_clamp * want, rtol=1e-5)
+        prev = est.state
+    assert widened > 0 and np.all(sig <= base * 2.5 * (1 + 1e-6))
+    off = Tracker(cams, body, TrackerConfig(**{**FAST, "init_bodies": ("medium",)}))
+    for f in range(3):
+        off.step(model_observations(walking_pose(body, f / 8), body, cams), f)
+    np.testing.assert_allclose(off.engine.sigma.numpy(), base, rtol=1e-6)
+    with pytest.raises(ConfigError, match="tracker.adaptive_max"):
+        TrackerConfig.from_dict({"adaptive_max": 0.5}, source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.adaptive_spread"):
+        TrackerConfig.from_dict({"adaptive_spread": -1}, source="x.yaml")

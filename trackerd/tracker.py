@@ -54,6 +54,10 @@ class TrackerConfig:
     # expected speed of each DOF group (m/s for position, rad/s for angles): sigma = speed / fps
     speed: dict = field(default_factory=lambda: {"position": 0.3, "orientation": 0.6, "spine": 0.6,
                                                   "arms": 4.0, "legs": 4.0})
+    # adaptive spread: each DOF's spread is max(sigma, adaptive_spread x its change over the last
+    # frame), at most adaptive_max x sigma, so a fast kick or swing is still sampled (0: off)
+    adaptive_spread: float = 0.0
+    adaptive_max: float = 3.0
     velocity_clamp: float = 1.0      # |v| <= velocity_clamp * sigma
     velocity_init: float = 0.25      # initial velocity sd = velocity_init * sigma
     motion_gain: float = 0.7         # constant-velocity prediction of the root position
@@ -131,7 +135,7 @@ class TrackerConfig:
                   "init_headings", "lost_frames", "init_min_cameras"):
             positive_int(n)
         for n in ("w", "c1", "c2", "w1", "w2", "fps", "velocity_clamp", "velocity_init", "motion_gain", "joint_motion_gain",
-                  "lost_fitness", "init_scale_margin", "wide_scale", "limb_reset_scale"):
+                  "lost_fitness", "init_scale_margin", "wide_scale", "limb_reset_scale", "adaptive_spread"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ConfigError(source, f"{prefix}.{n}", "a finite number >= 0", v)
@@ -139,6 +143,9 @@ class TrackerConfig:
                 or not set(self.inner_cones) <= set(SEGMENTS)):
             raise ConfigError(source, f"{prefix}.inner_cones", f"a list of cones among {', '.join(SEGMENTS)}",
                               self.inner_cones)
+        if isinstance(self.adaptive_max, bool) or not isinstance(self.adaptive_max, (int, float)) \
+                or not self.adaptive_max >= 1.0:
+            raise ConfigError(source, f"{prefix}.adaptive_max", "a factor >= 1", self.adaptive_max)
         c = self.coverage
         if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0.0 <= c <= 1.0:
             raise ConfigError(source, f"{prefix}.coverage", "a share between 0 and 1", c)
@@ -290,6 +297,7 @@ class Tracker:
         self.initialized = False
         self.lost_count = 0
         self.last_state: np.ndarray | None = None
+        self._spread = 1.0          # the adaptive spread in force (1: the configured sigma)
 
     # ------------------------------------------------------------------ helpers
     def _obs_arrays(self, observations: list[Observation]):
@@ -404,6 +412,24 @@ class Tracker:
             n += 1
         return best, body, False
 
+    def _adapt_spread(self, state: np.ndarray, previous: np.ndarray | None) -> None:
+        """tracker.adaptive_spread: the next frame's spread per DOF from this frame's change."""
+        cfg = self.config
+        if cfg.adaptive_spread <= 0:
+            return
+        sigma = self.params.sigma
+        scale = np.ones(NDOF)
+        if previous is not None and np.all(np.isfinite(state)):
+            change = np.abs(state - previous)
+            yaw = DOF_INDEX["root_yaw"]
+            change[yaw] = abs((state[yaw] - previous[yaw] + np.pi) % (2 * np.pi) - np.pi)
+            scale = np.clip(cfg.adaptive_spread * change / sigma, 1.0, cfg.adaptive_max)
+        if np.array_equal(scale, self._spread):
+            return
+        self._spread = scale
+        sig = sigma * scale
+        self.engine.set_sampling(sigma=sig, sigma_v=cfg.velocity_init * sig, vmax=cfg.velocity_clamp * sig)
+
     def reset(self) -> None:
         self.initialized = False
         self.lost_count = 0
@@ -453,12 +479,14 @@ class Tracker:
             self.lost_count += 1
         else:
             self.lost_count = 0
+        self._adapt_spread(state, self.last_state)
         if bad or self.lost_count >= self.config.lost_frames:
             status = "lost"
             log.warning("frame %d: track lost (fitness %.3f, pose %s); re-initialising", frame, res.fitness,
                         "invalid" if bad else "valid")
             held = self.last_state          # read before reset() forgets it
             self.reset()
+            self._adapt_spread(state, None)
             if bad:
                 state = held if held is not None else state
                 res.state = np.nan_to_num(state)
