@@ -10,8 +10,10 @@ in time and every finished run is already in ``--out`` (one JSON line each; a re
 
 A ``--run LABEL=JSON`` holds ``tracker`` (TrackerConfig fields, as ``trackerd track --tracker``),
 ``processing`` (image-processing fields, as ``--processing``), ``body`` (as ``--body``, default
-auto) and ``passes`` (1; 2 adds a backward pass over the same frames from an automatic start on the
-last frame, and per frame the estimate of lower fitness: ``trackerd.offline.merge_by_fitness``).
+auto), ``passes`` (1; 2 adds a backward pass over the same frames from an automatic start on the
+last frame, and per frame the estimate of lower fitness: ``trackerd.offline.merge_by_fitness``)
+and ``adopt`` (with passes 2: the backward pass goes on from the forward pass's estimate wherever
+that fits better, ``trackerd.offline.track_observations`` with hints).
 
 Example (the figures of docs/accuracy.md, Session 5)::
 
@@ -58,9 +60,9 @@ def parse_run(text: str) -> tuple[str, dict]:
         spec = json.loads(js)
     except json.JSONDecodeError as e:
         raise argparse.ArgumentTypeError(f"--run {label}: invalid JSON ({e})") from None
-    if not isinstance(spec, dict) or set(spec) - {"tracker", "processing", "body", "passes"}:
+    if not isinstance(spec, dict) or set(spec) - {"tracker", "processing", "body", "passes", "adopt"}:
         raise argparse.ArgumentTypeError(f"--run {label}: an object with keys among tracker, processing, "
-                                         f"body, passes (got {js})")
+                                         f"body, passes, adopt (got {js})")
     if spec.get("passes", 1) not in (1, 2):
         raise argparse.ArgumentTypeError(f"--run {label}: passes 1 or 2 (got {spec['passes']!r})")
     return label, spec
@@ -101,7 +103,8 @@ def run_one(task: dict) -> dict:
     t0 = time.perf_counter()
     passes = {"forward": track_observations(Tracker(cams, body, cfg, device=task["device"]), seq)}
     if spec.get("passes", 1) == 2:
-        back = track_observations(Tracker(cams, body, cfg, device=task["device"]), seq[::-1])[::-1]
+        hints = passes["forward"][::-1] if spec.get("adopt") else None
+        back = track_observations(Tracker(cams, body, cfg, device=task["device"]), seq[::-1], hints)[::-1]
         passes["backward"] = back
         passes["merged"] = merge_by_fitness(passes["forward"], back)
     seconds = time.perf_counter() - t0

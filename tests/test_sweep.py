@@ -60,6 +60,21 @@ def test_merge_takes_the_lower_fitness_of_each_frame(rec_dir):
         merge_by_fitness(fwd, back[1:])
 
 
+def test_a_backward_pass_with_hints_adopts_the_better_forward_estimates(rec_dir):
+    rec, seq, fwd, back = _passes(rec_dir)
+    cams = tracking_cameras(rec, SIZE)
+    cfg = TrackerConfig.from_dict({**tiny_tracker(1), "fps": 25.0})
+    hinted = track_observations(Tracker(cams, "auto", cfg), seq[::-1], fwd[::-1])[::-1]
+    # wherever the forward pass was tracking, the hinted backward pass fits at least as well
+    for f, h in zip(fwd, hinted):
+        if f.tracking_state == "tracking":
+            assert h.fitness <= f.fitness
+    # the two passes disagree on these tiny swarms, so some frames take the forward estimate
+    assert any(h is f for f, h in zip(fwd, hinted))
+    with pytest.raises(ValueError, match="hint 0 is frame"):
+        track_observations(Tracker(cams, "auto", cfg), seq[::-1], fwd)
+
+
 def test_sweep_runs_resumes_and_summarises(rec_dir, tmp_path, capsys):
     mod = _sweep_module()
     out = tmp_path / "sweep.jsonl"

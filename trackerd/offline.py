@@ -73,10 +73,26 @@ def recording_observations(rec: Recording, proc: ProcessingConfig, start: int = 
         yield start + i, images, obs, (time.perf_counter() - t0) * 1e3
 
 
-def track_observations(tracker: Tracker, seq) -> list:
+def track_observations(tracker: Tracker, seq, hints=None) -> list:
     """Run ``tracker`` over ``seq``, (frame index, observations) pairs in the order given (reversed
-    for a backward pass): the list of PoseEstimates, in that order."""
-    return [tracker.step(obs, idx) for idx, obs in seq]
+    for a backward pass): the list of PoseEstimates, in that order.
+
+    ``hints``: another pass's estimates of the same frames, in the same order. Where a hint fits
+    this frame better than the tracker's own estimate, the tracker adopts it and goes on from there
+    (:meth:`Tracker.adopt`), so a stretch one pass tracked well carries into the frames the other
+    pass had lost."""
+    out = []
+    for k, (idx, obs) in enumerate(seq):
+        est = tracker.step(obs, idx)
+        if hints is not None:
+            hint = hints[k]
+            if hint.frame != idx:
+                raise ValueError(f"track_observations: hint {k} is frame {hint.frame}, not {idx}")
+            if tracker.initialized and hint.tracking_state == "tracking" and hint.fitness < est.fitness:
+                tracker.adopt(hint.state)
+                est = hint
+        out.append(est)
+    return out
 
 
 def merge_by_fitness(a: list, b: list) -> list:

@@ -430,6 +430,14 @@ class Tracker:
         sig = sigma * scale
         self.engine.set_sampling(sigma=sig, sigma_v=cfg.velocity_init * sig, vmax=cfg.velocity_clamp * sig)
 
+    def adopt(self, state) -> None:
+        """Go on from ``state`` (a pose of this frame found elsewhere, e.g. another pass over the
+        recording) as if this frame's search had found it; the motion model restarts from rest."""
+        state = np.asarray(state, dtype=np.float64)
+        self.engine.set_center(state)
+        self.last_state = state
+        self._adapt_spread(state, None)
+
     def reset(self) -> None:
         self.initialized = False
         self.lost_count = 0
