@@ -81,6 +81,8 @@ def main(argv=None) -> int:
     ap.add_argument("--num-frames", type=int, default=200, help="frame sets per measurement")
     ap.add_argument("--repeats", type=int, default=3, help="measurements per worker count (best kept)")
     ap.add_argument("--json", help="also write the results to this file")
+    ap.add_argument("--processing", default="{}", metavar="JSON",
+                    help='extra image-processing fields, e.g. \'{"edge_method": "silhouette+canny"}\'')
     ap.add_argument("--recording", help="use the frames and plates of this recording (its cameras and size) "
                     "instead of the synthetic scene")
     args = ap.parse_args(argv)
@@ -95,9 +97,13 @@ def main(argv=None) -> int:
     else:
         plates, frames = zip(*(scene(*args.input_size, c, args.num_frames, rng) for c in range(args.cameras)))
     w, h = args.input_size
-    cfg = ProcessingConfig(tracking_size=args.tracking_size)
+    try:
+        extra = json.loads(args.processing)
+    except json.JSONDecodeError as e:
+        ap.error(f"--processing: invalid JSON ({e})")
+    cfg = ProcessingConfig.from_dict({"tracking_size": list(args.tracking_size), **extra}, source="--processing")
     results = {"recording": args.recording, "cameras": args.cameras, "input_size": list(args.input_size),
-               "tracking_size": list(args.tracking_size), "num_frames": args.num_frames,
+               "tracking_size": list(args.tracking_size), "num_frames": args.num_frames, "processing": extra,
                "cpu_count": os.cpu_count(), "opencv": cv2.__version__, "runs": []}
     print(f"{args.cameras} cameras, {w}x{h} -> {args.tracking_size[0]}x{args.tracking_size[1]}, "
           f"{args.num_frames} frame sets, {os.cpu_count()} CPUs, OpenCV {cv2.__version__}")
