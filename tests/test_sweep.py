@@ -116,3 +116,44 @@ def test_sweep_deadline_and_bad_runs(rec_dir, tmp_path, capsys):
             mod.main([str(rec_dir), "--out", str(out), "--run", bad])
         assert msg in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_observation_store_gives_back_the_observations_exactly(rec_dir, tmp_path):
+    from trackerd.offline import ObservationStore
+    rec = Recording.open(rec_dir)
+    proc = ProcessingConfig(tracking_size=SIZE, edge_method="silhouette+canny")   # edges of 0, 1 and 255
+    seq = [(i, obs) for i, _, obs, _ in recording_observations(rec, proc)]
+    store = ObservationStore(tmp_path, (SIZE[1], SIZE[0]), proc.distance_max)
+    for i, obs in seq:
+        store.append(i, obs)
+    back = list(store.reversed())
+    assert [i for i, _ in back] == [i for i, _ in seq][::-1]
+    for (i, obs), (j, got) in zip(seq, back[::-1]):
+        for o, g in zip(obs, got):
+            assert g.valid == o.valid
+            np.testing.assert_array_equal(g.silhouette != 0, o.silhouette != 0)
+            np.testing.assert_array_equal(g.edges != 0, o.edges != 0)
+            np.testing.assert_array_equal(g.distance, o.distance)
+    store.close()
+    assert not list(tmp_path.iterdir())        # the temporary file is gone
+
+
+def test_two_pass_tracking_writes_the_merged_estimates(rec_dir, tmp_path):
+    from trackerd.offline import track_recording
+    rec, seq, fwd, _ = _passes(rec_dir)
+    cams = tracking_cameras(rec, SIZE)
+    cfg = TrackerConfig.from_dict({**tiny_tracker(1), "fps": 25.0})
+    back = track_observations(Tracker(cams, "auto", cfg), seq[::-1], fwd[::-1])[::-1]
+    want = merge_by_fitness(fwd, back)
+    out = tmp_path / "poses.jsonl"
+    summary = track_recording(rec, out, cfg, ProcessingConfig(tracking_size=SIZE), progress=False, passes=2)
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["frame"] for r in rows] == list(range(8))
+    # the backward pass read its observations back from the store: the same estimates as in memory
+    for r, w, f in zip(rows, want, fwd):
+        np.testing.assert_allclose(r["state"], w.state, atol=1e-6)
+        assert r["pass"] == ("forward" if w is f else "backward")
+    assert summary["states"]["from_backward"] == sum(r["pass"] == "backward" for r in rows)
+    assert [p.name for p in tmp_path.iterdir()] == ["poses.jsonl"]   # no store or .tmp left behind
+    with pytest.raises(ValueError, match="passes must be 1 or 2"):
+        track_recording(rec, out, cfg, passes=3)

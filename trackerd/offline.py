@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -75,13 +76,17 @@ def recording_observations(rec: Recording, proc: ProcessingConfig, start: int = 
 
 def track_observations(tracker: Tracker, seq, hints=None) -> list:
     """Run ``tracker`` over ``seq``, (frame index, observations) pairs in the order given (reversed
-    for a backward pass): the list of PoseEstimates, in that order.
+    for a backward pass): the list of PoseEstimates, in that order (:func:`iter_track`)."""
+    return list(iter_track(tracker, seq, hints))
+
+
+def iter_track(tracker: Tracker, seq, hints=None):
+    """Yield the tracker's PoseEstimate for each (frame index, observations) of ``seq``.
 
     ``hints``: another pass's estimates of the same frames, in the same order. Where a hint fits
     this frame better than the tracker's own estimate, the tracker adopts it and goes on from there
     (:meth:`Tracker.adopt`), so a stretch one pass tracked well carries into the frames the other
     pass had lost."""
-    out = []
     for k, (idx, obs) in enumerate(seq):
         est = tracker.step(obs, idx)
         if hints is not None:
@@ -91,8 +96,7 @@ def track_observations(tracker: Tracker, seq, hints=None) -> list:
             if tracker.initialized and hint.tracking_state == "tracking" and hint.fitness < est.fitness:
                 tracker.adopt(hint.state)
                 est = hint
-        out.append(est)
-    return out
+        yield est
 
 
 def merge_by_fitness(a: list, b: list) -> list:
@@ -104,11 +108,72 @@ def merge_by_fitness(a: list, b: list) -> list:
     return [x if x.fitness <= y.fitness else y for x, y in zip(a, b)]
 
 
+class ObservationStore:
+    """The observations of a pass, kept for a backward pass in a temporary file beside the output
+    (deleted on close): per camera the validity, the silhouette and the edge map, bit-packed (about
+    32 KB per camera at 480x270); the distance maps are recomputed from the edges on reading, the
+    same function of them as in :func:`~trackerd.processing.build_observation`."""
+
+    def __init__(self, folder: Path, shape: tuple[int, int], distance_max: float):
+        import tempfile
+        self.shape, self.distance_max = shape, distance_max
+        self.packed = (shape[0] * shape[1] + 7) // 8
+        self.fh = tempfile.TemporaryFile(dir=folder, prefix=".trackerd-obs-")
+        self.frames: list[int] = []
+        self.ncam = None
+
+    def append(self, idx: int, observations) -> None:
+        if self.ncam is None:
+            self.ncam = len(observations)
+        buf = bytearray()
+        for o in observations:
+            if o.silhouette.shape != self.shape:
+                raise ValueError(f"observation {o.silhouette.shape} != store shape {self.shape}")
+            buf.append(1 if o.valid else 0)
+            buf += np.packbits(o.silhouette != 0).tobytes() + np.packbits(o.edges != 0).tobytes()
+        self.fh.seek(0, 2)
+        self.fh.write(buf)
+        self.frames.append(int(idx))
+
+    def read(self, k: int):
+        """(frame index, observations) of the k-th stored frame set."""
+        from .processing import distance_map
+        from .types import Observation
+        rec = 1 + 2 * self.packed
+        self.fh.seek(k * self.ncam * rec)
+        raw = np.frombuffer(self.fh.read(self.ncam * rec), np.uint8)
+        n = self.shape[0] * self.shape[1]
+        obs = []
+        for c in range(self.ncam):
+            r = raw[c * rec:(c + 1) * rec]
+            sil = np.unpackbits(r[1:1 + self.packed])[:n].reshape(self.shape)
+            edges = np.unpackbits(r[1 + self.packed:])[:n].reshape(self.shape)
+            obs.append(Observation(silhouette=sil, edges=edges, distance=distance_map(edges, self.distance_max),
+                                   valid=bool(r[0])))
+        return self.frames[k], obs
+
+    def reversed(self):
+        for k in range(len(self.frames) - 1, -1, -1):
+            yield self.read(k)
+
+    def close(self) -> None:
+        self.fh.close()
+
+
 def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = None,
                     processing: ProcessingConfig | None = None, device: str = "cpu", body="auto",
                     start: int = 0, frames: int | None = None, viewer=None, progress: bool = True,
-                    observer=None) -> dict:
-    """Track ``recording`` frame by frame into ``out_path`` (JSONL). Returns a summary dict."""
+                    observer=None, passes: int = 1) -> dict:
+    """Track ``recording`` frame by frame into ``out_path`` (JSONL). Returns a summary dict.
+
+    ``passes`` 2: after the forward pass (written to ``out_path`` as it goes, as with one pass) a
+    backward pass runs over the same observations from an automatic start on the last frame. It
+    goes on from the forward estimate wherever that fits better (:func:`track_observations` with
+    hints), and per frame the estimate of lower fitness is kept (:func:`merge_by_fitness`); then
+    ``out_path`` is replaced in one step by those estimates, each with the ``pass`` it came from.
+    Twice the tracking time; docs/accuracy.md, Session 5."""
+    if passes not in (1, 2):
+        raise ValueError(f"passes must be 1 or 2, not {passes!r}")
     rec = recording if isinstance(recording, Recording) else Recording.open(recording)
     proc = processing or ProcessingConfig(tracking_size=default_tracking_size(rec))
     size = proc.tracking_size or (rec.cameras[0].width, rec.cameras[0].height)
@@ -129,30 +194,67 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
     bar = Progress(total) if progress else None
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
+    store = ObservationStore(out_path.parent, (size[1], size[0]), proc.distance_max) if passes == 2 else None
+    forward = []
     n, t_all, states = 0, time.perf_counter(), {}
-    with open(out_path, "w", encoding="utf-8") as fh:
-        for idx, images, obs, ms in recording_observations(rec, proc, start, stop):
-            t1 = time.perf_counter()
-            est = tracker.step(obs, idx)
-            t2 = time.perf_counter()
-            est.timings.update(processing=ms, estimation=(t2 - t1) * 1e3)
-            rec_line = est.to_record()
-            rec_line["fps"] = float(rec.fps)
-            fh.write(json.dumps(rec_line) + "\n")
-            fh.flush()
-            states[est.tracking_state] = states.get(est.tracking_state, 0) + 1
-            if viewer is not None:
-                viewer.submit(est, observations=obs, images=images)
-            if observer is not None:
-                observer(idx, images, obs, est)
-            n += 1
+    try:
+        with open(out_path, "w", encoding="utf-8") as fh:
+            for idx, images, obs, ms in recording_observations(rec, proc, start, stop):
+                t1 = time.perf_counter()
+                est = tracker.step(obs, idx)
+                t2 = time.perf_counter()
+                est.timings.update(processing=ms, estimation=(t2 - t1) * 1e3)
+                fh.write(_pose_line(est, rec.fps, "forward" if store else None))
+                fh.flush()
+                states[est.tracking_state] = states.get(est.tracking_state, 0) + 1
+                if store is not None:
+                    store.append(idx, obs)
+                    forward.append(est)
+                if viewer is not None:
+                    viewer.submit(est, observations=obs, images=images)
+                if observer is not None:
+                    observer(idx, images, obs, est)
+                n += 1
+                if bar:
+                    bar.update(n, f"fit {est.fitness:.3f} {est.tracking_state}")
+        if bar:
+            bar.close()
+        result_body = tracker.body.name
+        if store is not None and forward:
+            bar = Progress(n, "backward") if progress else None
+            back_tracker = Tracker(cams, body, cfg, device=device)
+            seq, hints, back = store.reversed(), forward[::-1], []
+            for k, est in enumerate(iter_track(back_tracker, seq, hints)):
+                back.append(est)
+                if bar:
+                    bar.update(k + 1, f"fit {est.fitness:.3f}")
             if bar:
-                bar.update(n, f"fit {est.fitness:.3f} {est.tracking_state}")
-    if bar:
-        bar.close()
+                bar.close()
+            back = back[::-1]
+            merged = merge_by_fitness(forward, back)
+            tmp = out_path.with_name(out_path.name + ".tmp")
+            with open(tmp, "w", encoding="utf-8") as fh:
+                for m, f in zip(merged, forward):
+                    fh.write(_pose_line(m, rec.fps, "forward" if m is f else "backward"))
+            os.replace(tmp, out_path)
+            states = {}
+            for m in merged:
+                states[m.tracking_state] = states.get(m.tracking_state, 0) + 1
+            states["from_backward"] = sum(m is not f for m, f in zip(merged, forward))
+    finally:
+        if store is not None:
+            store.close()
     el = time.perf_counter() - t_all
     return {"frames": n, "seconds": el, "fps": n / el if el > 0 else 0.0, "states": states,
-            "body": tracker.body.name, "output": str(out_path)}
+            "body": result_body, "output": str(out_path)}
+
+
+def _pose_line(est, fps: float, which: str | None) -> str:
+    rec_line = est.to_record()
+    rec_line["fps"] = float(fps)
+    if which:
+        rec_line["pass"] = which
+    return json.dumps(rec_line) + "\n"
 
 
 @dataclass

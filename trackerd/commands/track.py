@@ -32,6 +32,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--processing", default=None,
                    help="JSON object of extra image-processing fields (the config file's imaging keys), "
                         "e.g. '{\"edge_method\": \"silhouette+canny\"}'")
+    p.add_argument("--passes", type=int, choices=(1, 2), default=1,
+                   help="2: a backward pass after the forward one, from an automatic start on the last frame, "
+                        "going on from the forward estimate wherever that fits better; per frame the better "
+                        "estimate is kept (twice the time; docs/accuracy.md)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     try:
         from ..viewer import add_rerun_argument
@@ -63,7 +67,8 @@ def run(args) -> int:
         viewer = viewer_from_args(args, tracking_cameras(rec, proc.tracking_size), vb)
     try:
         summary = track_recording(rec, args.out, cfg, proc, device=args.device, body=args.body,
-                                  start=args.start, frames=args.frames, viewer=viewer, progress=not args.quiet)
+                                  start=args.start, frames=args.frames, viewer=viewer, progress=not args.quiet,
+                                  passes=args.passes)
     finally:
         if viewer is not None:
             viewer.close()
