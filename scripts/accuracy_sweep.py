@@ -11,7 +11,8 @@ in time and every finished run is already in ``--out`` (one JSON line each; a re
 A ``--run LABEL=JSON`` holds ``tracker`` (TrackerConfig fields, as ``trackerd track --tracker``),
 ``processing`` (image-processing fields, as ``--processing``), ``body`` (as ``--body``, default
 auto), ``passes`` (1; 2 adds a backward pass over the same frames from an automatic start on the
-last frame, and per frame the estimate of lower fitness: ``trackerd.offline.merge_by_fitness``)
+last frame, and per frame the estimate of lower fitness: ``trackerd.offline.merge_by_fitness``;
+3: that backward pass adopting, then a second forward pass adopting the merge, "merged3")
 and ``adopt`` (with passes 2: the backward pass goes on from the forward pass's estimate wherever
 that fits better, ``trackerd.offline.track_observations`` with hints).
 
@@ -63,8 +64,8 @@ def parse_run(text: str) -> tuple[str, dict]:
     if not isinstance(spec, dict) or set(spec) - {"tracker", "processing", "body", "passes", "adopt"}:
         raise argparse.ArgumentTypeError(f"--run {label}: an object with keys among tracker, processing, "
                                          f"body, passes, adopt (got {js})")
-    if spec.get("passes", 1) not in (1, 2):
-        raise argparse.ArgumentTypeError(f"--run {label}: passes 1 or 2 (got {spec['passes']!r})")
+    if spec.get("passes", 1) not in (1, 2, 3):
+        raise argparse.ArgumentTypeError(f"--run {label}: passes 1, 2 or 3 (got {spec['passes']!r})")
     return label, spec
 
 
@@ -107,6 +108,12 @@ def run_one(task: dict) -> dict:
         back = track_observations(Tracker(cams, body, cfg, device=task["device"]), seq[::-1], hints)[::-1]
         passes["backward"] = back
         passes["merged"] = merge_by_fitness(passes["forward"], back)
+    if spec.get("passes", 1) == 3:     # forward, backward and forward again, each adopting the last merge
+        back = track_observations(Tracker(cams, body, cfg, device=task["device"]), seq[::-1],
+                                  passes["forward"][::-1])[::-1]
+        passes["merged"] = merge_by_fitness(passes["forward"], back)
+        again = track_observations(Tracker(cams, body, cfg, device=task["device"]), seq, passes["merged"])
+        passes["merged3"] = merge_by_fitness(passes["merged"], again)
     seconds = time.perf_counter() - t0
     out = {**_ident(task), "device": task["device"], "seconds": round(seconds, 2), "frames": len(seq)}
     for name, ests in passes.items():
@@ -140,7 +147,7 @@ def summarize(rows: list[dict]) -> str:
     share of frames over 100 mm after it."""
     groups: dict = {}
     for r in rows:
-        for name in ("forward", "backward", "merged"):
+        for name in ("forward", "backward", "merged", "merged3"):
             if name in r:
                 groups.setdefault((r["label"], name), []).append(r)
     lines = ["| run | pass | seeds | mean | median | worst | seeds > 100 mm | worst frame after 1 s (mean) "

@@ -111,7 +111,7 @@ def test_sweep_deadline_and_bad_runs(rec_dir, tmp_path, capsys):
             "deadline": 1.0}    # long past
     assert mod.run_one(task) == {"label": "x", "seed": 1, "spec": {}, "skipped": True}
     for bad, msg in (("x={", "--run x: invalid JSON"), ('x={"trackr": {}}', "keys among tracker"),
-                     ('x={"passes": 3}', "passes 1 or 2"), ("nolabel", "LABEL=JSON")):
+                     ('x={"passes": 4}', "passes 1, 2 or 3"), ("nolabel", "LABEL=JSON")):
         with pytest.raises(SystemExit):
             mod.main([str(rec_dir), "--out", str(out), "--run", bad])
         assert msg in capsys.readouterr().err
