@@ -92,7 +92,7 @@ def run_one(task: dict) -> dict:
         return {**_ident(task), "skipped": True}
     import warp as wp
     wp.config.quiet = True
-    from trackerd.offline import accuracy_of, merge_by_fitness, track_observations
+    from trackerd.offline import accuracy_of, backward_pass, merge_by_fitness, track_observations
     from trackerd.tracker import Tracker, TrackerConfig
     spec = task["spec"]
     rec, cams, seq = _observations(task["recording"], spec.get("processing", {}), task["frames"])
@@ -103,15 +103,13 @@ def run_one(task: dict) -> dict:
         body = rec.body_dims
     t0 = time.perf_counter()
     passes = {"forward": track_observations(Tracker(cams, body, cfg, device=task["device"]), seq)}
-    if spec.get("passes", 1) == 2:
-        hints = passes["forward"][::-1] if spec.get("adopt") else None
-        back = track_observations(Tracker(cams, body, cfg, device=task["device"]), seq[::-1], hints)[::-1]
-        passes["backward"] = back
-        passes["merged"] = merge_by_fitness(passes["forward"], back)
-    if spec.get("passes", 1) == 3:     # forward, backward and forward again, each adopting the last merge
-        back = track_observations(Tracker(cams, body, cfg, device=task["device"]), seq[::-1],
-                                  passes["forward"][::-1])[::-1]
-        passes["merged"] = merge_by_fitness(passes["forward"], back)
+    npass = spec.get("passes", 1)
+    if npass >= 2:
+        # passes 3 always adopts: forward, backward and forward again, each from the last merge
+        adopt = bool(spec.get("adopt")) or npass == 3
+        passes["backward"], passes["merged"] = backward_pass(Tracker(cams, body, cfg, device=task["device"]),
+                                                             passes["forward"], seq[::-1], adopt)
+    if npass == 3:
         again = track_observations(Tracker(cams, body, cfg, device=task["device"]), seq, passes["merged"])
         passes["merged3"] = merge_by_fitness(passes["merged"], again)
     seconds = time.perf_counter() - t0

@@ -108,6 +108,20 @@ def merge_by_fitness(a: list, b: list) -> list:
     return [x if x.fitness <= y.fitness else y for x, y in zip(a, b)]
 
 
+def backward_pass(tracker: Tracker, forward: list, reversed_seq, adopt: bool = True, on_estimate=None):
+    """The second pass of two: ``tracker`` (a fresh one) over ``reversed_seq`` ((frame index,
+    observations) from the last frame of ``forward`` to its first), adopting the forward estimates
+    where they fit better unless ``adopt`` is false. Returns (backward estimates, per-frame merge),
+    both in forward order. ``on_estimate(k, est)`` is called after each frame (progress)."""
+    back = []
+    for k, est in enumerate(iter_track(tracker, reversed_seq, forward[::-1] if adopt else None)):
+        back.append(est)
+        if on_estimate is not None:
+            on_estimate(k, est)
+    back.reverse()
+    return back, merge_by_fitness(forward, back)
+
+
 class ObservationStore:
     """The observations of a pass, kept for a backward pass in a temporary file beside the output
     (deleted on close): per camera the validity, the silhouette and the edge map, bit-packed (about
@@ -222,16 +236,11 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
         result_body = tracker.body.name
         if store is not None and forward:
             bar = Progress(n, "backward") if progress else None
-            back_tracker = Tracker(cams, body, cfg, device=device)
-            seq, hints, back = store.reversed(), forward[::-1], []
-            for k, est in enumerate(iter_track(back_tracker, seq, hints)):
-                back.append(est)
-                if bar:
-                    bar.update(k + 1, f"fit {est.fitness:.3f}")
+            _, merged = backward_pass(Tracker(cams, body, cfg, device=device), forward, store.reversed(),
+                                      on_estimate=(lambda k, e: bar.update(k + 1, f"fit {e.fitness:.3f}"))
+                                      if bar else None)
             if bar:
                 bar.close()
-            back = back[::-1]
-            merged = merge_by_fitness(forward, back)
             tmp = out_path.with_name(out_path.name + ".tmp")
             with open(tmp, "w", encoding="utf-8") as fh:
                 for m, f in zip(merged, forward):
