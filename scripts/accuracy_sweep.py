@@ -102,13 +102,17 @@ def run_one(task: dict) -> dict:
     if body == "recording":
         body = rec.body_dims
     t0 = time.perf_counter()
-    passes = {"forward": track_observations(Tracker(cams, body, cfg, device=task["device"]), seq)}
+    fwd_tracker = Tracker(cams, body, cfg, device=task["device"])
+    passes = {"forward": track_observations(fwd_tracker, seq)}
     npass = spec.get("passes", 1)
     if npass >= 2:
         # passes 3 always adopts: forward, backward and forward again, each from the last merge
         adopt = bool(spec.get("adopt")) or npass == 3
+        # adopting, the backward pass starts where the forward one ended (as trackerd track --passes 2);
+        # not adopting, it is independent: its own automatic start on the last frame
         passes["backward"], passes["merged"] = backward_pass(Tracker(cams, body, cfg, device=task["device"]),
-                                                             passes["forward"], seq[::-1], adopt)
+                                                             passes["forward"], seq[::-1], adopt,
+                                                             body=fwd_tracker.body if adopt else None)
     if npass == 3:
         again = track_observations(Tracker(cams, body, cfg, device=task["device"]), seq, passes["merged"])
         passes["merged3"] = merge_by_fitness(passes["merged"], again)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trackerd.offline import accuracy_of, merge_by_fitness, recording_observations, track_observations, tracking_cameras
+from trackerd.offline import accuracy_of, backward_pass, merge_by_fitness, recording_observations, track_observations, tracking_cameras
 from trackerd.processing import ProcessingConfig
 from trackerd.recording import Recording
 from trackerd.synth import synthesize
@@ -40,13 +40,14 @@ def _passes(rec_dir, seed=1):
     seq = [(i, obs) for i, _, obs, _ in recording_observations(rec, proc)]
     cams = tracking_cameras(rec, SIZE)
     cfg = TrackerConfig.from_dict({**tiny_tracker(seed), "fps": 25.0})
-    fwd = track_observations(Tracker(cams, "auto", cfg), seq)
+    first = Tracker(cams, "auto", cfg)
+    fwd = track_observations(first, seq)
     back = track_observations(Tracker(cams, "auto", cfg), seq[::-1])[::-1]
-    return rec, seq, fwd, back
+    return rec, seq, fwd, back, first.body
 
 
 def test_merge_takes_the_lower_fitness_of_each_frame(rec_dir):
-    rec, seq, fwd, back = _passes(rec_dir)
+    rec, seq, fwd, back, _ = _passes(rec_dir)
     assert [e.frame for e in fwd] == [e.frame for e in back] == list(range(8))
     # the backward pass started on the last frame: its first estimate is there
     assert back[-1].tracking_state == "initializing" and fwd[0].tracking_state == "initializing"
@@ -61,7 +62,7 @@ def test_merge_takes_the_lower_fitness_of_each_frame(rec_dir):
 
 
 def test_a_backward_pass_with_hints_adopts_the_better_forward_estimates(rec_dir):
-    rec, seq, fwd, back = _passes(rec_dir)
+    rec, seq, fwd, back, _ = _passes(rec_dir)
     cams = tracking_cameras(rec, SIZE)
     cfg = TrackerConfig.from_dict({**tiny_tracker(1), "fps": 25.0})
     hinted = track_observations(Tracker(cams, "auto", cfg), seq[::-1], fwd[::-1])[::-1]
@@ -140,11 +141,14 @@ def test_observation_store_gives_back_the_observations_exactly(rec_dir, tmp_path
 
 def test_two_pass_tracking_writes_the_merged_estimates(rec_dir, tmp_path):
     from trackerd.offline import track_recording
-    rec, seq, fwd, _ = _passes(rec_dir)
+    rec, seq, fwd, _, body = _passes(rec_dir)
     cams = tracking_cameras(rec, SIZE)
     cfg = TrackerConfig.from_dict({**tiny_tracker(1), "fps": 25.0})
-    back = track_observations(Tracker(cams, "auto", cfg), seq[::-1], fwd[::-1])[::-1]
-    want = merge_by_fitness(fwd, back)
+    starter = Tracker(cams, "auto", cfg)
+    back, want = backward_pass(starter, fwd, seq[::-1], body=body)
+    # the backward pass began where the forward one ended: no automatic start of its own
+    assert back[-1].tracking_state == "tracking" and starter.body == body
+    assert want == merge_by_fitness(fwd, back)
     out = tmp_path / "poses.jsonl"
     summary = track_recording(rec, out, cfg, ProcessingConfig(tracking_size=SIZE), progress=False, passes=2)
     rows = [json.loads(line) for line in out.read_text().splitlines()]

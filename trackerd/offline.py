@@ -108,11 +108,18 @@ def merge_by_fitness(a: list, b: list) -> list:
     return [x if x.fitness <= y.fitness else y for x, y in zip(a, b)]
 
 
-def backward_pass(tracker: Tracker, forward: list, reversed_seq, adopt: bool = True, on_estimate=None):
+def backward_pass(tracker: Tracker, forward: list, reversed_seq, adopt: bool = True, on_estimate=None,
+                  body=None):
     """The second pass of two: ``tracker`` (a fresh one) over ``reversed_seq`` ((frame index,
     observations) from the last frame of ``forward`` to its first), adopting the forward estimates
-    where they fit better unless ``adopt`` is false. Returns (backward estimates, per-frame merge),
-    both in forward order. ``on_estimate(k, est)`` is called after each frame (progress)."""
+    where they fit better unless ``adopt`` is false. With ``body`` (the forward tracker's) and a
+    forward pass that ends tracking, the backward pass starts from the forward pass's last pose
+    with that body rather than from an automatic start of its own: a second start can settle on
+    the front/back mirror of the pose, which fits about as well and is far off (docs/accuracy.md,
+    Session 5). Returns (backward estimates, per-frame merge), both in forward order.
+    ``on_estimate(k, est)`` is called after each frame (progress)."""
+    if body is not None and forward and forward[-1].tracking_state == "tracking":
+        tracker.start_at(forward[-1].state, body)
     back = []
     for k, est in enumerate(iter_track(tracker, reversed_seq, forward[::-1] if adopt else None)):
         back.append(est)
@@ -238,7 +245,7 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
             bar = Progress(n, "backward") if progress else None
             _, merged = backward_pass(Tracker(cams, body, cfg, device=device), forward, store.reversed(),
                                       on_estimate=(lambda k, e: bar.update(k + 1, f"fit {e.fitness:.3f}"))
-                                      if bar else None)
+                                      if bar else None, body=tracker.body)
             if bar:
                 bar.close()
             tmp = out_path.with_name(out_path.name + ".tmp")

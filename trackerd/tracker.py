@@ -438,6 +438,16 @@ class Tracker:
         self.last_state = state
         self._adapt_spread(state, None)
 
+    def start_at(self, state, body: BodyDims) -> None:
+        """Begin tracking from ``state`` with ``body`` instead of the automatic start (a backward
+        pass from where the forward pass ended)."""
+        self.body = body
+        self.engine.set_body(body)
+        self.initialized = True
+        self.lost_count = 0
+        self._start = None
+        self.adopt(state)
+
     def reset(self) -> None:
         self.initialized = False
         self.lost_count = 0
