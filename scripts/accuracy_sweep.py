@@ -10,11 +10,12 @@ in time and every finished run is already in ``--out`` (one JSON line each; a re
 
 A ``--run LABEL=JSON`` holds ``tracker`` (TrackerConfig fields, as ``trackerd track --tracker``),
 ``processing`` (image-processing fields, as ``--processing``), ``body`` (as ``--body``, default
-auto), ``passes`` (1; 2 adds a backward pass over the same frames from an automatic start on the
-last frame, and per frame the estimate of lower fitness: ``trackerd.offline.merge_by_fitness``;
-3: that backward pass adopting, then a second forward pass adopting the merge, "merged3")
-and ``adopt`` (with passes 2: the backward pass goes on from the forward pass's estimate wherever
-that fits better, ``trackerd.offline.track_observations`` with hints).
+auto), ``passes`` (1; 2 adds a backward pass over the same frames and per frame the estimate of
+lower fitness, ``trackerd.offline.backward_pass``; 3: that backward pass adopting, then a second
+forward pass adopting the merge, "merged3") and ``adopt`` (with passes 2: the backward pass starts
+where the forward one ended and goes on from the forward estimate wherever that fits better, as
+``trackerd track --passes 2``; without it, the backward pass is independent, from its own
+automatic start on the last frame).
 
 Example (the figures of docs/accuracy.md, Session 5)::
 

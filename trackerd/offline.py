@@ -188,9 +188,9 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
     """Track ``recording`` frame by frame into ``out_path`` (JSONL). Returns a summary dict.
 
     ``passes`` 2: after the forward pass (written to ``out_path`` as it goes, as with one pass) a
-    backward pass runs over the same observations from an automatic start on the last frame. It
-    goes on from the forward estimate wherever that fits better (:func:`track_observations` with
-    hints), and per frame the estimate of lower fitness is kept (:func:`merge_by_fitness`); then
+    backward pass runs over the same observations, from where the forward pass ended, back to the
+    first frame (:func:`backward_pass`). It goes on from the forward estimate wherever that fits
+    better, and per frame the estimate of lower fitness is kept (:func:`merge_by_fitness`); then
     ``out_path`` is replaced in one step by those estimates, each with the ``pass`` it came from.
     Twice the tracking time; docs/accuracy.md, Session 5."""
     if passes not in (1, 2):

@@ -33,7 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="JSON object of extra image-processing fields (the config file's imaging keys), "
                         "e.g. '{\"edge_method\": \"silhouette+canny\"}'")
     p.add_argument("--passes", type=int, choices=(1, 2), default=1,
-                   help="2: a backward pass after the forward one, from an automatic start on the last frame, "
+                   help="2: a backward pass after the forward one, from where that ended back to the first frame, "
                         "going on from the forward estimate wherever that fits better; per frame the better "
                         "estimate is kept (twice the time; docs/accuracy.md)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
