@@ -516,8 +516,11 @@ def test_listen_timeout_exits_1(ctx):
 
 
 def test_listen_ctrl_c_exits_0():
+    # a suite started in the background by a non-interactive shell has SIGINT ignored, and a child
+    # inherits that (Python then installs no KeyboardInterrupt handler): give the child the default
     proc = subprocess.Popen([sys.executable, "-m", "trackerd", "listen", "tcp://127.0.0.1:1"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         line = proc.stdout.readline()
         assert "listening on tcp://127.0.0.1:1" in line
