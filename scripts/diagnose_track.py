@@ -29,8 +29,8 @@ import numpy as np
 
 from trackerd.body import DOF_INDEX, SEGMENTS, forward_kinematics, get_body
 from trackerd.fitness_ref import project_trapezoids
-from trackerd.offline import default_tracking_size, tracking_cameras
-from trackerd.processing import ProcessingConfig, build_observation, make_background
+from trackerd.offline import default_tracking_size, recording_observations, tracking_cameras
+from trackerd.processing import ProcessingConfig
 from trackerd.recording import Recording
 from trackerd.tracker import Tracker, TrackerConfig
 
@@ -44,11 +44,10 @@ def body_of(name: str, rec: Recording):
 
 def observations(rec, proc, frames):
     cams = tracking_cameras(rec, proc.tracking_size)
-    bgs = [make_background(proc, rec.background(i), source=e.media) for i, e in enumerate(rec.entries)]
     wanted = set(frames)
-    for i, images in enumerate(rec.iter_frames(0, max(frames) + 1)):
+    for i, _, obs, _ in recording_observations(rec, proc, 0, max(frames) + 1):
         if i in wanted:
-            yield i, cams, [build_observation(im, bg, proc) for im, bg in zip(images, bgs)]
+            yield i, cams, obs
 
 
 def joint_error_mm(state, body, truth_joints) -> float:
