@@ -147,6 +147,65 @@ def test_sign_conventions_of_shoulders_hips_and_spine():
     assert j[J["head"], 0] > j[J["neck"], 0] + 0.1
 
 
+def _arm_jacobian(s, side="l", h=1e-6):
+    """d(elbow, wrist) / d(shoulder flex, abd, twist): (6, 3), numerically."""
+    cols = []
+    for d in ("flex", "abd", "twist"):
+        a, b = s.copy(), s.copy()
+        a[DOF_INDEX[f"{side}_shoulder_{d}"]] += h
+        b[DOF_INDEX[f"{side}_shoulder_{d}"]] -= h
+        ja, jb = fk_joints(a), fk_joints(b)
+        cols.append(np.concatenate([ja[J[f"{side}_elbow"]] - jb[J[f"{side}_elbow"]],
+                                    ja[J[f"{side}_wrist"]] - jb[J[f"{side}_wrist"]]]) / (2 * h))
+    return np.stack(cols, 1)
+
+
+@pytest.mark.parametrize("side", ["l", "r"])
+def test_shoulder_has_no_singularity_with_the_arm_raised_sideways(side):
+    """The swing-twist shoulder: with the arm raised sideways (abduction pi/2), where Euler angles
+    lock (flexion and twist turn about the same axis, so the elbow cannot move forward), the three
+    shoulder DOFs still move the elbow and wrist in three independent directions, as well as at rest."""
+    s = zero_pose()
+    s[DOF_INDEX[f"{side}_elbow_flex"]] = 1.0
+    rest = np.linalg.svd(_arm_jacobian(s, side), compute_uv=False)
+    s[DOF_INDEX[f"{side}_shoulder_abd"]] = np.pi / 2
+    raised = np.linalg.svd(_arm_jacobian(s, side), compute_uv=False)
+    assert raised[-1] > 0.9 * rest[-1] > 0.05
+    # the elbow itself moves forward under flexion (Euler: not at all), at sin(t)/t of its speed at
+    # rest for a swing of t = pi/2 (the exponential map's stretch across the swing)
+    j = _arm_jacobian(s, side)
+    assert j[0, 0] == pytest.approx(np.sin(np.pi / 2) / (np.pi / 2) * BODY.upper_arm_len, rel=1e-4)
+    # arm raised sideways and then forward: on the path the smallest singular value stays up
+    worst = min(np.linalg.svd(_arm_jacobian(_with(s, {f"{side}_shoulder_flex": f}), side), compute_uv=False)[-1]
+                for f in np.linspace(0.0, 1.5, 7))
+    assert worst > 0.5 * rest[-1]
+
+
+def _with(s, values):
+    s = s.copy()
+    for k, v in values.items():
+        s[DOF_INDEX[k]] = v
+    return s
+
+
+def test_shoulder_and_hip_agree_for_small_angles():
+    """Near rest the swing-twist shoulder and the Euler hip are the same rotation to first order,
+    so the DOFs keep their meaning (flex forward, abd sideways, twist about the bone)."""
+    from trackerd.body import hip_rotation, shoulder_rotation
+    rng = np.random.default_rng(3)
+    for side in (1.0, -1.0):
+        for _ in range(20):
+            f, a, t = rng.uniform(-0.05, 0.05, 3)
+            diff = np.abs(shoulder_rotation(f, a, t, side) - hip_rotation(f, a, t, side)).max()
+            assert diff < 5e-3
+            assert diff > 0 or (f == 0 or a == 0)
+        # one angle alone: exactly the same rotation
+        for k in range(3):
+            v = np.zeros(3)
+            v[k] = 1.1
+            np.testing.assert_allclose(shoulder_rotation(*v, side), hip_rotation(*v, side), atol=1e-12)
+
+
 def test_root_yaw_rotates_everything_about_z():
     base = random_states(1, 7)[0]
     base[3] = 0.0

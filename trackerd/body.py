@@ -230,6 +230,39 @@ def _rz(a):
     return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
 
 
+def _rvec(s):
+    """Rotation matrices (N, 3, 3) of rotation vectors s (N, 3) (axis times angle, Rodrigues)."""
+    th = np.linalg.norm(s, axis=-1)
+    tiny = th < 1e-9
+    safe = np.where(tiny, 1.0, th)
+    a = np.where(tiny, 1.0, np.sin(th) / safe)                        # sin(t) / t
+    b = 0.5 * np.where(tiny, 1.0, np.sin(0.5 * th) / (0.5 * safe)) ** 2  # (1 - cos t) / t^2
+    z = np.zeros_like(th)
+    K = np.stack([np.stack([z, -s[..., 2], s[..., 1]], -1), np.stack([s[..., 2], z, -s[..., 0]], -1),
+                  np.stack([-s[..., 1], s[..., 0], z], -1)], -2)
+    return np.eye(3) + a[..., None, None] * K + b[..., None, None] * (K @ K)
+
+
+def shoulder_rotation(flex, abd, twist, side):
+    """The upper arm's rotation in the torso frame (swing-twist; docs/body-model.md).
+
+    The swing is one rotation about a horizontal axis, the rotation vector (side·abd, −flex, 0): for
+    small angles the same as the hip's ``Ry(−flex)·Rx(side·abd)``, but with no singularity short of
+    the arm pointing straight up (Euler angles lock with the arm raised sideways, abduction pi/2,
+    where flexion and twist turn about the same axis). Then the twist about the upper arm's axis.
+    """
+    flex, abd, twist = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (flex, abd, twist)))
+    swing = np.stack([side * abd, -flex, np.zeros_like(flex)], -1)
+    return _rvec(swing) @ _rz(side * twist)
+
+
+def hip_rotation(flex, abd, twist, side):
+    """The thigh's rotation in the pelvis frame: ``Ry(−flex)·Rx(side·abd)·Rz(side·twist)``. These
+    Euler angles lock at abduction pi/2, outside the hip's limits."""
+    return _ry(-np.asarray(flex, dtype=np.float64)) @ _rx(side * np.asarray(abd, dtype=np.float64)) \
+        @ _rz(side * np.asarray(twist, dtype=np.float64))
+
+
 def _mv(R, v):
     """R (N,3,3) times a constant or per-particle vector v (3,) / (N,3)."""
     return np.einsum("nij,...j->ni", R, v) if np.ndim(v) == 1 else np.einsum("nij,nj->ni", R, v)
@@ -262,19 +295,19 @@ def forward_kinematics(state, body: BodyDims = BodyDims()) -> FKResult:
     Rh = Rt @ _ry(x[:, 9])
     head = neck + _mv(Rh, e3 * d.head_len)
 
-    def limb(root, Rparent, i_flex, i_abd, i_twist, i_bend, side, upper_len, lower_len, bend_sign):
-        Ru = Rparent @ _ry(-x[:, i_flex]) @ _rx(side * x[:, i_abd]) @ _rz(side * x[:, i_twist])
+    def limb(root, Rparent, i_flex, i_abd, i_twist, i_bend, side, upper_len, lower_len, bend_sign, rotation):
+        Ru = Rparent @ rotation(x[:, i_flex], x[:, i_abd], x[:, i_twist], side)
         mid = root + _mv(Ru, -e3 * upper_len)
         Rl = Ru @ _ry(bend_sign * x[:, i_bend])
         end = mid + _mv(Rl, -e3 * lower_len)
         return mid, end
 
-    el_l, wr_l = limb(sh_l, Rt, 10, 11, 12, 13, 1.0, d.upper_arm_len, d.lower_arm_len, -1.0)
-    el_r, wr_r = limb(sh_r, Rt, 14, 15, 16, 17, -1.0, d.upper_arm_len, d.lower_arm_len, -1.0)
+    el_l, wr_l = limb(sh_l, Rt, 10, 11, 12, 13, 1.0, d.upper_arm_len, d.lower_arm_len, -1.0, shoulder_rotation)
+    el_r, wr_r = limb(sh_r, Rt, 14, 15, 16, 17, -1.0, d.upper_arm_len, d.lower_arm_len, -1.0, shoulder_rotation)
     hip_l = p0 + _mv(R0, np.array([0.0, d.hip_half_width, 0.0]))
     hip_r = p0 + _mv(R0, np.array([0.0, -d.hip_half_width, 0.0]))
-    kn_l, an_l = limb(hip_l, R0, 18, 19, 20, 21, 1.0, d.upper_leg_len, d.lower_leg_len, 1.0)
-    kn_r, an_r = limb(hip_r, R0, 22, 23, 24, 25, -1.0, d.upper_leg_len, d.lower_leg_len, 1.0)
+    kn_l, an_l = limb(hip_l, R0, 18, 19, 20, 21, 1.0, d.upper_leg_len, d.lower_leg_len, 1.0, hip_rotation)
+    kn_r, an_r = limb(hip_r, R0, 22, 23, 24, 25, -1.0, d.upper_leg_len, d.lower_leg_len, 1.0, hip_rotation)
 
     A = np.stack([pel_a, lumbar, neck, sh_l, el_l, sh_r, el_r, hip_l, kn_l, hip_r, kn_r], axis=1)
     B = np.stack([lumbar, neck, head, el_l, wr_l, el_r, wr_r, kn_l, an_l, kn_r, an_r], axis=1)

@@ -19,9 +19,11 @@ BVH rotations are exact: each joint's local rotation matrix is computed from the
 the formulas of :func:`trackerd.body.forward_kinematics`, conjugated into the output axes
 (``P R P^T``) and decomposed into the Euler channel order declared for that joint
 (:func:`euler_from_matrix`, general for all six Tait-Bryan orders). The orders are chosen so that
-the decomposition reproduces the model's own composition (e.g. a limb ``Ry(-flex) Rx(abd) Rz(twist)``
-becomes ``Xrotation Zrotation Yrotation`` after the axis change), and angles are kept continuous
-from frame to frame (the equivalent Euler triple nearest the previous frame is chosen).
+the decomposition reproduces the model's own composition where it is a product of elementary
+rotations (e.g. a hip ``Ry(-flex) Rx(abd) Rz(twist)`` becomes ``Xrotation Zrotation Yrotation`` after
+the axis change; the shoulder's swing-twist rotation is decomposed into the same channels), and
+angles are kept continuous from frame to frame (the equivalent Euler triple nearest the previous
+frame is chosen).
 """
 from __future__ import annotations
 
@@ -38,7 +40,8 @@ from typing import Iterator
 
 import numpy as np
 
-from .body import DOF_INDEX, DOF_NAMES, JOINT_INDEX, JOINTS, NDOF, NJOINT, BodyDims, forward_kinematics, get_body
+from .body import (DOF_INDEX, DOF_NAMES, JOINT_INDEX, JOINTS, NDOF, NJOINT, BodyDims, forward_kinematics, get_body,
+                   hip_rotation, shoulder_rotation)
 from .errors import InputError
 from .types import PoseEstimate
 
@@ -600,12 +603,10 @@ def local_rotations(state) -> dict[str, np.ndarray]:
         "head": I3,
     }
     for side, s in (("l", 1.0), ("r", -1.0)):
-        rots[f"{side}_shoulder"] = (Ry(-g(f"{side}_shoulder_flex")) @ Rx(s * g(f"{side}_shoulder_abd"))
-                                    @ Rz(s * g(f"{side}_shoulder_twist")))
+        rots[f"{side}_shoulder"] = shoulder_rotation(*(g(f"{side}_shoulder_{d}") for d in ("flex", "abd", "twist")), s)
         rots[f"{side}_elbow"] = Ry(-g(f"{side}_elbow_flex"))
         rots[f"{side}_wrist"] = I3
-        rots[f"{side}_hip"] = (Ry(-g(f"{side}_hip_flex")) @ Rx(s * g(f"{side}_hip_abd"))
-                               @ Rz(s * g(f"{side}_hip_twist")))
+        rots[f"{side}_hip"] = hip_rotation(*(g(f"{side}_hip_{d}") for d in ("flex", "abd", "twist")), s)
         rots[f"{side}_knee"] = Ry(g(f"{side}_knee_flex"))
         rots[f"{side}_ankle"] = I3
     return rots

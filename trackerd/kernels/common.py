@@ -50,3 +50,23 @@ def rot_z(a: float) -> wp.mat33:
     c = wp.cos(a)
     s = wp.sin(a)
     return wp.mat33(c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0)
+
+
+@wp.func
+def shoulder_rot(flex: float, abd: float, twist: float, side: float) -> wp.mat33:
+    """trackerd.body.shoulder_rotation: the swing about the horizontal axis (side·abd, −flex, 0)
+    (Rodrigues), then the twist about the upper arm's axis."""
+    sx = side * abd
+    sy = -flex
+    th = wp.sqrt(sx * sx + sy * sy)
+    a = float(1.0)
+    b = float(0.5)
+    if th > 1.0e-6:
+        a = wp.sin(th) / th
+        h = wp.sin(0.5 * th) / (0.5 * th)
+        b = 0.5 * h * h
+    # K = skew(sx, sy, 0); K^2 = s s^T - |s|^2 I
+    swing = wp.mat33(1.0 + b * (sx * sx - th * th), b * sx * sy, a * sy,
+                     b * sx * sy, 1.0 + b * (sy * sy - th * th), -a * sx,
+                     -a * sy, a * sx, 1.0 - b * th * th)
+    return swing * rot_z(side * twist)

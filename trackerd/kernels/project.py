@@ -11,7 +11,7 @@ from __future__ import annotations
 import warp as wp
 
 from ..body import DIM_FIELDS
-from .common import rot_x, rot_y, rot_z
+from .common import rot_x, rot_y, rot_z, shoulder_rot
 
 # Indices of body dimensions in the `body` array (trackerd.body.BodyDims.as_vector order).
 _I = {n: i for i, n in enumerate(DIM_FIELDS)}
@@ -101,7 +101,7 @@ def forward_kinematics_chains(x: wp.array2d(dtype=float), body: wp.array(dtype=f
                 cone = 5
                 jnt = 7
             sh = lumbar + Rt * wp.vec3(0.0, side * body[B_SHOULDER_HALF], tl - body[B_SHOULDER_DROP])
-            Ru = Rt * rot_y(-x[p, i0]) * rot_x(side * x[p, i0 + 1]) * rot_z(side * x[p, i0 + 2])
+            Ru = Rt * shoulder_rot(x[p, i0], x[p, i0 + 1], x[p, i0 + 2], side)
             el = limb_mid(sh, Ru, body[B_UARM])
             wr = limb_mid(el, Ru * rot_y(-x[p, i0 + 3]), body[B_LARM])
             cones_a[p, cone] = sh
