@@ -148,6 +148,60 @@ def test_reset_limbs_resamples_one_limb_per_chosen_particle_around_the_rest_pose
                 assert stage == 1 and limb < 2       # arms are not in the legs stage
 
 
+def swap_legs_reference(x, v, masks, stage, every):
+    """numpy reference of kernels/swarm.py swap_legs."""
+    from trackerd.body import DOF_INDEX as D
+    x, v = x.copy(), v.copy()
+    chosen = (np.arange(len(x)) > 0) & (np.arange(len(x)) % every == 2 % every) if every > 0 else np.zeros(len(x), bool)
+    left = np.arange(D["l_hip_flex"], D["l_hip_flex"] + 4)
+    right = np.arange(D["r_hip_flex"], D["r_hip_flex"] + 4)
+    on = (masks[stage, left] > 0) & (masks[stage, right] > 0)
+    lo, ro = left[on], right[on]
+    for a in (x, v):
+        a[np.ix_(chosen, np.concatenate([lo, ro]))] = a[np.ix_(chosen, np.concatenate([ro, lo]))]
+    return x, v
+
+
+@pytest.mark.parametrize("every", [1, 3, 16])
+def test_swap_legs_kernel_matches_reference(every):
+    """The chosen particles exchange the legs' DOFs (positions and velocities) in a stage that
+    searches the legs, and nothing else changes; in a stage without the legs nothing changes."""
+    import warp as wp
+
+    from trackerd.body import NDOF
+    from trackerd.kernels import swarm as kswarm
+    from trackerd.tracker import group_mask
+    rng = np.random.default_rng(every)
+    P = 64
+    x0 = rng.normal(size=(P, NDOF)).astype(np.float32)
+    v0 = rng.normal(size=(P, NDOF)).astype(np.float32)
+    masks = np.stack([np.ones(NDOF), group_mask(["arms", "spine"]), group_mask(["l_leg", "r_leg"])]).astype(np.float32)
+    for stage in range(3):
+        x = wp.array(x0, dtype=float, device="cpu")
+        v = wp.array(v0, dtype=float, device="cpu")
+        wp.launch(kswarm.swap_legs, dim=P, inputs=[stage, wp.array(masks, dtype=float, device="cpu"), every, x, v],
+                  device="cpu")
+        xr, vr = swap_legs_reference(x0, v0, masks, stage, every)
+        assert np.array_equal(x.numpy(), xr) and np.array_equal(v.numpy(), vr)
+        changed = np.any(x.numpy() != x0, axis=1)
+        if stage == 1:
+            assert not changed.any()
+        else:
+            assert changed.sum() == len(range(2 % every if every > 1 else 1, P, every)) and not changed[0]
+    # the swapped pose is the mirror image of the legs: the left knee goes where the right one was,
+    # mirrored about the pelvis's sagittal plane
+    body = get_body("medium")
+    s = np.zeros(NDOF)
+    s[2] = 1.0
+    s[DOF_INDEX["l_hip_flex"]], s[DOF_INDEX["r_hip_flex"]] = 0.5, -0.3
+    s[DOF_INDEX["l_knee_flex"]], s[DOF_INDEX["r_knee_flex"]] = 0.1, 0.9
+    sw, _ = swap_legs_reference(np.tile(s, (3, 1)), np.zeros((3, NDOF)), masks, 0, 2)
+    j0, j1 = forward_kinematics(s, body).joints, forward_kinematics(sw[2], body).joints
+    from trackerd.body import JOINT_INDEX as J
+    for a, b in (("l_knee", "r_knee"), ("l_ankle", "r_ankle")):
+        np.testing.assert_allclose(j1[J[a]] * [1, -1, 1], j0[J[b]], atol=1e-9)
+
+
 def test_reset_limbs_uniform_mode_covers_the_joint_range():
     import warp as wp
 

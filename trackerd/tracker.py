@@ -76,6 +76,10 @@ class TrackerConfig:
     limb_reset_uniform: bool = True
     limb_reset_scale: float = 3.0
     limb_reset_fraction: float = 1.0  # each of the reset limb's DOFs is re-drawn with this probability
+    # leg swaps (kernels/swarm.py swap_legs): every n-th particle takes the left and right legs'
+    # DOFs exchanged, so a track that came out of a crossing of the legs with them swapped can jump
+    # back (0: off)
+    leg_swap_every: int = 0
     # inner edges (kernels/fitness.py inner_sample): where a cone lies in front of another (an arm
     # across the torso), inner_edges points on each of its two sides are sampled in the edge distance
     # map as well; needs image edges inside the silhouette (processing edge_method
@@ -127,7 +131,7 @@ class TrackerConfig:
                 schedule_stages(self.schedule, self.iterations)
             except ValueError as e:
                 raise ConfigError(source, f"{prefix}.schedule", str(e), self.schedule) from None
-        for n in ("wide_every", "limb_reset_every", "inner_edges", "init_slice"):
+        for n in ("wide_every", "limb_reset_every", "leg_swap_every", "inner_edges", "init_slice"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(source, f"{prefix}.{n}", "an integer >= 0 (0: off)", v)
@@ -288,6 +292,7 @@ class Tracker:
                                 rest=neutral_pose(self.body), reset_every=cfg.limb_reset_every,
                                 reset_scale=cfg.limb_reset_scale, reset_uniform=cfg.limb_reset_uniform,
                                 reset_fraction=cfg.limb_reset_fraction,
+                                swap_every=cfg.leg_swap_every,
                                 stages=schedule_stages(cfg.schedule, cfg.iterations), **cfg.edge_params())
         self.engine = SwarmEngine(self.cameras, self.body, cfg.particles, cfg.iterations, self.params,
                                   device=device, seed=cfg.seed, use_graph=cfg.use_graph)

@@ -273,3 +273,39 @@ def reset_limbs(stage: int, masks: wp.array2d(dtype=float), rest: wp.array(dtype
                 x[p, d] = wp.clamp(xd, lo[d], hi[d])
                 v[p, d] = m * reset_scale * sigma_v[d] * nv
         rng[p] = state
+
+
+@wp.func
+def swap_particle(p: int, swap_every: int) -> bool:
+    """Particle ``p`` takes the left/right-swapped hypothesis (:func:`swap_legs`): every
+    ``swap_every``-th particle, offset 2 (neither particle 0, which keeps the centre, nor the wide
+    particles p % 4 == 0, nor the limb resets p % 8 == 1 at the defaults; 0: none)."""
+    chosen = False
+    if swap_every > 0:
+        if p > 0 and p % swap_every == 2 % swap_every:
+            chosen = True
+    return chosen
+
+
+@wp.kernel
+def swap_legs(stage: int, masks: wp.array2d(dtype=float), swap_every: int,
+              x: wp.array2d(dtype=float), v: wp.array2d(dtype=float)):
+    """Launched after the limb resets of a stage that searches the legs: the chosen particles
+    (:func:`swap_particle`) exchange the left and right legs' DOFs (flexion, abduction, twist, knee;
+    the side factor of the body model makes the same values mirror images), positions and
+    velocities. Seen from the side, two legs crossing in a walk cast one silhouette, and the track
+    can come out of it with the legs swapped; no small step of the swarm leads back, but this
+    discrete one does, and it is taken only where it fits better. Each swapped particle is a sample
+    around the swapped centre, because the sampling is the same for both legs."""
+    p = wp.tid()
+    if swap_particle(p, swap_every):
+        l0 = LIMB_DOF0 + 2 * LIMB_DOFS
+        r0 = LIMB_DOF0 + 3 * LIMB_DOFS
+        for j in range(LIMB_DOFS):
+            if masks[stage, l0 + j] > 0.0 and masks[stage, r0 + j] > 0.0:
+                xl = x[p, l0 + j]
+                vl = v[p, l0 + j]
+                x[p, l0 + j] = x[p, r0 + j]
+                v[p, l0 + j] = v[p, r0 + j]
+                x[p, r0 + j] = xl
+                v[p, r0 + j] = vl
