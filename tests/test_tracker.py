@@ -103,6 +103,9 @@ def test_custom_schedule_stages_and_their_validation():
         TrackerConfig.from_dict({"schedule": "staged"}, source="x.yaml")
     with pytest.raises(ConfigError, match="tracker.limb_reset_every"):
         TrackerConfig.from_dict({"limb_reset_every": -1}, source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.leg_swap_every.*>= 0"):
+        TrackerConfig.from_dict({"leg_swap_every": 1.5}, source="x.yaml")
+    assert Tracker(rig(), "medium", TrackerConfig(**{**FAST, "leg_swap_every": 16})).params.swap_every == 16
 
 
 def test_reset_limbs_resamples_one_limb_per_chosen_particle_around_the_rest_pose():
@@ -377,3 +380,31 @@ def test_adaptive_spread_widens_the_sampling_of_the_dofs_that_moved():
         TrackerConfig.from_dict({"adaptive_max": 0.5}, source="x.yaml")
     with pytest.raises(ConfigError, match="tracker.adaptive_spread"):
         TrackerConfig.from_dict({"adaptive_spread": -1}, source="x.yaml")
+
+
+def test_leg_swaps_bring_back_a_track_with_the_legs_exchanged():
+    """A track that holds the legs swapped (one thigh forward where the other is) finds the right
+    legs within a few frames with leg swaps; without them the swarm's small steps keep it swapped."""
+    from trackerd.body import JOINT_INDEX as J
+    body = get_body("medium")
+    cams = rig()
+    truth = walking_pose(body, 0.25)             # left thigh 0.4 rad forward, right 0.4 back
+    obs = model_observations(truth, body, cams)
+    swapped = truth.copy()
+    swapped[18:22], swapped[22:26] = truth[22:26], truth[18:22]
+    legs = [J[k] for k in ("l_knee", "l_ankle", "r_knee", "r_ankle")]
+
+    def leg_error(every):
+        trk = Tracker(cams, body, TrackerConfig(**{**FAST, "limb_reset_every": 0, "leg_swap_every": every}))
+        trk.start_at(swapped, body)
+        for f in range(4):
+            est = trk.step(obs, f)
+        err = np.linalg.norm(est.joints[legs] - forward_kinematics(truth, body).joints[legs], axis=1)
+        return float(err.mean() * 1000)
+
+    start = np.linalg.norm(forward_kinematics(swapped, body).joints[legs]
+                           - forward_kinematics(truth, body).joints[legs], axis=1).mean() * 1000
+    assert start > 150.0
+    with_swaps, without = leg_error(16), leg_error(0)
+    assert with_swaps < 70.0, with_swaps             # 31-51 mm here (seeds 0, 1; 120 particles at 240x135)
+    assert without > 150.0 and without > 4 * with_swaps, without
