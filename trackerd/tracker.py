@@ -302,7 +302,7 @@ class Tracker:
         self.initialized = False
         self.lost_count = 0
         self.last_state: np.ndarray | None = None
-        self._spread = 1.0          # the adaptive spread in force (1: the configured sigma)
+        self._spread = np.ones(NDOF)  # the adaptive spread in force, per DOF (1: the configured sigma)
 
     # ------------------------------------------------------------------ helpers
     def _obs_arrays(self, observations: list[Observation]):
@@ -444,8 +444,8 @@ class Tracker:
         self._adapt_spread(state, None)
 
     def start_at(self, state, body: BodyDims) -> None:
-        """Begin tracking from ``state`` with ``body`` instead of the automatic start (a backward
-        pass from where the forward pass ended)."""
+        """Begin tracking from ``state`` with ``body``: the end of the automatic start, or a backward
+        pass from where the forward pass ended."""
         self.body = body
         self.engine.set_body(body)
         self.initialized = True
@@ -477,15 +477,9 @@ class Tracker:
             res, body, finished = found
             if not finished:        # a sliced start still going on: its best pose so far
                 return self._masked(frame, res, valid, "initializing", t0, body=body)
-            self.body = body
-            self.engine.set_body(body)
-            self.engine.set_center(res.state)
-            self.initialized = True
-            self.lost_count = 0
-            status = "initializing"
-            self.last_state = res.state
+            self.start_at(res.state, body)
             log.info("frame %d: initialised (body %s, fitness %.3f)", frame, body.name, res.fitness)
-            return self._masked(frame, res, valid, status, t0)
+            return self._masked(frame, res, valid, "initializing", t0)
         self.engine.set_observations(sils, dists, valid)
         res = self.engine.run_frame()
         state = res.state
