@@ -162,7 +162,29 @@ def summarize(rows: list[dict]) -> str:
                      f"| {statistics.fmean(r[name]['after_max_mm'] for r in rs):.0f} "
                      f"| {100 * statistics.fmean(r[name]['after_over_100'] for r in rs):.1f} % "
                      f"| {statistics.fmean(r['seconds'] for r in rs):.1f} |")
+    same = seed_independent(rows)
+    if same:
+        lines.append("")
+        lines.append("WARNING: different seeds gave the same forward track (error and fitness) in runs "
+                     + ", ".join(f"{k} (seeds {', '.join(map(str, v))})" for k, v in same.items())
+                     + ": the swarm's random numbers did not depend on the seed; check the device")
     return "\n".join(lines)
+
+
+def seed_independent(rows: list[dict]) -> dict[str, list[int]]:
+    """Per label, the seeds whose forward pass came out exactly like another seed's (mean error and
+    mean fitness alike): a broken random number setup, never a chance (a swarm of hundreds of
+    particles does not land on the same 207-frame track twice)."""
+    out: dict[str, list[int]] = {}
+    by: dict = {}
+    for r in rows:
+        key = (r["forward"]["mean_mm"], r["forward"]["mean_fitness"])
+        by.setdefault(r["label"], {}).setdefault(key, []).append(r["seed"])
+    for label, groups in by.items():
+        seeds = sorted(s for g in groups.values() if len(set(g)) > 1 for s in set(g))
+        if seeds:
+            out[label] = seeds
+    return out
 
 
 def _init_worker():

@@ -148,6 +148,8 @@ elif [ "$PART" = accuracy ]; then
     --run 'p150i20={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"particles":150,"iterations":20},"processing":{"edge_method":"silhouette+canny"}}'
     --run 'exactbody={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0}},"processing":{"edge_method":"silhouette+canny"},"body":"recording"}'
   )
+  # RUNS_FILE: one LABEL=JSON per line, instead of the list above
+  if [ -n "${RUNS_FILE:-}" ]; then RUNS=(); while IFS= read -r L; do [ -n "$L" ] && RUNS+=(--run "$L"); done < "$RUNS_FILE"; fi
   python3 scripts/accuracy_sweep.py $REC --device ${DEVICE:-cuda:0} --seeds 1-2 --frames 3 --out $OUT/warmup.jsonl \
     --run 'default={}' --run 'best={"tracker":{"inner_edges":8},"processing":{"edge_method":"silhouette+canny"}}' 2>&1 | grep -v "$F" | tail -3
   python3 scripts/accuracy_sweep.py $REC --device ${DEVICE:-cuda:0} --seeds ${SEEDS:-1-12} --workers ${WORKERS:-6} \

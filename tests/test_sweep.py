@@ -161,3 +161,19 @@ def test_two_pass_tracking_writes_the_merged_estimates(rec_dir, tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["poses.jsonl"]   # no store or .tmp left behind
     with pytest.raises(ValueError, match="passes must be 1 or 2"):
         track_recording(rec, out, cfg, passes=3)
+
+
+def test_summary_flags_tracks_that_do_not_depend_on_the_seed():
+    """The rows of two real GPU sweeps (docs/bench/gpu_accuracy_s7): before the engine's stream
+    waited for its allocations, 6 processes sharing the card gave every seed after a process's first
+    run the same track; after the fix, none."""
+    mod = _sweep_module()
+    bench = ROOT / "docs" / "bench" / "gpu_accuracy_s7"
+    before = mod.load_done(bench / "sweep1_before_fix.jsonl")
+    after = mod.load_done(bench / "sweep1.jsonl")
+    flagged = mod.seed_independent(before)
+    assert flagged["reset4"] == list(range(1, 13))          # all twelve seeds: 236.47 mm, fitness 0.36018
+    assert 1 not in flagged["swap8"] and flagged["swap8"] == list(range(2, 13))
+    assert mod.seed_independent(after) == {}
+    assert "WARNING: different seeds gave the same forward track" in mod.summarize(before)
+    assert "WARNING" not in mod.summarize(after)

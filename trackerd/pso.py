@@ -173,7 +173,6 @@ class SwarmEngine:
         self.chunk_sum = wp.zeros((C, H, kfit.PREFIX_CHUNKS), dtype=wp.int32, device=d)
         # swarm
         self.rng = wp.zeros(P, dtype=wp.uint32, device=d)
-        wp.launch(kswarm.seed_rng, dim=P, inputs=[int(seed), self.rng], device=d, stream=self.stream)
         self.x = wp.zeros((P, NDOF), dtype=float, device=d)
         self.v = wp.zeros((P, NDOF), dtype=float, device=d)
         self.pbest = wp.zeros((P, NDOF), dtype=float, device=d)
@@ -201,6 +200,12 @@ class SwarmEngine:
         self.out = wp.zeros(nout, dtype=float, device=d)
         self.h_out = wp.zeros(nout, dtype=float, device="cpu", pinned=pinned)
         self.h_history = wp.zeros(self.K, dtype=float, device="cpu", pinned=pinned)
+        if self.is_cuda:
+            # every allocation above, with its zero fill or upload, is queued on the device's current
+            # stream, not on this engine's: without this wait a fill could land after the RNG seeding
+            # below (seen with several processes sharing the GPU: every seed gave the same track)
+            self.stream.wait_stream(self.device.stream)
+        wp.launch(kswarm.seed_rng, dim=P, inputs=[int(seed), self.rng], device=d, stream=self.stream)
 
     # ----------------------------------------------------------- launch sequence
     def _launch(self, kernel, dim, inputs):
