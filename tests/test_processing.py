@@ -51,7 +51,9 @@ def small_truth(mask):
     return cv2.resize(mask, TRACK, interpolation=cv2.INTER_NEAREST)
 
 
-CFG = ProcessingConfig(tracking_size=TRACK, close_size=5, distance_max=20.0)
+# the silhouette's own boundary as the edge map (not the default, which adds Canny edges inside it):
+# what most tests here check
+CFG = ProcessingConfig(tracking_size=TRACK, close_size=5, distance_max=20.0, edge_method="silhouette")
 
 
 def test_plate_silhouette_iou_and_shadow_suppressed():

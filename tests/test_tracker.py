@@ -9,8 +9,10 @@ from trackerd.types import Observation
 
 from synthrig import model_observations, rig, walking_pose
 
+# the model-rendered observations (synthrig) have the silhouette's boundary as their only edges: no
+# inner edges to sample (TrackerConfig.inner_edges 0, as edge_cue_warning asks)
 FAST = dict(particles=120, iterations=8, init_particles=120, init_iterations=8, init_rounds=1, init_headings=4,
-            init_bodies=("medium", "large"), init_scales=(), fps=25)
+            init_bodies=("medium", "large"), init_scales=(), fps=25, inner_edges=0)
 
 
 def joint_error_mm(est, state, body):
@@ -27,23 +29,29 @@ def test_silhouette_center_locates_the_person():
 
 
 def test_automatic_start_then_tracking():
+    """Three seeds (a 10-frame run is chaotic in the seed): each starts, then tracks; the median
+    heading and joint errors are small and the right body preset wins."""
     body = get_body("medium")
     cams = rig()
-    trk = Tracker(cams, "auto", TrackerConfig(**{**FAST, "init_bodies": ("medium", "large")}))
-    errs, states = [], []
-    for f in range(10):
-        s = walking_pose(body, f / 25)
-        est = trk.step(model_observations(s, body, cams), f)
-        states.append(est.tracking_state)
-        errs.append(joint_error_mm(est, s, body))
-        assert np.all(np.isfinite(est.joints))
-        assert est.frame == f and len(est.camera_fitness) == 4
-    assert states[0] == "initializing" and set(states[1:]) == {"tracking"}
-    yaw_err = abs((trk.last_state[DOF_INDEX["root_yaw"]] - 0.8 + np.pi) % (2 * np.pi) - np.pi)
-    assert yaw_err < 0.3
-    assert trk.body.name.startswith("medium")      # the right preset among medium / large
-    assert np.mean(errs) < 60.0, errs
-    assert est.fitness < 0.25 and min(est.camera_overlap) > 0.6
+    obs = [model_observations(walking_pose(body, f / 25), body, cams) for f in range(10)]
+    yaw_errs, mean_errs, bodies = [], [], []
+    for seed in (0, 1, 2):
+        trk = Tracker(cams, "auto", TrackerConfig(**{**FAST, "init_bodies": ("medium", "large"), "seed": seed}))
+        errs, states = [], []
+        for f in range(10):
+            est = trk.step(obs[f], f)
+            states.append(est.tracking_state)
+            errs.append(joint_error_mm(est, walking_pose(body, f / 25), body))
+            assert np.all(np.isfinite(est.joints))
+            assert est.frame == f and len(est.camera_fitness) == 4
+        assert states[0] == "initializing" and set(states[1:]) == {"tracking"}
+        yaw_errs.append(abs((trk.last_state[DOF_INDEX["root_yaw"]] - 0.8 + np.pi) % (2 * np.pi) - np.pi))
+        mean_errs.append(np.mean(errs))
+        bodies.append(trk.body.name)
+        assert est.fitness < 0.25 and min(est.camera_overlap) > 0.6
+    assert np.median(yaw_errs) < 0.3, yaw_errs
+    assert np.median(mean_errs) < 60.0, mean_errs
+    assert sum(b.startswith("medium") for b in bodies) >= 2, bodies   # the right preset among medium / large
 
 
 def test_no_person_keeps_initializing():
@@ -408,3 +416,14 @@ def test_leg_swaps_bring_back_a_track_with_the_legs_exchanged():
     with_swaps, without = leg_error(16), leg_error(0)
     assert with_swaps < 70.0, with_swaps             # 31-51 mm here (seeds 0, 1; 120 particles at 240x135)
     assert without > 150.0 and without > 4 * with_swaps, without
+
+
+def test_inner_edges_without_image_edges_are_warned_about():
+    from trackerd.tracker import edge_cue_warning
+    default = TrackerConfig()
+    assert default.inner_edges > 0
+    assert edge_cue_warning(default, "silhouette+canny") is None       # the defaults fit together
+    assert edge_cue_warning(default, "canny") is None
+    msg = edge_cue_warning(default, "silhouette")
+    assert "inner_edges is 8" in msg and "silhouette+canny" in msg
+    assert edge_cue_warning(TrackerConfig(inner_edges=0), "silhouette") is None

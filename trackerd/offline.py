@@ -17,7 +17,7 @@ import numpy as np
 from .body import JOINTS
 from .processing import ProcessingConfig, build_observation, make_background
 from .recording import Recording
-from .tracker import Tracker, TrackerConfig
+from .tracker import Tracker, TrackerConfig, edge_cue_warning
 
 log = logging.getLogger(__name__)
 
@@ -207,6 +207,9 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
             from .errors import RecordingError
             raise RecordingError(rec.manifest_path, "body", "body dimensions in the manifest for --body recording")
         body = rec.body_dims
+    warning = edge_cue_warning(cfg, proc.edge_method)
+    if warning:
+        log.warning(warning)
     tracker = Tracker(cams, body, cfg, device=device)
     stop = None if frames is None else start + frames
     total = rec.frames - start if rec.frames is not None else None

@@ -111,7 +111,7 @@ class ProcessingConfig:
     """Fill holes of at most this fraction of the silhouette area (0: no filling, 1: fill every hole)."""
     min_foreground_px: int = 0
     """Observations with fewer silhouette pixels are marked invalid (0: never)."""
-    edge_method: Literal["silhouette", "silhouette+canny", "canny"] = "silhouette"
+    edge_method: Literal["silhouette", "silhouette+canny", "canny"] = "silhouette+canny"
     """Edge pixels for the distance map: silhouette boundary, plus Canny inside it, or Canny only."""
     canny_low: float = 50.0
     """Canny lower hysteresis threshold."""

@@ -830,7 +830,7 @@ class Pipeline:
         from .publisher import CurveConfig as PubCurve
         from .publisher import Publisher
         from .timing import TimingLog
-        from .tracker import Tracker
+        from .tracker import Tracker, edge_cue_warning
 
         cfg = self.cfg
         t0 = time.monotonic()
@@ -851,6 +851,9 @@ class Pipeline:
         if "fps" not in cfg.tracker and "fps" not in overrides and rig.fps:
             overrides["fps"] = float(rig.fps)
         tcfg = build_tracker_config(cfg, **overrides)
+        warning = edge_cue_warning(tcfg, pcfg.edge_method)
+        if warning:
+            log.warning("%s: %s", cfg.source, warning)
         self.frame_period_ms = 1000.0 / rig.fps if rig.fps else 1000.0 / tcfg.fps
 
         # devices: compile the kernels and capture the graphs here, in the main thread, before READY

@@ -42,9 +42,11 @@ class TrackerConfig:
 
     particles: int = 300
     iterations: int = 10
-    w: float = 0.7
-    c1: float = 1.5
-    c2: float = 1.5
+    # PSO coefficients: inertia 0.5 and a social pull twice the cognitive one converge within the
+    # frame's 10 iterations (0.7 / 1.5 / 1.5 before session 7: docs/accuracy.md, Session 7)
+    w: float = 0.5
+    c1: float = 1.0
+    c2: float = 2.0
     w1: float = 1.0
     w2: float = 1.0
     coverage: float = 0.5            # share of f1 that is silhouette coverage (overlap / silhouette); the
@@ -52,8 +54,8 @@ class TrackerConfig:
                                      # model hides (a forearm or shank folded into its parent cone)
     fps: float = 25.0
     # expected speed of each DOF group (m/s for position, rad/s for angles): sigma = speed / fps
-    speed: dict = field(default_factory=lambda: {"position": 0.3, "orientation": 0.6, "spine": 0.6,
-                                                  "arms": 4.0, "legs": 4.0})
+    speed: dict = field(default_factory=lambda: {"position": 0.5, "orientation": 1.2, "spine": 1.0,
+                                                  "arms": 4.0, "legs": 3.0})
     # adaptive spread: each DOF's spread is max(sigma, adaptive_spread x its change over the last
     # frame), at most adaptive_max x sigma, so a fast kick or swing is still sampled (0: off)
     adaptive_spread: float = 0.0
@@ -61,7 +63,7 @@ class TrackerConfig:
     velocity_clamp: float = 1.0      # |v| <= velocity_clamp * sigma
     velocity_init: float = 0.25      # initial velocity sd = velocity_init * sigma
     motion_gain: float = 0.7         # constant-velocity prediction of the root position
-    joint_motion_gain: float = 0.5   # the same for the angles
+    joint_motion_gain: float = 0.3   # the same for the angles
     schedule: str | list = "hierarchical"  # "flat": the paper's single PSO over all DOFs;
                                      # "hierarchical": trunk and legs first, then arms (each stage
                                      # re-diversified); or a list of [iterations, [groups]] stages
@@ -72,7 +74,7 @@ class TrackerConfig:
     # in turn, uniformly within the joint limits (abduction from 0), or (limb_reset_uniform false)
     # around the rest pose (arms down, legs straight) with limb_reset_scale x sigma; a lost limb is
     # found again (0: off; docs/accuracy.md, Session 2)
-    limb_reset_every: int = 8
+    limb_reset_every: int = 4
     limb_reset_uniform: bool = True
     limb_reset_scale: float = 3.0
     limb_reset_fraction: float = 1.0  # each of the reset limb's DOFs is re-drawn with this probability
@@ -84,8 +86,8 @@ class TrackerConfig:
     # across the torso), inner_edges points on each of its two sides are sampled in the edge distance
     # map as well; needs image edges inside the silhouette (processing edge_method
     # "silhouette+canny"). 0: off. inner_cones: the cones (trackerd.body.SEGMENTS) that are sampled
-    inner_edges: int = 0
-    inner_cones: tuple = tuple(SEGMENTS)
+    inner_edges: int = 8
+    inner_cones: tuple = ("l_upper_arm", "l_lower_arm", "r_upper_arm", "r_lower_arm")
     seed: int = 0
     # automatic start
     init_particles: int = 300
@@ -190,6 +192,18 @@ def group_mask(names) -> np.ndarray:
         else:
             raise ValueError(f"stage groups among {', '.join(STAGE_GROUPS)} (got {n!r})")
     return mask
+
+
+def edge_cue_warning(cfg: TrackerConfig, edge_method: str) -> str | None:
+    """A warning (or None) for a tracker with inner edges (``cfg.inner_edges`` > 0) fed observations
+    whose edge maps hold the silhouette's boundary only (processing ``edge_method`` "silhouette"):
+    the inner samples of an arm in front of the torso then find no edge, so the edge term counts
+    against every such arm."""
+    if cfg.inner_edges > 0 and edge_method == "silhouette":
+        return (f"tracker.inner_edges is {cfg.inner_edges} but processing edge_method is 'silhouette': the "
+                "inner-edge samples need edges inside the silhouette; use edge_method 'silhouette+canny' "
+                "(the default) or set tracker.inner_edges to 0 (the paper's fitness)")
+    return None
 
 
 def schedule_stages(schedule, iterations: int):
