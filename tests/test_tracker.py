@@ -111,6 +111,9 @@ def test_custom_schedule_stages_and_their_validation():
         TrackerConfig.from_dict({"schedule": "staged"}, source="x.yaml")
     with pytest.raises(ConfigError, match="tracker.limb_reset_every"):
         TrackerConfig.from_dict({"limb_reset_every": -1}, source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.forearm_reset_every"):
+        TrackerConfig.from_dict({"forearm_reset_every": -2}, source="x.yaml")
+    assert TrackerConfig.from_dict({"forearm_reset_every": 8}).forearm_reset_every == 8
     with pytest.raises(ConfigError, match="tracker.leg_swap_every.*>= 0"):
         TrackerConfig.from_dict({"leg_swap_every": 1.5}, source="x.yaml")
     assert Tracker(rig(), "medium", TrackerConfig(**{**FAST, "leg_swap_every": 16})).params.swap_every == 16
@@ -427,3 +430,86 @@ def test_inner_edges_without_image_edges_are_warned_about():
     msg = edge_cue_warning(default, "silhouette")
     assert "inner_edges is 8" in msg and "silhouette+canny" in msg
     assert edge_cue_warning(TrackerConfig(inner_edges=0), "silhouette") is None
+
+
+def test_reset_forearms_redraws_twist_and_elbow_of_one_arm_per_chosen_particle():
+    """Chosen particles (every n-th, offset 3, the arms in turn) become particle 0 (the stage's
+    centre) with their arm's shoulder twist and elbow drawn uniformly within the limits; the other
+    particles are untouched; a stage without the arms changes nothing."""
+    import warp as wp
+
+    from trackerd.body import DOF_INDEX, DOF_LOWER, DOF_UPPER, NDOF, neutral_pose
+    from trackerd.kernels import swarm as kswarm
+    from trackerd.tracker import group_mask
+    P, every = 8 * 2 * 400, 8
+    arr = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device="cpu")
+    centre = neutral_pose(get_body("medium")).astype(np.float32)
+    centre[DOF_INDEX["r_elbow_flex"]] = DOF_UPPER[DOF_INDEX["r_elbow_flex"]]      # a folded forearm
+    # a swarm spread around the centre, particle 0 at it (as the re-diversification leaves them)
+    spread = np.tile(centre, (P, 1)) + np.random.default_rng(0).normal(0, 0.02, (P, NDOF)).astype(np.float32)
+    spread[0] = centre
+    v0 = np.random.default_rng(1).normal(0, 0.01, (P, NDOF)).astype(np.float32)
+    sigma_v = np.full(NDOF, 0.01, np.float32)
+    masks = np.stack([group_mask(["arms", "spine"]), group_mask(["legs"])]).astype(np.float32)
+    for stage in (0, 1):
+        rng = wp.zeros(P, dtype=wp.uint32, device="cpu")
+        wp.launch(kswarm.seed_rng, dim=P, inputs=[5, rng], device="cpu")
+        rng0 = rng.numpy().copy()
+        x = wp.array(spread, dtype=float, device="cpu")
+        v = wp.array(v0, dtype=float, device="cpu")
+        wp.launch(kswarm.reset_forearms, dim=P,
+                  inputs=[stage, wp.array(masks, dtype=float, device="cpu"), every, arr(sigma_v), arr(DOF_LOWER),
+                          arr(DOF_UPPER), rng, x, v], device="cpu")
+        xs, vs = x.numpy(), v.numpy()
+        chosen = (np.arange(P) % every == 3)
+        assert np.array_equal(xs[~chosen], spread[~chosen]) and np.array_equal(vs[~chosen], v0[~chosen])
+        assert np.array_equal(rng.numpy()[~chosen], rng0[~chosen])
+        if stage == 1:
+            assert np.array_equal(xs, spread) and np.array_equal(vs, v0)
+            continue
+        for arm, side in enumerate("lr"):
+            ps = np.nonzero(chosen & ((np.arange(P) // every) % 2 == arm))[0]
+            d = [DOF_INDEX[f"{side}_shoulder_twist"], DOF_INDEX[f"{side}_elbow_flex"]]
+            other = np.setdiff1d(np.arange(NDOF), d)
+            assert np.array_equal(xs[np.ix_(ps, other)], np.tile(centre[other], (len(ps), 1)))   # the centre's
+            assert not vs[np.ix_(ps, other)].any()
+            got = xs[np.ix_(ps, d)]
+            lo, hi = DOF_LOWER[d], DOF_UPPER[d]
+            assert np.all((got >= lo - 1e-6) & (got <= hi + 1e-6))
+            frac = (got - lo) / (hi - lo)                    # uniform on [0, 1]: mean 1/2, sd 0.289
+            assert np.all(np.abs(frac.mean(axis=0) - 0.5) < 0.05) and np.all(np.abs(frac.std(axis=0) - 0.289) < 0.03)
+            assert frac.min() < 0.02 and frac.max() > 0.98
+            assert np.all(np.abs(vs[np.ix_(ps, d)].std(axis=0) / 0.01 - 1) < 0.2)
+
+
+def test_forearm_resets_unfold_a_forearm_folded_onto_its_upper_arm():
+    """A track that holds the right forearm folded onto the upper arm (the elbow at its limit) while
+    the truth has it nearly straight and turned: with forearm resets the wrist comes back within a
+    few frames; without them (and without limb resets) the swarm's small steps keep it folded."""
+    from trackerd.body import DOF_INDEX as D, DOF_UPPER, JOINT_INDEX as J
+    body = get_body("medium")
+    cams = rig()
+    truth = walking_pose(body, 0.25)
+    truth[D["r_shoulder_abd"]] = 0.6                  # the arm out to the side, where every camera sees it
+    truth[D["r_elbow_flex"]] = 0.3
+    obs = model_observations(truth, body, cams)
+    folded = truth.copy()
+    folded[D["r_elbow_flex"]] = DOF_UPPER[D["r_elbow_flex"]]
+    folded[D["r_shoulder_twist"]] = -1.2
+    wrist = J["r_wrist"]
+
+    def wrist_error(every, seed):
+        trk = Tracker(cams, body, TrackerConfig(**{**FAST, "limb_reset_every": 0, "forearm_reset_every": every,
+                                                   "seed": seed}))
+        trk.start_at(folded, body)
+        for f in range(4):
+            est = trk.step(obs, f)
+        return float(np.linalg.norm(est.joints[wrist] - forward_kinematics(truth, body).joints[wrist]) * 1000)
+
+    start = np.linalg.norm(forward_kinematics(folded, body).joints[wrist]
+                           - forward_kinematics(truth, body).joints[wrist]) * 1000
+    assert start > 250.0
+    for seed in (0, 1):
+        with_resets, without = wrist_error(8, seed), wrist_error(0, seed)
+        assert with_resets < 60.0, (seed, with_resets)
+        assert without > 150.0, (seed, without)

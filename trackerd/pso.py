@@ -81,6 +81,7 @@ class PSOParams:
     reset_uniform: bool = False  # True: uniformly within the DOF limits instead
     reset_fraction: float = 1.0  # probability that each of the reset limb's DOFs is re-drawn
     swap_every: int = 0        # every n-th particle takes the legs swapped left/right (kernels/swarm.py swap_legs; 0: off)
+    forearm_every: int = 0     # every n-th particle re-draws one forearm (kernels/swarm.py reset_forearms; 0: off)
     outline: str = "rows+columns"  # where the edge term samples the model outline: run ends along
                                # rows and columns, or along rows only ("rows")
     inner_edges: int = 0       # inner-edge samples per cone side (0: off): where a cone lies in front
@@ -280,7 +281,8 @@ class SwarmEngine:
 
     def _hypotheses(self, stage: int) -> None:
         """After a stage's (re-)diversification: the limb-reset particles (PSOParams.reset_every; none
-        if 0), then the leg-swap particles (PSOParams.swap_every; none if 0)."""
+        if 0), the forearm resets (PSOParams.forearm_every), then the leg-swap particles
+        (PSOParams.swap_every; none if 0)."""
         p = self.params
         if p.reset_every > 0:
             self._launch(kswarm.reset_limbs, self.P, [int(stage), self.masks, self.rest, int(p.reset_every),
@@ -288,6 +290,9 @@ class SwarmEngine:
                                                       float(p.reset_fraction), self.sigma,
                                                       self.sigma_v, self.lo,
                                                       self.hi, self.rng, self.x, self.v])
+        if p.forearm_every > 0:
+            self._launch(kswarm.reset_forearms, self.P, [int(stage), self.masks, int(p.forearm_every), self.sigma_v,
+                                                         self.lo, self.hi, self.rng, self.x, self.v])
         if p.swap_every > 0:
             self._launch(kswarm.swap_legs, self.P, [int(stage), self.masks, int(p.swap_every), self.x, self.v])
 

@@ -82,6 +82,10 @@ class TrackerConfig:
     # DOFs exchanged, so a track that came out of a crossing of the legs with them swapped can jump
     # back (0: off)
     leg_swap_every: int = 0
+    # forearm resets (kernels/swarm.py reset_forearms): every n-th particle re-draws one arm's
+    # shoulder twist and elbow uniformly, the shoulder's swing kept, so a forearm folded onto its
+    # upper arm or turned the wrong way is found again (0: off)
+    forearm_reset_every: int = 0
     # inner edges (kernels/fitness.py inner_sample): where a cone lies in front of another (an arm
     # across the torso), inner_edges points on each of its two sides are sampled in the edge distance
     # map as well; needs image edges inside the silhouette (processing edge_method
@@ -133,7 +137,8 @@ class TrackerConfig:
                 schedule_stages(self.schedule, self.iterations)
             except ValueError as e:
                 raise ConfigError(source, f"{prefix}.schedule", str(e), self.schedule) from None
-        for n in ("wide_every", "limb_reset_every", "leg_swap_every", "inner_edges", "init_slice"):
+        for n in ("wide_every", "limb_reset_every", "leg_swap_every", "forearm_reset_every", "inner_edges",
+                  "init_slice"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(source, f"{prefix}.{n}", "an integer >= 0 (0: off)", v)
@@ -307,6 +312,7 @@ class Tracker:
                                 reset_scale=cfg.limb_reset_scale, reset_uniform=cfg.limb_reset_uniform,
                                 reset_fraction=cfg.limb_reset_fraction,
                                 swap_every=cfg.leg_swap_every,
+                                forearm_every=cfg.forearm_reset_every,
                                 stages=schedule_stages(cfg.schedule, cfg.iterations), **cfg.edge_params())
         self.engine = SwarmEngine(self.cameras, self.body, cfg.particles, cfg.iterations, self.params,
                                   device=device, seed=cfg.seed, use_graph=cfg.use_graph)

@@ -27,6 +27,8 @@ NSEG = 11
 LIMB_DOF0 = wp.constant(_DOF_INDEX["l_shoulder_flex"])
 LIMB_DOFS = wp.constant(_DOF_INDEX["r_shoulder_flex"] - _DOF_INDEX["l_shoulder_flex"])
 LIMB_ABD = wp.constant(_DOF_INDEX["l_shoulder_abd"] - _DOF_INDEX["l_shoulder_flex"])
+LIMB_TWIST = wp.constant(_DOF_INDEX["l_shoulder_twist"] - _DOF_INDEX["l_shoulder_flex"])
+LIMB_BEND = wp.constant(_DOF_INDEX["l_elbow_flex"] - _DOF_INDEX["l_shoulder_flex"])
 
 vec11i = wp.types.vector(length=NSEG, dtype=wp.int32)
 

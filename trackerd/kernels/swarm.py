@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .common import LIMB_ABD, LIMB_DOF0, LIMB_DOFS, NDOF
+from .common import LIMB_ABD, LIMB_BEND, LIMB_DOF0, LIMB_DOFS, LIMB_TWIST, NDOF
 
 KEY_NONE = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
 FIT_SCALE = wp.constant(1.0e6)
@@ -272,6 +272,54 @@ def reset_limbs(stage: int, masks: wp.array2d(dtype=float), rest: wp.array(dtype
                     xd = a + u * (hi[d] - a)
                 x[p, d] = wp.clamp(xd, lo[d], hi[d])
                 v[p, d] = m * reset_scale * sigma_v[d] * nv
+        rng[p] = state
+
+
+@wp.func
+def forearm_arm(p: int, forearm_every: int) -> int:
+    """The arm (0 left, 1 right) whose forearm particle ``p`` re-draws (:func:`reset_forearms`), or
+    -1: every ``forearm_every``-th particle, offset 3 (neither particle 0, which keeps the centre,
+    nor, at the defaults, the wide particles p % 4 == 0 or the limb resets p % 4 == 1), the two arms
+    in turn (0: none)."""
+    arm = int(-1)
+    if forearm_every > 0:
+        if p > 0 and p % forearm_every == 3 % forearm_every:
+            arm = (p // forearm_every) % 2
+    return arm
+
+
+@wp.kernel
+def reset_forearms(stage: int, masks: wp.array2d(dtype=float), forearm_every: int,
+                   sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
+                   rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float), v: wp.array2d(dtype=float)):
+    """Launched after the limb resets of a stage that searches the arms: each chosen particle
+    (:func:`forearm_arm`) becomes the stage's centre (particle 0, which the (re-)diversification
+    keeps there) with one forearm re-drawn: its arm's shoulder twist and elbow flexion uniform within
+    the limits, the shoulder's swing kept, so the upper arm stays where the track has it and only the
+    forearm's direction changes, over every direction it can take. A forearm the track has folded
+    onto its upper arm (the elbow at its limit) or turned the wrong way about it is two large steps
+    of these DOFs from the truth: no spread around the centre reaches it, a limb reset that re-draws
+    the shoulder too loses the upper arm, and a hypothesis whose other DOFs are spread as well fits
+    worse than the folded centre even where its forearm is right (docs/accuracy.md, Session 7).
+    The copied DOFs start at rest (velocity 0); the other particles are untouched."""
+    p = wp.tid()
+    arm = forearm_arm(p, forearm_every)
+    if arm >= 0 and masks[stage, LIMB_DOF0 + arm * LIMB_DOFS + LIMB_BEND] > 0.0:
+        state = rng[p]
+        for d in range(NDOF):
+            x[p, d] = x[0, d]
+            v[p, d] = 0.0
+        d0 = LIMB_DOF0 + arm * LIMB_DOFS
+        for j in range(2):
+            d = d0 + LIMB_TWIST
+            if j == 1:
+                d = d0 + LIMB_BEND
+            u = wp.randf(state)
+            nv = wp.randn(state)
+            m = masks[stage, d]
+            if m > 0.0:
+                x[p, d] = lo[d] + u * (hi[d] - lo[d])
+                v[p, d] = m * sigma_v[d] * nv
         rng[p] = state
 
 
