@@ -208,15 +208,26 @@ def finish_frame(best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=fl
 
 
 @wp.func
+def every_nth(p: int, every: int, offset: int) -> bool:
+    """Particle ``p`` is one of every ``every``-th, from ``offset`` (mod ``every``) on; never particle
+    0, which keeps the centre; ``every`` 0: none. The particle roles take different offsets so that
+    at the defaults they do not meet: wide p % 4 == 0, limb resets 1, leg swaps 2, forearm resets 3."""
+    chosen = False
+    if every > 0:
+        if p > 0 and p % every == offset % every:
+            chosen = True
+    return chosen
+
+
+@wp.func
 def reset_limb(p: int, reset_every: int) -> int:
     """The limb (0 left arm, 1 right arm, 2 left leg, 3 right leg) that particle ``p`` re-samples
     (:func:`reset_limbs`), or -1: every ``reset_every``-th particle, offset 1 (so neither particle 0,
     which keeps the centre, nor the wide particles p % wide_every == 0 are among them), the four
     limbs in turn (``reset_every`` 0: none; 1: every particle but 0)."""
     limb = int(-1)
-    if reset_every > 0:
-        if p > 0 and p % reset_every == 1 % reset_every:
-            limb = (p // reset_every) % 4
+    if every_nth(p, reset_every, 1):
+        limb = (p // reset_every) % 4
     return limb
 
 
@@ -278,13 +289,10 @@ def reset_limbs(stage: int, masks: wp.array2d(dtype=float), rest: wp.array(dtype
 @wp.func
 def forearm_arm(p: int, forearm_every: int) -> int:
     """The arm (0 left, 1 right) whose forearm particle ``p`` re-draws (:func:`reset_forearms`), or
-    -1: every ``forearm_every``-th particle, offset 3 (neither particle 0, which keeps the centre,
-    nor, at the defaults, the wide particles p % 4 == 0 or the limb resets p % 4 == 1), the two arms
-    in turn (0: none)."""
+    -1: every ``forearm_every``-th particle, offset 3, the two arms in turn (0: none)."""
     arm = int(-1)
-    if forearm_every > 0:
-        if p > 0 and p % forearm_every == 3 % forearm_every:
-            arm = (p // forearm_every) % 2
+    if every_nth(p, forearm_every, 3):
+        arm = (p // forearm_every) % 2
     return arm
 
 
@@ -326,13 +334,8 @@ def reset_forearms(stage: int, masks: wp.array2d(dtype=float), forearm_every: in
 @wp.func
 def swap_particle(p: int, swap_every: int) -> bool:
     """Particle ``p`` takes the left/right-swapped hypothesis (:func:`swap_legs`): every
-    ``swap_every``-th particle, offset 2 (neither particle 0, which keeps the centre, nor the wide
-    particles p % 4 == 0, nor the limb resets p % 8 == 1 at the defaults; 0: none)."""
-    chosen = False
-    if swap_every > 0:
-        if p > 0 and p % swap_every == 2 % swap_every:
-            chosen = True
-    return chosen
+    ``swap_every``-th particle, offset 2 (:func:`every_nth`; 0: none)."""
+    return every_nth(p, swap_every, 2)
 
 
 @wp.kernel
