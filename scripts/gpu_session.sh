@@ -95,59 +95,27 @@ elif [ "$PART" = mini ]; then
   for N in max slice2; do echo "== $N"; grep "replay finished\|end_to_end  \|deadline misses" $OUT/daemon_$N.log; grep -A3 end_to_end_ms $OUT/daemon_$N.log | head -4; done
   grep "ms" $OUT/bench_inner8.log | head -3
 elif [ "$PART" = accuracy ]; then
-  # many seeds of many tracker configurations on recording REC (docs/accuracy.md, Session 5): the
-  # opt-in best configuration ("best": inner edges on the arms, faster trunk sampling, Canny edges)
-  # and one change to it per label; default and best also get a backward pass (passes 2)
+  # many seeds of many tracker configurations on recording REC (docs/accuracy.md, Session 7): the
+  # defaults, the forearm resets, two passes, the old defaults and the paper's fitness, and the
+  # Fig. 10 grid; the lists of Session 7 are in docs/bench/gpu_accuracy_s7/runs*.txt (RUNS_FILE)
   RUNS=(
-    --run 'default={"passes":2}'
-    --run 'best={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0}},"processing":{"edge_method":"silhouette+canny"},"passes":2}'
-    --run 'swap16={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"leg_swap_every":16},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'swap16_2pass={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"leg_swap_every":16},"processing":{"edge_method":"silhouette+canny"},"passes":2,"adopt":true}'
-    --run 'swap8={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"leg_swap_every":8},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'def_swap16={"tracker":{"leg_swap_every":16}}'
-    --run 'swap16_frac05={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"leg_swap_every":16,"limb_reset_fraction":0.5},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'swap16_frac05_2pass={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"leg_swap_every":16,"limb_reset_fraction":0.5},"processing":{"edge_method":"silhouette+canny"},"passes":2,"adopt":true}'
-    --run 'cov06={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"coverage":0.6},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'cov07={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"coverage":0.7},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'cov08={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"coverage":0.8},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'def_cov07={"tracker":{"coverage":0.7}}'
-    --run 'cov07_2pass={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"coverage":0.7},"processing":{"edge_method":"silhouette+canny"},"passes":2}'
-    --run 'best_p1000={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"particles":1000},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'best_i20={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"iterations":20},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'best_p1000_i20={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"particles":1000,"iterations":20},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'def_p1000_i20={"tracker":{"particles":1000,"iterations":20}}'
-    --run 'adapt15={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"adaptive_spread":1.5},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'adapt25={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"adaptive_spread":2.5},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'adapt15cov07={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"adaptive_spread":1.5,"coverage":0.7},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'def_adapt15={"tracker":{"adaptive_spread":1.5}}'
-    --run 'best_adopt={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0}},"processing":{"edge_method":"silhouette+canny"},"passes":2,"adopt":true}'
-    --run 'default_adopt={"passes":2,"adopt":true}'
-    --run 'arms3={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0,"arms":3.0}},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'arms6={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0,"arms":6.0}},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'legs3={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0,"legs":3.0}},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'orient18={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.8,"spine":1.0}},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'spine15={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.5}},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'pos05={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0,"position":0.5}},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'wide2={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"wide_every":2},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'wide8={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"wide_every":8},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'widescale5={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"wide_scale":5.0},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'reset4={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"limb_reset_every":4},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'reset16={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"limb_reset_every":16},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'reset0={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"limb_reset_every":0},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'resetrest={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"limb_reset_uniform":false},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'w05={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"w":0.5},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'w09={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"w":0.9},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'social={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"c1":1.0,"c2":2.0},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'cognitive={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"c1":2.0,"c2":1.0},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'vclamp2={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"velocity_clamp":2.0},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'nomotion={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"motion_gain":0.0,"joint_motion_gain":0.0},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'jmotion09={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"joint_motion_gain":0.9},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'flat={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"schedule":"flat"},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'lost025={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"lost_fitness":0.25},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'w1_15={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"w1":1.5},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'p150i20={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0},"particles":150,"iterations":20},"processing":{"edge_method":"silhouette+canny"}}'
-    --run 'exactbody={"tracker":{"inner_edges":8,"inner_cones":["l_upper_arm","l_lower_arm","r_upper_arm","r_lower_arm"],"speed":{"orientation":1.2,"spine":1.0}},"processing":{"edge_method":"silhouette+canny"},"body":"recording"}'
+    --run 'default={}'
+    --run 'default_2pass={"passes":2,"adopt":true}'
+    --run 'fore4={"tracker":{"forearm_reset_every":4}}'
+    --run 'fore8={"tracker":{"forearm_reset_every":8}}'
+    --run 'fore3={"tracker":{"forearm_reset_every":3}}'
+    --run 'fore4_r8={"tracker":{"forearm_reset_every":4,"limb_reset_every":8}}'
+    --run 'fore4_2pass={"tracker":{"forearm_reset_every":4},"passes":2,"adopt":true}'
+    --run 'fore4_swap16={"tracker":{"forearm_reset_every":4,"leg_swap_every":16}}'
+    --run 'fore4_i20={"tracker":{"forearm_reset_every":4,"iterations":20}}'
+    --run 'fore4_p1000_i20={"tracker":{"forearm_reset_every":4,"particles":1000,"iterations":20}}'
+    --run 'paper_fitness={"tracker":{"inner_edges":0},"processing":{"edge_method":"silhouette"}}'
+    --run 'old_default={"tracker":{"inner_edges":0,"w":0.7,"c1":1.5,"c2":1.5,"speed":{"position":0.3,"orientation":0.6,"spine":0.6,"legs":4.0},"limb_reset_every":8,"joint_motion_gain":0.5},"processing":{"edge_method":"silhouette"}}'
   )
+  # the paper's Fig. 10 grid with the defaults: particles 100, 300, 1000 x iterations 5, 10, 20
+  for P in 100 300 1000; do for K in 5 10 20; do
+    RUNS+=(--run "grid_p${P}_i${K}={\"tracker\":{\"particles\":$P,\"iterations\":$K}}")
+  done; done
   # RUNS_FILE: one LABEL=JSON per line, instead of the list above
   if [ -n "${RUNS_FILE:-}" ]; then RUNS=(); while IFS= read -r L; do [ -n "$L" ] && RUNS+=(--run "$L"); done < "$RUNS_FILE"; fi
   python3 scripts/accuracy_sweep.py $REC --device ${DEVICE:-cuda:0} --seeds 1-2 --frames 3 --out $OUT/warmup.jsonl \
