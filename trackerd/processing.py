@@ -28,9 +28,9 @@ Per camera and frame:
    of the silhouette area (small holes are segmentation misses; large ones, such as the gap between
    an arm on the hip and the torso, are real background and are kept);
 4. **edges** -- the silhouette's own boundary (mask pixels with a background 4-neighbour), which is
-   what the tracker's edge term compares the model outline against; optionally plus ``cv2.Canny``
-   edges of the frame inside a dilated silhouette (``edge_method="silhouette+canny"``) or only those
-   (``"canny"``);
+   what the tracker's edge term compares the model outline against; plus ``cv2.Canny`` edges of
+   the frame inside a dilated silhouette (``edge_method="silhouette+canny"``, the default, which the
+   tracker's inner edges need), or only the boundary (``"silhouette"``), or only Canny (``"canny"``);
 5. **distance map** -- ``cv2.distanceTransform`` (L2, mask 3) of the non-edge pixels, divided by
    ``distance_max`` pixels and clipped to [0, 1], float32: 0 on edges, 1 at ``distance_max`` or beyond.
 
