@@ -119,7 +119,7 @@ elif [ "$PART" = accuracy ]; then
   # RUNS_FILE: one LABEL=JSON per line, instead of the list above
   if [ -n "${RUNS_FILE:-}" ]; then RUNS=(); while IFS= read -r L; do [ -n "$L" ] && RUNS+=(--run "$L"); done < "$RUNS_FILE"; fi
   python3 scripts/accuracy_sweep.py $REC --device ${DEVICE:-cuda:0} --seeds 1-2 --frames 3 --out $OUT/warmup.jsonl \
-    --run 'default={}' --run 'best={"tracker":{"inner_edges":8},"processing":{"edge_method":"silhouette+canny"}}' 2>&1 | grep -v "$F" | tail -3
+    --run 'default={}' 2>&1 | grep -v "$F" | tail -3
   python3 scripts/accuracy_sweep.py $REC --device ${DEVICE:-cuda:0} --seeds ${SEEDS:-1-12} --workers ${WORKERS:-6} \
     --time-limit ${LIMIT:-400} --out $FINAL/accuracy_sweep.jsonl "${RUNS[@]}" 2>&1 | grep -v "$F" > $OUT/sweep.log
   tail -40 $OUT/sweep.log

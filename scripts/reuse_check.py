@@ -1,13 +1,14 @@
 #!/usr/bin/env python3
 """Several trackers, one after another, in one process, on one device: each must track as a fresh
 process would. The accuracy sweep (scripts/accuracy_sweep.py) and any host that rebuilds its tracker
-(a reconfigured daemon) depend on it. Per run: the same seed gives the same poses as the first run
-(to float noise), and a different seed a different track; all of them with and without graphs.
+(a reconfigured daemon) depend on it. Per run: the same seed gives the same poses as that seed's
+first run (to --tol), and the swarm's random states are distinct per particle; with and without
+graphs.
 
     python scripts/reuse_check.py REC [--device cuda:0] [--frames 40]
 
 Prints one line per run (mean joint error, mm; the largest pose difference to the first run of that
-seed) and exits 1 when a rerun of a seed differs from its first run by more than --tol (rad or m)."""
+seed) and exits 1 when a run fails either check."""
 from __future__ import annotations
 
 import argparse
@@ -54,21 +55,18 @@ def main(argv=None) -> int:
             acc = accuracy_of(rec, [e.frame for e in ests], [e.joints for e in ests], "reuse_check")
             ref = first.setdefault((seed, use_graph), states)
             diff = float(np.abs(states - ref).max())
-            ok = diff <= args.tol
-            ok = ok and rng_distinct == cfg.particles
+            ok = diff <= args.tol and rng_distinct == cfg.particles
             bad += not ok
             row = {"graph": use_graph, "seed": seed, "mean_mm": round(acc.mean_mm, 1), "max_state_diff": diff,
                    "rng_distinct": rng_distinct, "ok": ok}
             rows.append(row)
             print(json.dumps(row), flush=True)
-    g1 = first.get((1, True))
-    n1 = first.get((1, False))
-    if g1 is not None and n1 is not None:
-        print(f"graph vs direct launches, seed 1: max state difference {float(np.abs(g1 - n1).max()):.3g}")
+    print(f"graph vs direct launches, seed 1: max state difference "
+          f"{float(np.abs(first[1, True] - first[1, False]).max()):.3g}")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(rows, fh, indent=1)
-    print("reruns that differ from their first run:", bad)
+    print("runs that fail a check:", bad)
     return 1 if bad else 0
 
 

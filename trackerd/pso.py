@@ -281,7 +281,7 @@ class SwarmEngine:
 
     def _hypotheses(self, stage: int) -> None:
         """After a stage's (re-)diversification: the limb-reset particles (PSOParams.reset_every; none
-        if 0), the forearm resets (PSOParams.forearm_every), then the leg-swap particles
+        if 0), the forearm resets (PSOParams.forearm_every; none if 0), then the leg-swap particles
         (PSOParams.swap_every; none if 0)."""
         p = self.params
         if p.reset_every > 0:
