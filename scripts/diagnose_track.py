@@ -9,10 +9,19 @@
            x SCALE, ROUNDS rounds of the start swarm): can a local search reach the truth's basin?
   recall:  per cone, the share of the true pose's rasterised cone that the silhouette covers (every
            STEP-th frame, all cameras), and the share of silhouette pixels outside the true model.
+  sensitivity: how sharply the fitness holds each DOF: the true pose with one DOF offset by each of
+           OFFSETS (radians; metres x 0.1 for root_x/y/z), its fitness rise over the truth, and how
+           far that moves the joints; the summary is the rise per 100 mm of mean joint shift. A DOF
+           whose rise is far below the search's own shortfall (drift) is not held by the fitness.
+  drift:   the track started on the true pose of frame F - STEPS (exact body), STEPS frames of the
+           tracker (--tracker) to frame F, for each of --frames and --seeds: the joint error at F and
+           the fitness shortfall below the truth's (the search's loss of the truth's basin).
 
   python scripts/diagnose_track.py fitness RECORDING POSES --frames 5,35,110 [--tracker JSON] [--processing JSON]
   python scripts/diagnose_track.py search RECORDING POSES --frames 35,110 [--rounds 3] [--scales 1,0.5,0.25]
   python scripts/diagnose_track.py recall RECORDING [--processing JSON] [--step 10]
+  python scripts/diagnose_track.py sensitivity RECORDING --frames 36,84,150 [--dofs r_elbow_flex,torso_flex]
+  python scripts/diagnose_track.py drift RECORDING --frames 13,21,29 --steps 6 [--seeds 1,2] [--tracker JSON]
 
 --json prints one JSON object per frame (fitness, search) in place of the table row.
 
@@ -27,7 +36,7 @@ import json
 import cv2
 import numpy as np
 
-from trackerd.body import DOF_INDEX, SEGMENTS, forward_kinematics, get_body
+from trackerd.body import DOF_INDEX, DOF_LOWER, DOF_UPPER, SEGMENTS, forward_kinematics, get_body
 from trackerd.fitness_ref import project_trapezoids
 from trackerd.offline import default_tracking_size, recording_observations, tracking_cameras
 from trackerd.processing import ProcessingConfig
@@ -54,9 +63,77 @@ def joint_error_mm(state, body, truth_joints) -> float:
     return float(np.linalg.norm(forward_kinematics(state, body).joints - truth_joints, axis=1).mean() * 1000)
 
 
+SENSITIVITY_DOFS = ("root_x", "root_yaw", "root_pitch", "torso_flex", "torso_twist", "l_shoulder_flex",
+                    "l_shoulder_twist", "l_elbow_flex", "r_shoulder_flex", "r_shoulder_twist", "r_elbow_flex",
+                    "l_hip_flex", "l_knee_flex")
+
+
+def sensitivity(rec, proc, truth, a) -> None:
+    """The fitness rise of the true pose with one DOF offset (see the module docstring)."""
+    body = rec.body_dims if a.body in (None, "recording") else body_of(a.body, rec)
+    frames = [int(f) for f in a.frames.split(",")]
+    dofs = a.dofs.split(",")
+    unknown = [d for d in dofs if d not in DOF_INDEX]
+    if unknown:
+        raise SystemExit(f"--dofs: unknown DOF {unknown[0]!r} (one of {', '.join(DOF_INDEX)})")
+    offsets = np.array([float(o) for o in a.offsets.split(",")])
+    trk = Tracker(tracking_cameras(rec, proc.tracking_size), body,
+                  TrackerConfig(**{"fps": float(rec.fps), "particles": len(offsets) + 1, **json.loads(a.tracker)}))
+    per_100mm = {d: [] for d in dofs}
+    for i, cams, obs in observations(rec, proc, frames):
+        trk.engine.set_observations(*trk._obs_arrays(obs))
+        true = truth[i]
+        base = forward_kinematics(true, body).joints
+        for name in dofs:
+            d = DOF_INDEX[name]
+            scale = 0.1 if name in ("root_x", "root_y", "root_z") else 1.0
+            states = np.repeat(true[None], len(offsets) + 1, axis=0)
+            states[1:, d] = np.clip(true[d] + scale * offsets, DOF_LOWER[d], DOF_UPPER[d])
+            fit = trk.engine.evaluate_states(states)[0]
+            rise = fit[1:] - fit[0]
+            shift = np.linalg.norm(forward_kinematics(states[1:], body).joints - base, axis=2).mean(axis=1) * 1000
+            moved = shift > 1.0
+            per_100mm[name].extend((100.0 * rise[moved] / shift[moved]).tolist())
+            print(f"frame {i} {name}: rise " + " ".join(f"{r:+.4f}" for r in rise)
+                  + " | mean joint shift mm " + " ".join(f"{v:.0f}" for v in shift), flush=True)
+    print("fitness rise per 100 mm of mean joint shift (median over frames and offsets): "
+          + ", ".join(f"{n} {np.median(v):.3f}" for n, v in per_100mm.items() if v))
+
+
+def drift(rec, proc, truth, truth_joints, a) -> None:
+    """Track STEPS frames from the truth (see the module docstring)."""
+    body = rec.body_dims if a.body in (None, "recording") else body_of(a.body, rec)
+    frames = [int(f) for f in a.frames.split(",")]
+    if min(frames) - a.steps < 1:
+        raise SystemExit(f"--frames: each frame needs --steps {a.steps} frames and one more before it")
+    cams = tracking_cameras(rec, proc.tracking_size)
+    wanted = sorted({k for f in frames for k in range(f - a.steps + 1, f + 1)})
+    obs = {i: o for i, _, o in observations(rec, proc, wanted)}
+    judge = Tracker(cams, body, TrackerConfig(fps=float(rec.fps), particles=1))
+    errors, gaps = [], []
+    for seed in (int(s) for s in a.seeds.split(",")):
+        trk = Tracker(cams, body, TrackerConfig(**{"fps": float(rec.fps), **json.loads(a.tracker), "seed": seed}))
+        for f in frames:
+            s0 = f - a.steps
+            trk.start_at(truth[s0], body)
+            trk.engine.set_center(truth[s0], truth[s0 - 1])     # the motion model as if tracking
+            for k in range(s0 + 1, f + 1):
+                est = trk.step(obs[k], k)
+            judge.engine.set_observations(*judge._obs_arrays(obs[f]))
+            true_fit = float(judge.engine.evaluate_states(truth[f][None])[0][0])
+            err = joint_error_mm(est.state, body, truth_joints[f])
+            errors.append(err)
+            gaps.append(est.fitness - true_fit)
+            row = {"seed": seed, "frame": f, "error_mm": err, "fitness": est.fitness, "truth_fitness": true_fit}
+            print(json.dumps(row) if a.json else
+                  f"seed {seed} frame {f}: {err:.1f} mm, fitness {est.fitness:.4f} (truth {true_fit:.4f})", flush=True)
+    print(f"drift over {a.steps} frames: mean error {np.mean(errors):.1f} mm, fitness above the truth's by "
+          f"{np.mean(gaps):+.4f} on average ({np.mean(np.array(gaps) > 0) * 100:.0f} % of the runs)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=("fitness", "search", "recall"))
+    ap.add_argument("what", choices=("fitness", "search", "recall", "sensitivity", "drift"))
     ap.add_argument("recording")
     ap.add_argument("poses", nargs="?")
     ap.add_argument("--frames", default="5,35,110,180")
@@ -66,7 +143,11 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--scales", default="1,0.5,0.25")
     ap.add_argument("--step", type=int, default=10)
-    ap.add_argument("--json", action="store_true", help="fitness, search: one JSON object per frame")
+    ap.add_argument("--json", action="store_true", help="fitness, search, drift: one JSON object per frame")
+    ap.add_argument("--dofs", default=",".join(SENSITIVITY_DOFS), help="sensitivity: the DOFs to offset")
+    ap.add_argument("--offsets", default="-0.6,-0.4,-0.2,0.2,0.4,0.6", help="sensitivity: offsets (rad; write --offsets=-0.2,0.2)")
+    ap.add_argument("--steps", type=int, default=6, help="drift: frames tracked from the truth")
+    ap.add_argument("--seeds", default="1", help="drift: tracker seeds, e.g. 1,2")
     a = ap.parse_args()
     rec = Recording.open(a.recording)
     proc = ProcessingConfig(**{"tracking_size": default_tracking_size(rec), **json.loads(a.processing)})
@@ -93,6 +174,12 @@ def main() -> None:
                 total += sil.sum()
         print(" ".join(f"{n} {r:.2f}" for n, r in zip(SEGMENTS, covered / np.maximum(area, 1))))
         print(f"silhouette outside the true model: {outside / max(total, 1):.3f}")
+        return
+    if a.what == "sensitivity":
+        sensitivity(rec, proc, truth, a)
+        return
+    if a.what == "drift":
+        drift(rec, proc, truth, truth_joints, a)
         return
     if not a.poses:
         raise SystemExit("fitness and search need POSES (a trackerd track output)")

@@ -110,6 +110,9 @@ elif [ "$PART" = accuracy ]; then
     --run 'fore4_i20={"tracker":{"forearm_reset_every":4,"iterations":20}}'
     --run 'fore4_p1000_i20={"tracker":{"forearm_reset_every":4,"particles":1000,"iterations":20}}'
     --run 'paper_fitness={"tracker":{"inner_edges":0},"processing":{"edge_method":"silhouette"}}'
+    --run 'body_rec={"body":"recording"}'
+    --run 'body_rec_i20={"body":"recording","tracker":{"iterations":20}}'
+    --run 'body_rec_p1000_i20={"body":"recording","tracker":{"particles":1000,"iterations":20}}'
     --run 'old_default={"tracker":{"inner_edges":0,"w":0.7,"c1":1.5,"c2":1.5,"speed":{"position":0.3,"orientation":0.6,"spine":0.6,"legs":4.0},"limb_reset_every":8,"joint_motion_gain":0.5},"processing":{"edge_method":"silhouette"}}'
   )
   # the paper's Fig. 10 grid with the defaults: particles 100, 300, 1000 x iterations 5, 10, 20

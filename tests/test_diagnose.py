@@ -56,3 +56,33 @@ def test_recall_covers_every_cone_and_the_silhouette_outside_the_model(rec_dir):
     assert len(cones) == 11 and cones["torso"] > 0.9 and all(0.0 <= v <= 1.0 for v in cones.values())
     outside = float(out[1].split(": ")[1])
     assert 0.0 <= outside < 0.15
+
+
+def test_sensitivity_rises_away_from_the_truth(rec_dir):
+    out = _run("sensitivity", rec_dir, "--frames", "1", "--dofs", "torso_flex,root_x", "--offsets=-0.4,0.4",
+               "--tracker", '{"particles": 8, "iterations": 2}').splitlines()
+    rows = [l for l in out if l.startswith("frame 1 ")]
+    assert len(rows) == 2
+    for row in rows:
+        rises = [float(v) for v in row.split("rise ")[1].split(" |")[0].split()]
+        shifts = [float(v) for v in row.split("shift mm ")[1].split()]
+        assert len(rises) == 2 == len(shifts) and sum(s > 5 for s in shifts) >= 1
+        for r, sh in zip(rises, shifts):
+            # the truth fits best; an offset past a joint limit is clipped to the truth itself
+            assert r > 0.01 if sh > 5 else abs(r) < 1e-6
+    summary = dict(p.rsplit(" ", 1) for p in out[-1].split(": ", 1)[1].split(", "))
+    assert set(summary) == {"torso_flex", "root_x"} and all(float(v) > 0 for v in summary.values())
+
+
+def test_drift_tracks_from_the_truth_and_reports_the_shortfall(rec_dir):
+    out = _run("drift", rec_dir, "--frames", "2", "--steps", "1", "--seeds", "1,2", "--json",
+               "--tracker", '{"particles": 40, "iterations": 4}').splitlines()
+    rows = [json.loads(l) for l in out if l.startswith("{")]
+    assert [(r["seed"], r["frame"]) for r in rows] == [(1, 2), (2, 2)]
+    for r in rows:
+        assert 0.0 < r["error_mm"] < 60.0                 # one frame from the truth stays near it
+        assert 0.0 < r["truth_fitness"] < 1.0 and 0.0 < r["fitness"] < 1.0
+    assert out[-1].startswith("drift over 1 frames: mean error ")
+    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "diagnose_track.py"), "drift", str(rec_dir),
+                          "--frames", "1", "--steps", "1"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "--frames" in bad.stderr
