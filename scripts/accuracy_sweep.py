@@ -187,6 +187,58 @@ def seed_independent(rows: list[dict]) -> dict[str, list[int]]:
     return out
 
 
+def grid_cells(rows: list[dict]) -> dict[tuple[int, int], list[float]]:
+    """The paper's Fig. 10 grid from sweep rows: {(particles, iterations): forward mean errors over
+    seeds} for the labels ``grid_*`` and ``default`` (particles and iterations from the row's
+    tracker spec, 300 and 10 where it names none)."""
+    cells: dict = {}
+    for r in rows:
+        if r["label"] == "default" or r["label"].startswith("grid_"):
+            t = r["spec"].get("tracker", {})
+            key = (int(t.get("particles", 300)), int(t.get("iterations", 10)))
+            cells.setdefault(key, []).append(r["forward"]["mean_mm"])
+    return cells
+
+
+def plot_grid(rows: list[dict], path: Path, title: str) -> Path:
+    """Error against iterations (one line per particle count) and against particles (one line per
+    iteration count): mean over seeds, bars from the best to the worst seed."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    cells = grid_cells(rows)
+    if not cells:
+        raise SystemExit("--plot-grid: no rows labelled grid_* or default in --out")
+    ps = sorted({p for p, _ in cells})
+    ks = sorted({k for _, k in cells})
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    for ax, (x_is_k, xs, lines) in zip(axes, ((True, ks, ps), (False, ps, ks))):
+        for n, lv in enumerate(lines):
+            pts = [(x, cells[(lv, x) if x_is_k else (x, lv)]) for x in xs if ((lv, x) if x_is_k else (x, lv)) in cells]
+            if not pts:
+                continue
+            x = [a for a, _ in pts]
+            y = [statistics.fmean(v) for _, v in pts]
+            err = [[m - min(v) for m, (_, v) in zip(y, pts)], [max(v) - m for m, (_, v) in zip(y, pts)]]
+            ax.errorbar(x, y, yerr=err, fmt="-o", capsize=3, color=f"C{n}",
+                        label=f"{lv} {'particles' if x_is_k else 'iterations'}")
+        ax.axhline(30, color="k", lw=0.8, ls=":", label="target mean 30 mm")
+        ax.axhline(55, color="grey", lw=0.8, ls="-.", label="paper < 55 mm (real data, 300x20)")
+        ax.set_xscale("linear" if x_is_k else "log")
+        ax.set_xticks(xs)
+        ax.set_xticklabels([str(v) for v in xs])
+        ax.set_xlabel("PSO iterations" if x_is_k else "particles")
+        ax.set_ylabel("mean joint error (mm)")
+        ax.set_ylim(0, ax.get_ylim()[1] * 1.3)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper right", ncol=2)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _init_worker():
     import logging
     logging.basicConfig(level=logging.ERROR)
@@ -203,10 +255,15 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=1, help="processes sharing the device (1: this one)")
     ap.add_argument("--time-limit", type=float, default=0.0, help="start no run after this many seconds (0: no limit)")
     ap.add_argument("--summary", action="store_true", help="print the table of --out and exit")
+    ap.add_argument("--plot-grid", type=Path, metavar="PNG",
+                    help="with --summary: plot the Fig. 10 grid (labels grid_* and default, grid_cells) of --out")
+    ap.add_argument("--title", default="Joint error vs PSO budget (synthetic cmu_131_01, 4 cameras, 480x270)")
     args = ap.parse_args(argv)
     done = load_done(args.out)
     if args.summary:
         print(summarize(done))
+        if args.plot_grid:
+            print(f"wrote {plot_grid(done, args.plot_grid, args.title)}")
         return 0
     if not args.run:
         ap.error("at least one --run LABEL=JSON")

@@ -177,3 +177,30 @@ def test_summary_flags_tracks_that_do_not_depend_on_the_seed():
     assert mod.seed_independent(after) == {}
     assert "WARNING: different seeds gave the same forward track" in mod.summarize(before)
     assert "WARNING" not in mod.summarize(after)
+
+
+def test_grid_cells_and_plot_from_sweep_rows(tmp_path, capsys):
+    """The Fig. 10 grid of a sweep: cells by the rows' particles and iterations (the default label is
+    300 x 10), other labels left out; --summary --plot-grid draws it."""
+    mod = _sweep_module()
+
+    def row(label, seed, mm, tracker=None):
+        return {"label": label, "seed": seed, "spec": {"tracker": tracker} if tracker else {},
+                "forward": {"mean_mm": mm, "after_mean_mm": mm, "after_max_mm": mm, "after_over_100": 0.0,
+                            "mean_fitness": 0.1 + mm / 1000}, "seconds": 1.0}
+
+    rows = [row("default", 1, 50.0), row("default", 2, 60.0), row("other", 1, 10.0, {"iterations": 5}),
+            row("grid_p100_i5", 1, 120.0, {"particles": 100, "iterations": 5}),
+            row("grid_p100_i20", 1, 70.0, {"particles": 100, "iterations": 20}),
+            row("grid_p1000_i10", 3, 40.0, {"particles": 1000})]
+    assert mod.grid_cells(rows) == {(300, 10): [50.0, 60.0], (100, 5): [120.0], (100, 20): [70.0],
+                                    (1000, 10): [40.0]}
+    out = tmp_path / "sweep.jsonl"
+    out.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    png = tmp_path / "grid.png"
+    assert mod.main(["rec", "--out", str(out), "--summary", "--plot-grid", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10000
+    assert f"wrote {png}" in capsys.readouterr().out
+    (tmp_path / "none.jsonl").write_text(json.dumps(row("other", 1, 10.0)) + "\n")
+    with pytest.raises(SystemExit, match="no rows labelled grid_"):
+        mod.main(["rec", "--out", str(tmp_path / "none.jsonl"), "--summary", "--plot-grid", str(png)])
