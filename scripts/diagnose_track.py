@@ -14,8 +14,9 @@
            far that moves the joints; the summary is the rise per 100 mm of mean joint shift. A DOF
            whose rise is far below the search's own shortfall (drift) is not held by the fitness.
   drift:   the track started on the true pose of frame F - STEPS (exact body), STEPS frames of the
-           tracker (--tracker) to frame F, for each of --frames and --seeds: the joint error at F and
-           the fitness shortfall below the truth's (the search's loss of the truth's basin).
+           tracker (--tracker) to frame F, for each of --frames and --seeds: the joint error at F (and
+           its mean over the STEPS frames) and the fitness shortfall below the truth's at F (the
+           search's loss of the truth's basin).
 
   python scripts/diagnose_track.py fitness RECORDING POSES --frames 5,35,110 [--tracker JSON] [--processing JSON]
   python scripts/diagnose_track.py search RECORDING POSES --frames 35,110 [--rounds 3] [--scales 1,0.5,0.25]
@@ -110,24 +111,30 @@ def drift(rec, proc, truth, truth_joints, a) -> None:
     wanted = sorted({k for f in frames for k in range(f - a.steps + 1, f + 1)})
     obs = {i: o for i, _, o in observations(rec, proc, wanted)}
     judge = Tracker(cams, body, TrackerConfig(fps=float(rec.fps), particles=1))
-    errors, gaps = [], []
+    errors, gaps, means = [], [], []
     for seed in (int(s) for s in a.seeds.split(",")):
         trk = Tracker(cams, body, TrackerConfig(**{"fps": float(rec.fps), **json.loads(a.tracker), "seed": seed}))
         for f in frames:
             s0 = f - a.steps
             trk.start_at(truth[s0], body)
             trk.engine.set_center(truth[s0], truth[s0 - 1])     # the motion model as if tracking
+            along = []
             for k in range(s0 + 1, f + 1):
                 est = trk.step(obs[k], k)
+                along.append(joint_error_mm(est.state, body, truth_joints[k]))
+            means.append(float(np.mean(along)))
             judge.engine.set_observations(*judge._obs_arrays(obs[f]))
             true_fit = float(judge.engine.evaluate_states(truth[f][None])[0][0])
             err = joint_error_mm(est.state, body, truth_joints[f])
             errors.append(err)
             gaps.append(est.fitness - true_fit)
-            row = {"seed": seed, "frame": f, "error_mm": err, "fitness": est.fitness, "truth_fitness": true_fit}
+            row = {"seed": seed, "frame": f, "error_mm": err, "fitness": est.fitness, "truth_fitness": true_fit,
+                   "mean_error_mm": means[-1]}
             print(json.dumps(row) if a.json else
-                  f"seed {seed} frame {f}: {err:.1f} mm, fitness {est.fitness:.4f} (truth {true_fit:.4f})", flush=True)
-    print(f"drift over {a.steps} frames: mean error {np.mean(errors):.1f} mm, fitness above the truth's by "
+                  f"seed {seed} frame {f}: {err:.1f} mm, fitness {est.fitness:.4f} (truth {true_fit:.4f}); "
+                  f"{means[-1]:.1f} mm over the {a.steps} frames", flush=True)
+    print(f"drift over {a.steps} frames: mean error {np.mean(errors):.1f} mm at the last frame, "
+          f"{np.mean(means):.1f} mm over the frames; fitness above the truth's by "
           f"{np.mean(gaps):+.4f} on average ({np.mean(np.array(gaps) > 0) * 100:.0f} % of the runs)")
 
 

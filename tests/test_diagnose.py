@@ -82,6 +82,7 @@ def test_drift_tracks_from_the_truth_and_reports_the_shortfall(rec_dir):
     for r in rows:
         assert 0.0 < r["error_mm"] < 60.0                 # one frame from the truth stays near it
         assert 0.0 < r["truth_fitness"] < 1.0 and 0.0 < r["fitness"] < 1.0
+        assert r["mean_error_mm"] == pytest.approx(r["error_mm"])      # one frame: its mean is itself
     assert out[-1].startswith("drift over 1 frames: mean error ")
     bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "diagnose_track.py"), "drift", str(rec_dir),
                           "--frames", "1", "--steps", "1"], capture_output=True, text=True, timeout=300)
