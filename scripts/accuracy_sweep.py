@@ -214,7 +214,8 @@ def plot_grid(rows: list[dict], path: Path, title: str) -> Path:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, (x_is_k, xs, lines) in zip(axes, ((True, ks, ps), (False, ps, ks))):
         for n, lv in enumerate(lines):
-            pts = [(x, cells[(lv, x) if x_is_k else (x, lv)]) for x in xs if ((lv, x) if x_is_k else (x, lv)) in cells]
+            keys = [((lv, x) if x_is_k else (x, lv), x) for x in xs]      # (particles, iterations), x
+            pts = [(x, cells[k]) for k, x in keys if k in cells]
             if not pts:
                 continue
             x = [a for a, _ in pts]

@@ -24,7 +24,7 @@
   python scripts/diagnose_track.py sensitivity RECORDING --frames 36,84,150 [--dofs r_elbow_flex,torso_flex]
   python scripts/diagnose_track.py drift RECORDING --frames 13,21,29 --steps 6 [--seeds 1,2] [--tracker JSON]
 
---json prints one JSON object per frame (fitness, search) in place of the table row.
+--json prints one JSON object per frame (fitness, search, drift) in place of the table row.
 
 The body is the one the run used (its poses.jsonl names a preset, e.g. ``xsmallx1.03``); --body
 overrides it (``recording``: the manifest's dimensions).
@@ -71,7 +71,7 @@ SENSITIVITY_DOFS = ("root_x", "root_yaw", "root_pitch", "torso_flex", "torso_twi
 
 def sensitivity(rec, proc, truth, a) -> None:
     """The fitness rise of the true pose with one DOF offset (see the module docstring)."""
-    body = rec.body_dims if a.body in (None, "recording") else body_of(a.body, rec)
+    body = body_of(a.body or "recording", rec)
     frames = [int(f) for f in a.frames.split(",")]
     dofs = a.dofs.split(",")
     unknown = [d for d in dofs if d not in DOF_INDEX]
@@ -103,7 +103,7 @@ def sensitivity(rec, proc, truth, a) -> None:
 
 def drift(rec, proc, truth, truth_joints, a) -> None:
     """Track STEPS frames from the truth (see the module docstring)."""
-    body = rec.body_dims if a.body in (None, "recording") else body_of(a.body, rec)
+    body = body_of(a.body or "recording", rec)
     frames = [int(f) for f in a.frames.split(",")]
     if min(frames) - a.steps < 1:
         raise SystemExit(f"--frames: each frame needs --steps {a.steps} frames and one more before it")
@@ -163,7 +163,7 @@ def main() -> None:
         raise SystemExit(f"{a.recording}: the ground truth has no states (a synthetic recording has them)")
     truth_joints = rec.ground_truth_joints()
     if a.what == "recall":
-        body = rec.body_dims if a.body in (None, "recording") else body_of(a.body, rec)
+        body = body_of(a.body or "recording", rec)
         covered, area = np.zeros(len(SEGMENTS)), np.zeros(len(SEGMENTS))
         outside = total = 0
         for i, cams, obs in observations(rec, proc, range(0, len(truth), a.step)):
