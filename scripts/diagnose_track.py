@@ -15,8 +15,9 @@
            whose rise is far below the search's own shortfall (drift) is not held by the fitness.
   drift:   the track started on the true pose of frame F - STEPS (exact body), STEPS frames of the
            tracker (--tracker) to frame F, for each of --frames and --seeds: the joint error at F (and
-           its mean over the STEPS frames) and the fitness shortfall below the truth's at F (the
-           search's loss of the truth's basin).
+           its mean over the STEPS frames), the fitness shortfall below the truth's at F (the
+           search's loss of the truth's basin), and how much of it each part of the body (trunk, each
+           arm, each leg) makes up: the fitness gained by putting that part's DOFs to the truth's.
 
   python scripts/diagnose_track.py fitness RECORDING POSES --frames 5,35,110 [--tracker JSON] [--processing JSON]
   python scripts/diagnose_track.py search RECORDING POSES --frames 35,110 [--rounds 3] [--scales 1,0.5,0.25]
@@ -64,6 +65,11 @@ def joint_error_mm(state, body, truth_joints) -> float:
     return float(np.linalg.norm(forward_kinematics(state, body).joints - truth_joints, axis=1).mean() * 1000)
 
 
+# the parts of the body whose DOFs drift puts to the truth one at a time
+PARTS = {"trunk": [DOF_INDEX[n] for n in DOF_INDEX if n.startswith(("root_", "torso_", "head_"))],
+         **{limb: [DOF_INDEX[n] for n in DOF_INDEX if n.startswith(prefix)]
+            for limb, prefix in (("left arm", ("l_shoulder", "l_elbow")), ("right arm", ("r_shoulder", "r_elbow")),
+                                 ("left leg", ("l_hip", "l_knee")), ("right leg", ("r_hip", "r_knee")))}}
 SENSITIVITY_DOFS = ("root_x", "root_yaw", "root_pitch", "torso_flex", "torso_twist", "l_shoulder_flex",
                     "l_shoulder_twist", "l_elbow_flex", "r_shoulder_flex", "r_shoulder_twist", "r_elbow_flex",
                     "l_hip_flex", "l_knee_flex")
@@ -110,8 +116,8 @@ def drift(rec, proc, truth, truth_joints, a) -> None:
     cams = tracking_cameras(rec, proc.tracking_size)
     wanted = sorted({k for f in frames for k in range(f - a.steps + 1, f + 1)})
     obs = {i: o for i, _, o in observations(rec, proc, wanted)}
-    judge = Tracker(cams, body, TrackerConfig(fps=float(rec.fps), particles=1))
-    errors, gaps, means = [], [], []
+    judge = Tracker(cams, body, TrackerConfig(fps=float(rec.fps), particles=len(PARTS) + 1))
+    errors, gaps, means, gains = [], [], [], {}
     for seed in (int(s) for s in a.seeds.split(",")):
         trk = Tracker(cams, body, TrackerConfig(**{"fps": float(rec.fps), **json.loads(a.tracker), "seed": seed}))
         for f in frames:
@@ -124,18 +130,31 @@ def drift(rec, proc, truth, truth_joints, a) -> None:
                 along.append(joint_error_mm(est.state, body, truth_joints[k]))
             means.append(float(np.mean(along)))
             judge.engine.set_observations(*judge._obs_arrays(obs[f]))
-            true_fit = float(judge.engine.evaluate_states(truth[f][None])[0][0])
+            # the truth, then the estimate with each part's DOFs put to the truth's: which part's
+            # error costs the fitness
+            parts = [truth[f]]
+            for idx in PARTS.values():
+                s = est.state.copy()
+                s[idx] = truth[f][idx]
+                parts.append(s)
+            fits = judge.engine.evaluate_states(np.array(parts))[0]
+            true_fit = float(fits[0])
+            part_gain = {n: float(est.fitness - v) for n, v in zip(PARTS, fits[1:])}
+            for n, v in part_gain.items():
+                gains.setdefault(n, []).append(v)
             err = joint_error_mm(est.state, body, truth_joints[f])
             errors.append(err)
             gaps.append(est.fitness - true_fit)
             row = {"seed": seed, "frame": f, "error_mm": err, "fitness": est.fitness, "truth_fitness": true_fit,
-                   "mean_error_mm": means[-1]}
+                   "mean_error_mm": means[-1], "gain_with_true_part": part_gain}
             print(json.dumps(row) if a.json else
                   f"seed {seed} frame {f}: {err:.1f} mm, fitness {est.fitness:.4f} (truth {true_fit:.4f}); "
                   f"{means[-1]:.1f} mm over the {a.steps} frames", flush=True)
     print(f"drift over {a.steps} frames: mean error {np.mean(errors):.1f} mm at the last frame, "
           f"{np.mean(means):.1f} mm over the frames; fitness above the truth's by "
-          f"{np.mean(gaps):+.4f} on average ({np.mean(np.array(gaps) > 0) * 100:.0f} % of the runs)")
+          f"{np.mean(gaps):+.4f} on average ({np.mean(np.array(gaps) > 0) * 100:.0f} % of the runs); "
+          "the fitness gained by putting one part to the truth: "
+          + ", ".join(f"{n} {np.mean(v):+.4f}" for n, v in gains.items()))
 
 
 def main() -> None:

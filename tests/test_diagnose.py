@@ -83,6 +83,9 @@ def test_drift_tracks_from_the_truth_and_reports_the_shortfall(rec_dir):
         assert 0.0 < r["error_mm"] < 60.0                 # one frame from the truth stays near it
         assert 0.0 < r["truth_fitness"] < 1.0 and 0.0 < r["fitness"] < 1.0
         assert r["mean_error_mm"] == pytest.approx(r["error_mm"])      # one frame: its mean is itself
+        gain = r["gain_with_true_part"]
+        assert set(gain) == {"trunk", "left arm", "right arm", "left leg", "right leg"}
+        assert all(np.isfinite(v) and abs(v) < 0.5 for v in gain.values())
     assert out[-1].startswith("drift over 1 frames: mean error ")
     bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "diagnose_track.py"), "drift", str(rec_dir),
                           "--frames", "1", "--steps", "1"], capture_output=True, text=True, timeout=300)
