@@ -134,15 +134,15 @@ def drift(rec, proc, truth, truth_joints, a) -> None:
             # error costs the fitness
             parts = [truth[f]]
             for idx in PARTS.values():
-                s = est.state.copy()
-                s[idx] = truth[f][idx]
-                parts.append(s)
+                mixed = est.state.copy()
+                mixed[idx] = truth[f][idx]
+                parts.append(mixed)
             fits = judge.engine.evaluate_states(np.array(parts))[0]
             true_fit = float(fits[0])
             part_gain = {n: float(est.fitness - v) for n, v in zip(PARTS, fits[1:])}
             for n, v in part_gain.items():
                 gains.setdefault(n, []).append(v)
-            err = joint_error_mm(est.state, body, truth_joints[f])
+            err = along[-1]         # the error at frame f
             errors.append(err)
             gaps.append(est.fitness - true_fit)
             row = {"seed": seed, "frame": f, "error_mm": err, "fitness": est.fitness, "truth_fitness": true_fit,
