@@ -43,7 +43,7 @@ from trackerd.fitness_ref import project_trapezoids
 from trackerd.offline import default_tracking_size, recording_observations, tracking_cameras
 from trackerd.processing import ProcessingConfig
 from trackerd.recording import Recording
-from trackerd.tracker import Tracker, TrackerConfig
+from trackerd.tracker import Tracker, TrackerConfig, group_mask
 
 ARMS = {"left arm": DOF_INDEX["l_shoulder_flex"], "right arm": DOF_INDEX["r_shoulder_flex"]}
 
@@ -66,10 +66,10 @@ def joint_error_mm(state, body, truth_joints) -> float:
 
 
 # the parts of the body whose DOFs drift puts to the truth one at a time
-PARTS = {"trunk": [DOF_INDEX[n] for n in DOF_INDEX if n.startswith(("root_", "torso_", "head_"))],
-         **{limb: [DOF_INDEX[n] for n in DOF_INDEX if n.startswith(prefix)]
-            for limb, prefix in (("left arm", ("l_shoulder", "l_elbow")), ("right arm", ("r_shoulder", "r_elbow")),
-                                 ("left leg", ("l_hip", "l_knee")), ("right leg", ("r_hip", "r_knee")))}}
+# (the tracker's stage groups, trackerd.tracker.group_mask)
+PARTS = {name: np.flatnonzero(group_mask(groups)) for name, groups in (
+    ("trunk", ["position", "orientation", "spine"]), ("left arm", ["l_arm"]), ("right arm", ["r_arm"]),
+    ("left leg", ["l_leg"]), ("right leg", ["r_leg"]))}
 SENSITIVITY_DOFS = ("root_x", "root_yaw", "root_pitch", "torso_flex", "torso_twist", "l_shoulder_flex",
                     "l_shoulder_twist", "l_elbow_flex", "r_shoulder_flex", "r_shoulder_twist", "r_elbow_flex",
                     "l_hip_flex", "l_knee_flex")
