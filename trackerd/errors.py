@@ -26,6 +26,11 @@ class InputError(TrackerdError, ValueError):
             msg += f", got {g[:200] + '...' if len(g) > 200 else g}"
         super().__init__(msg)
 
+    def __reduce__(self):
+        # picklable with its fields (the default pickles only the message): an error raised in a
+        # worker process reaches the parent (multiprocessing) instead of breaking its result queue
+        return self.__class__, (self.source, self.field, self.expected, self.got)
+
 
 class ConfigError(InputError):
     kind = "configuration"
