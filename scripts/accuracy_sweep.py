@@ -113,7 +113,8 @@ def run_one(task: dict) -> dict:
         # not adopting, it is independent: its own automatic start on the last frame
         passes["backward"], passes["merged"] = backward_pass(Tracker(cams, body, cfg, device=task["device"]),
                                                              passes["forward"], seq[::-1], adopt,
-                                                             body=fwd_tracker.body if adopt else None)
+                                                             body=fwd_tracker.body if adopt else None,
+                                                             appearance=fwd_tracker.appearance)
     if npass == 3:
         again = track_observations(Tracker(cams, body, cfg, device=task["device"]), seq, passes["merged"])
         passes["merged3"] = merge_by_fitness(passes["merged"], again)

@@ -114,15 +114,17 @@ def drift(rec, proc, truth, truth_joints, a) -> None:
     if min(frames) - a.steps < 1:
         raise SystemExit(f"--frames: each frame needs --steps {a.steps} frames and one more before it")
     cams = tracking_cameras(rec, proc.tracking_size)
-    wanted = sorted({k for f in frames for k in range(f - a.steps + 1, f + 1)})
+    wanted = sorted({k for f in frames for k in range(f - a.steps, f + 1)})
     obs = {i: o for i, _, o in observations(rec, proc, wanted)}
-    judge = Tracker(cams, body, TrackerConfig(fps=float(rec.fps), particles=len(PARTS) + 1))
+    judge = Tracker(cams, body, TrackerConfig(**{"fps": float(rec.fps), **json.loads(a.tracker),
+                                                 "particles": len(PARTS) + 1}))
     errors, gaps, means, gains = [], [], [], {}
     for seed in (int(s) for s in a.seeds.split(",")):
         trk = Tracker(cams, body, TrackerConfig(**{"fps": float(rec.fps), **json.loads(a.tracker), "seed": seed}))
         for f in frames:
             s0 = f - a.steps
             trk.start_at(truth[s0], body)
+            trk.learn_appearance(truth[s0], obs[s0])            # (with tracker.appearance on)
             trk.engine.set_center(truth[s0], truth[s0 - 1])     # the motion model as if tracking
             along = []
             for k in range(s0 + 1, f + 1):
@@ -130,6 +132,7 @@ def drift(rec, proc, truth, truth_joints, a) -> None:
                 along.append(joint_error_mm(est.state, body, truth_joints[k]))
             means.append(float(np.mean(along)))
             judge.engine.set_observations(*judge._obs_arrays(obs[f]))
+            judge._set_appearance(trk.appearance)               # the fitness the track was searched with
             # the truth, then the estimate with each part's DOFs put to the truth's: which part's
             # error costs the fitness
             parts = [truth[f]]
@@ -216,8 +219,7 @@ def main() -> None:
                   TrackerConfig(**{"fps": float(rec.fps), **json.loads(a.tracker)}))
     eng = trk._get_init_engine() if a.what == "search" else trk.engine
     for i, cams, obs in observations(rec, proc, frames):
-        sils, dists, valid = trk._obs_arrays(obs)
-        eng.set_observations(sils, dists, valid)
+        eng.set_observations(*trk._obs_arrays(obs))
         tracked, true = np.asarray(poses[i]["state"], float), truth[i]
         states = [tracked]
         for d0 in ARMS.values():

@@ -205,6 +205,89 @@ def test_inner_edges_see_a_forearm_in_front_of_the_torso():
     assert gap8 > 0.002 and gap8 > 5 * abs(gap0), (fit[0], fit[8])
 
 
+def _painted(quads, ok, depth, cam, colours, background=(90, 110, 100)):
+    """A BGR image of the model with cone s painted colours[s], nearer cones over farther ones."""
+    img = np.zeros((cam.height, cam.width, 3), np.uint8)
+    img[:] = background
+    for s in np.argsort(-depth.mean(axis=1)):          # far to near
+        one = np.zeros(len(ok), bool)
+        one[s] = ok[s]
+        img[ref.model_mask(quads, one, cam.width, cam.height)[0]] = colours[s]
+    return img
+
+
+@pytest.mark.parametrize("along,tau,w3,sampled", [(3, 0.08, 1.0, ref.ALL_CONES), (4, 0.2, 2.0, ARMS)])
+def test_appearance_kernel_matches_reference(along, tau, w3, sampled):
+    rng = np.random.default_rng(60 + along)
+    body = BodyDims()
+    cams = random_rig(rng, 3)
+    truth = random_states(rng, 1, body)[0]
+    sils, dists = observations_for(rng, cams, body, truth)
+    colours = rng.integers(20, 250, (11, 3))
+    quads_t, ok_t, depth_t = ref.project_trapezoids(truth[None], body, cams, return_depth=True)
+    images = np.stack([_painted(quads_t[0, c], ok_t[0, c], depth_t[0, c], cam, colours)
+                       for c, cam in enumerate(cams)])
+    images = np.clip(images + rng.normal(0, 6, images.shape), 0, 255).astype(np.uint8)
+    models = ref.chromaticity(colours)
+    enabled = np.ones(11, bool)
+    enabled[[0, 7]] = False                               # cones without a model are not sampled
+    mask = sum(1 << s for s in range(11) if enabled[s])
+    states = np.concatenate([truth[None], random_states(rng, 23, body, spread=1.0)])
+    base = SwarmEngine(cams, body, len(states), 1, device=DEV, use_graph=False)
+    base.set_observations(sils, dists, np.ones(3))
+    cf0 = base.evaluate_states(states)[1]
+    eng = SwarmEngine(cams, body, len(states), 1, device=DEV, use_graph=False,
+                      params=PSOParams(appearance=w3, appearance_samples=along, appearance_tau=tau,
+                                       appearance_cones=sampled))
+    eng.set_appearance(models, enabled)
+    eng.set_observations(sils, dists, np.ones(3), images)
+    F, cf, counts, _ = eng.evaluate_states(states)
+    quads, ok, depth = eng.projected(depth=True)
+    f3s = []
+    for p in range(len(states)):
+        for c in range(3):
+            # the sampled cones with a colour
+            f3 = ref.appearance_score(quads[p, c], ok[p, c], depth[p, c], ref.chromaticity(images[c]), models,
+                                      along, tau, cone_mask=mask & sampled)
+            f3s.append(f3)
+            assert cf[p, c] == pytest.approx(1.0 - (1.0 - cf0[p, c]) * f3 ** w3, abs=2e-5), (p, c)
+    f3s = np.array(f3s).reshape(len(states), 3)
+    assert f3s[0].mean() > f3s[1:].mean() + 0.1           # the painted truth matches its colours best
+    # a stage that samples no cone leaves the fitness alone
+    off = SwarmEngine(cams, body, len(states), 1, device=DEV, use_graph=False,
+                      params=PSOParams(appearance=w3, appearance_cones=0))
+    off.set_appearance(models, enabled)
+    off.set_observations(sils, dists, np.ones(3), images)
+    assert np.allclose(off.evaluate_states(states)[1], cf0, atol=1e-6)
+    assert len(np.unique(np.round(f3s, 4))) > 40          # real, varied scores (not a constant)
+
+
+def test_appearance_sees_a_forearm_the_silhouette_cannot():
+    """A forearm in front of the torso, skin against a shirt: the silhouette and its outline can't tell
+    where it is; the appearance term can, and without colour models it changes nothing."""
+    body = BodyDims()
+    cam = Camera.looking_at("front", [3.5, 0.3, 1.2], [0.0, 0.0, 1.0], 160, 120, 50.0)
+    truth = _arm_across_torso(body, 1.6)
+    wrong = _arm_across_torso(body, 2.1)
+    quads, ok, depth = ref.project_trapezoids(np.stack([truth, wrong]), body, [cam], return_depth=True)
+    sil = ref.model_mask(quads[0, 0], ok[0, 0], cam.width, cam.height)[0].astype(np.uint8)
+    edge = sil - cv2.erode(sil, np.ones((3, 3), np.uint8))
+    dist = np.clip(cv2.distanceTransform((1 - edge).astype(np.uint8), cv2.DIST_L2, 3) / 15.0, 0, 1)
+    shirt, skin, trousers = (40, 40, 190), (140, 170, 225), (60, 50, 40)
+    colours = np.array([trousers, shirt, skin, shirt, skin, shirt, skin] + [trousers] * 4)
+    img = _painted(quads[0, 0], ok[0, 0], depth[0, 0], cam, colours)
+    eng = SwarmEngine([cam], body, 2, 1, params=PSOParams(appearance=1.0), device=DEV, use_graph=False)
+    eng.set_observations(sil[None], dist[None].astype(np.float32), [1], img[None])
+    plain = eng.evaluate_states(np.stack([truth, wrong]))[0]
+    eng.set_appearance(ref.chromaticity(colours), np.ones(11, bool))
+    fit = eng.evaluate_states(np.stack([truth, wrong]))[0]
+    base = SwarmEngine([cam], body, 2, 1, device=DEV, use_graph=False)
+    base.set_observations(sil[None], dist[None].astype(np.float32), [1])
+    f0 = base.evaluate_states(np.stack([truth, wrong]))[0]
+    assert np.allclose(plain, f0, atol=1e-6)              # no models yet: the paper's fitness
+    assert fit[1] - fit[0] > 0.02 and fit[1] - fit[0] > 10 * abs(f0[1] - f0[0]), (f0, fit)
+
+
 def test_fitness_counts_pixels_once_and_uses_only_valid_cameras():
     rng = np.random.default_rng(5)
     body = BodyDims()

@@ -119,12 +119,13 @@ def test_sweep_deadline_and_bad_runs(rec_dir, tmp_path, capsys):
     assert not out.exists()
 
 
-def test_observation_store_gives_back_the_observations_exactly(rec_dir, tmp_path):
+@pytest.mark.parametrize("images", [False, True])
+def test_observation_store_gives_back_the_observations_exactly(rec_dir, tmp_path, images):
     from trackerd.offline import ObservationStore
     rec = Recording.open(rec_dir)
     proc = ProcessingConfig(tracking_size=SIZE, edge_method="silhouette+canny")   # edges of 0, 1 and 255
     seq = [(i, obs) for i, _, obs, _ in recording_observations(rec, proc)]
-    store = ObservationStore(tmp_path, (SIZE[1], SIZE[0]), proc.distance_max)
+    store = ObservationStore(tmp_path, (SIZE[1], SIZE[0]), proc.distance_max, images=images)
     for i, obs in seq:
         store.append(i, obs)
     back = list(store.reversed())
@@ -135,6 +136,10 @@ def test_observation_store_gives_back_the_observations_exactly(rec_dir, tmp_path
             np.testing.assert_array_equal(g.silhouette != 0, o.silhouette != 0)
             np.testing.assert_array_equal(g.edges != 0, o.edges != 0)
             np.testing.assert_array_equal(g.distance, o.distance)
+            if images:      # the appearance term's colour images, for a backward pass
+                np.testing.assert_array_equal(g.image, o.image)
+            else:
+                assert g.image is None
     store.close()
     assert not list(tmp_path.iterdir())        # the temporary file is gone
 

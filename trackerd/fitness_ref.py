@@ -218,3 +218,76 @@ def fitness(state, body: BodyDims, cameras: list[Camera], silhouettes, distances
             cam_iou[p, c] = o / union if union > 0 else 0.0
     F = cam_fit[:, valid].mean(axis=1) if valid.any() else np.ones(n)
     return F, cam_fit, counts, cam_iou
+
+
+# Appearance term (kernels/fitness.py appearance_fitness): each sampled cone is sampled on a grid
+# inside its trapezoid; a sample the camera sees (no nearer cone covers it) scores by how close the
+# pixel's chromaticity is to the cone's colour, one it does not see APPEAR_HIDDEN.
+APPEAR_ACROSS = (-0.5, 0.0, 0.5)   # across the cone, in half-widths from the axis
+APPEAR_EPS = f32(10.0)             # added to b + g + r before dividing: dark pixels stay near 0
+APPEAR_HIDDEN = 0.5                # the score of a sample the camera does not see
+
+
+def chromaticity(image) -> np.ndarray:
+    """(..., 3) float32 b, g, r / (b + g + r + APPEAR_EPS) of a uint8 BGR image (or pixels)."""
+    c = np.asarray(image, dtype=f32)
+    return c / (c.sum(axis=-1, keepdims=True) + APPEAR_EPS)
+
+
+def appearance_t(along: int) -> np.ndarray:
+    """The axis parameters (along,) of the samples: t in [0.1, 0.9] from the A end to the B end."""
+    return INNER_T0 + (f32(1.0) - f32(2.0) * INNER_T0) * (np.arange(along, dtype=f32) + f32(0.5)) / f32(along)
+
+
+def appearance_points(quads, along: int):
+    """Image points (11, along, 3, 2) of the appearance samples of every cone: at the axis
+    parameters :func:`appearance_t`, across at APPEAR_ACROSS half-widths (the + side is corners 0, 3)."""
+    q = np.asarray(quads, dtype=f32)
+    t = appearance_t(along)[None, :, None, None]
+    plus = q[:, None, None, 0] + t * (q[:, None, None, 3] - q[:, None, None, 0])
+    minus = q[:, None, None, 1] + t * (q[:, None, None, 2] - q[:, None, None, 1])
+    w = np.asarray(APPEAR_ACROSS, dtype=f32)[None, None, :, None]
+    return f32(0.5) * (f32(1.0) + w) * plus + f32(0.5) * (f32(1.0) - w) * minus
+
+
+def appearance_visible(quads, ok, depth, s: int, t, pt, width: int, height: int):
+    """(u, v), the pixel of cone s's sample at ``pt`` (axis parameter ``t``) when the camera sees
+    it: the cone is in front of the camera, the pixel in the image, and no cone whose axis is over
+    INNER_MARGIN nearer covers the point; else None."""
+    q = np.asarray(quads, dtype=f32)
+    z = np.asarray(depth, dtype=f32)
+    u, v = int(np.floor(pt[0] + f32(0.5))), int(np.floor(pt[1] + f32(0.5)))
+    if not ok[s] or not (0 <= u < width and 0 <= v < height):
+        return None
+    zs = z[s, 0] + t * (z[s, 1] - z[s, 0]) - INNER_MARGIN
+    for j in range(q.shape[0]):
+        if j == s or not ok[j] or not (q[j, :, 1].min() <= pt[1] <= q[j, :, 1].max()):
+            continue
+        if _inside_quad(q[j], pt) and _axis_depth(q[j], z[j], pt) < zs:
+            return None
+    return u, v
+
+
+def appearance_score(quads, ok, depth, chroma, models, along: int, tau: float, cone_mask: int = ALL_CONES):
+    """f3 of one particle in one camera: over the samples of the cones in ``cone_mask``, the mean of
+    exp(-|chroma - colour|^2 / tau^2) with the cone's colour where the camera sees the sample and
+    APPEAR_HIDDEN where it does not (1 when ``cone_mask`` samples no cone). ``chroma`` (H, W, 3)
+    the camera's :func:`chromaticity`, ``models`` (11, 3) the cones' colours."""
+    h, w = chroma.shape[:2]
+    pts = appearance_points(quads, along)
+    t = appearance_t(along)
+    cols = np.asarray(models, dtype=f32)
+    total, n = 0.0, 0
+    for s in range(pts.shape[0]):
+        if not (cone_mask >> s) & 1:
+            continue
+        for k in range(along):
+            for j in range(len(APPEAR_ACROSS)):
+                px = appearance_visible(quads, ok, depth, s, t[k], pts[s, k, j], w, h)
+                if px is None:
+                    total += APPEAR_HIDDEN
+                else:
+                    d = chroma[px[1], px[0]] - cols[s]
+                    total += float(np.exp(-float(d @ d) / (tau * tau)))
+                n += 1
+    return total / n if n else 1.0

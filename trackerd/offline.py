@@ -109,17 +109,19 @@ def merge_by_fitness(a: list, b: list) -> list:
 
 
 def backward_pass(tracker: Tracker, forward: list, reversed_seq, adopt: bool = True, on_estimate=None,
-                  body=None):
+                  body=None, appearance=None):
     """The second pass of two: ``tracker`` (a fresh one) over ``reversed_seq`` ((frame index,
     observations) from the last frame of ``forward`` to its first), adopting the forward estimates
     where they fit better unless ``adopt`` is false. With ``body`` (the forward tracker's) and a
     forward pass that ends tracking, the backward pass starts from the forward pass's last pose
     with that body rather than from an automatic start of its own: a second start can settle on
     the front/back mirror of the pose, which fits about as well and is far off (docs/accuracy.md,
-    Session 5). Returns (backward estimates, per-frame merge), both in forward order.
-    ``on_estimate(k, est)`` is called after each frame (progress)."""
+    Session 5). ``appearance``: the forward track's cone colours (tracker.appearance), kept for the
+    backward pass when it starts from the forward pass's last pose. Returns (backward estimates,
+    per-frame merge), both in forward order. ``on_estimate(k, est)`` is called after each frame
+    (progress)."""
     if body is not None and forward and forward[-1].tracking_state == "tracking":
-        tracker.start_at(forward[-1].state, body)
+        tracker.start_at(forward[-1].state, body, appearance)
     back = []
     for k, est in enumerate(iter_track(tracker, reversed_seq, forward[::-1] if adopt else None)):
         back.append(est)
@@ -132,13 +134,15 @@ def backward_pass(tracker: Tracker, forward: list, reversed_seq, adopt: bool = T
 class ObservationStore:
     """The observations of a pass, kept for a backward pass in a temporary file beside the output
     (deleted on close): per camera the validity, the silhouette and the edge map, bit-packed (about
-    32 KB per camera at 480x270); the distance maps are recomputed from the edges on reading, the
-    same function of them as in :func:`~trackerd.processing.build_observation`."""
+    32 KB per camera at 480x270), and with ``images`` the colour image at tracking resolution (the
+    appearance term's; 389 KB at 480x270); the distance maps are recomputed from the edges on
+    reading, the same function of them as in :func:`~trackerd.processing.build_observation`."""
 
-    def __init__(self, folder: Path, shape: tuple[int, int], distance_max: float):
+    def __init__(self, folder: Path, shape: tuple[int, int], distance_max: float, images: bool = False):
         import tempfile
-        self.shape, self.distance_max = shape, distance_max
+        self.shape, self.distance_max, self.images = shape, distance_max, images
         self.packed = (shape[0] * shape[1] + 7) // 8
+        self.image_bytes = shape[0] * shape[1] * 3 if images else 0
         self.fh = tempfile.TemporaryFile(dir=folder, prefix=".trackerd-obs-")
         self.frames: list[int] = []
         self.ncam = None
@@ -152,6 +156,9 @@ class ObservationStore:
                 raise ValueError(f"observation {o.silhouette.shape} != store shape {self.shape}")
             buf.append(1 if o.valid else 0)
             buf += np.packbits(o.silhouette != 0).tobytes() + np.packbits(o.edges != 0).tobytes()
+            if self.images:
+                im = o.image if o.image is not None else np.zeros((*self.shape, 3), np.uint8)
+                buf += np.ascontiguousarray(im, dtype=np.uint8).tobytes()
         self.fh.seek(0, 2)
         self.fh.write(buf)
         self.frames.append(int(idx))
@@ -160,7 +167,7 @@ class ObservationStore:
         """(frame index, observations) of the k-th stored frame set."""
         from .processing import distance_map
         from .types import Observation
-        rec = 1 + 2 * self.packed
+        rec = 1 + 2 * self.packed + self.image_bytes
         self.fh.seek(k * self.ncam * rec)
         raw = np.frombuffer(self.fh.read(self.ncam * rec), np.uint8)
         n = self.shape[0] * self.shape[1]
@@ -168,9 +175,10 @@ class ObservationStore:
         for c in range(self.ncam):
             r = raw[c * rec:(c + 1) * rec]
             sil = np.unpackbits(r[1:1 + self.packed])[:n].reshape(self.shape)
-            edges = np.unpackbits(r[1 + self.packed:])[:n].reshape(self.shape)
+            edges = np.unpackbits(r[1 + self.packed:1 + 2 * self.packed])[:n].reshape(self.shape)
+            image = r[1 + 2 * self.packed:].reshape(*self.shape, 3) if self.images else None
             obs.append(Observation(silhouette=sil, edges=edges, distance=distance_map(edges, self.distance_max),
-                                   valid=bool(r[0])))
+                                   valid=bool(r[0]), image=image))
         return self.frames[k], obs
 
     def reversed(self):
@@ -218,7 +226,8 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
     bar = Progress(total) if progress else None
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    store = ObservationStore(out_path.parent, (size[1], size[0]), proc.distance_max) if passes == 2 else None
+    store = (ObservationStore(out_path.parent, (size[1], size[0]), proc.distance_max, images=cfg.appearance > 0)
+             if passes == 2 else None)
     forward = []
     n, t_all, states = 0, time.perf_counter(), {}
     try:
@@ -248,7 +257,7 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
             bar = Progress(n, "backward") if progress else None
             _, merged = backward_pass(Tracker(cams, body, cfg, device=device), forward, store.reversed(),
                                       on_estimate=(lambda k, e: bar.update(k + 1, f"fit {e.fitness:.3f}"))
-                                      if bar else None, body=tracker.body)
+                                      if bar else None, body=tracker.body, appearance=tracker.appearance)
             if bar:
                 bar.close()
             tmp = out_path.with_name(out_path.name + ".tmp")

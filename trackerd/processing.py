@@ -552,7 +552,7 @@ def build_observation(frame_bgr: np.ndarray, background, config: ProcessingConfi
         times.update(resize=(t1 - t0) * 1e3, segment=(t2 - t1) * 1e3, clean=(t3 - t2) * 1e3,
                      edges=(t4 - t3) * 1e3, distance=(t5 - t4) * 1e3)
     valid = cfg.min_foreground_px == 0 or int(cv2.countNonZero(sil)) >= cfg.min_foreground_px
-    return Observation(silhouette=sil, edges=edges, distance=dist, valid=valid)
+    return Observation(silhouette=sil, edges=edges, distance=dist, valid=valid, image=small)
 
 
 def _canny_inside(small: np.ndarray, sil: np.ndarray, cfg: ProcessingConfig) -> np.ndarray:

@@ -87,6 +87,15 @@ class PSOParams:
     inner_edges: int = 0       # inner-edge samples per cone side (0: off): where a cone lies in front
                                # of another, its sides are sampled in the edge distance map too
     inner_cones: int = ALL_CONES  # bit s: cone s (trackerd.body.SEGMENTS order) has inner samples
+    # appearance term (kernels/fitness.py appearance_fitness): the exponent w3 of f3 (0: off, and no
+    # colour image is copied), sample points along each cone's axis, and the colour tolerance
+    appearance: float = 0.0
+    appearance_samples: int = 4
+    appearance_tau: float = 0.08
+    # per stage of the plan, the bit mask of the cones the appearance term samples there (None: all;
+    # trackerd.tracker.stage_cones); every cone with a colour model judges the samples it covers
+    appearance_stage_cones: list | None = None
+    appearance_cones: int = ALL_CONES  # the cones sampled at all (bit s: SEGMENTS[s])
 
     def stage_plan(self, iterations: int) -> list[tuple[int, np.ndarray]]:
         if not self.stages:
@@ -170,6 +179,19 @@ class SwarmEngine:
         self.h_dist = wp.zeros((C, H, W), dtype=float, device="cpu", pinned=pinned)
         self.h_valid = wp.zeros(C, dtype=wp.int32, device="cpu", pinned=pinned)
         self.pref = wp.zeros((C, H, W + 1), dtype=wp.int32, device=d)
+        # the appearance term's colour images and cone models: row i for stage i of the plan, the
+        # last row (all cones) for evaluate_states; models[i, s][3] > 0: cone s is scored (none until
+        # set_appearance)
+        self.use_appearance = p.appearance > 0
+        ci = (C, H, W, 3) if self.use_appearance else (C, 1, 1, 3)
+        self.image = wp.zeros(ci, dtype=wp.uint8, device=d)
+        self.h_image = wp.zeros(ci, dtype=wp.uint8, device="cpu", pinned=pinned)
+        self.models = wp.zeros((len(self.plan) + 1, NSEG), dtype=wp.vec4, device=d)
+        cones = p.appearance_stage_cones or [ALL_CONES] * len(self.plan)
+        if len(cones) != len(self.plan):
+            raise ValueError(f"appearance_stage_cones: one cone mask per stage ({len(self.plan)}), got {len(cones)}")
+        self.stage_cones = np.array([[((int(m) & int(p.appearance_cones)) >> s) & 1 for s in range(NSEG)]
+                                     for m in list(cones) + [ALL_CONES]], bool)
         self.sil_area = wp.zeros(C, dtype=wp.int32, device=d)
         self.chunk_sum = wp.zeros((C, H, kfit.PREFIX_CHUNKS), dtype=wp.int32, device=d)
         # swarm
@@ -212,14 +234,26 @@ class SwarmEngine:
     def _launch(self, kernel, dim, inputs):
         wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=self.stream)
 
+    def _upload_observations(self):
+        """The staged maps (and colour images, with the appearance term) onto the device, and the
+        silhouettes' prefix sums."""
+        s = self.stream
+        wp.copy(self.sil, self.h_sil, stream=s)
+        wp.copy(self.dist, self.h_dist, stream=s)
+        wp.copy(self.cam_valid, self.h_valid, stream=s)
+        if self.use_appearance:
+            wp.copy(self.image, self.h_image, stream=s)
+        self._prepare_observation()
+
     def _prepare_observation(self):
         self._launch(kfit.clear_counts, self.C, [self.sil_area])
         dim = (self.C, self.height, kfit.PREFIX_CHUNKS)
         self._launch(kfit.row_chunk_sums, dim, [self.sil, self.chunk_sum, self.sil_area])
         self._launch(kfit.row_prefix, dim, [self.sil, self.chunk_sum, self.pref])
 
-    def _evaluate(self):
-        """FK, projection, rasterisation/fitness and pbest for the current positions x."""
+    def _evaluate(self, stage: int | None = None):
+        """FK, projection, rasterisation/fitness and pbest for the current positions x (``stage``:
+        the plan's stage, for the cones the appearance term scores; None: all cones)."""
         P, C = self.P, self.C
         self._launch(kproj.forward_kinematics_chains, (5, P), [self.x, self.body, self.cones_a, self.cones_b,
                                                                self.joints])
@@ -236,6 +270,13 @@ class SwarmEngine:
                                 int(self.params.inner_cones), cpb, self.counts, self.cam_fit,
                                 self.cam_iou],
                         block_dim=self.block_dim * cpb, device=self.device, stream=self.stream)
+        if self.use_appearance:
+            wp.launch_tiled(kfit.appearance_fitness, dim=[P, C],
+                            inputs=[self.quads, self.quad_y, self.quad_z, self.image,
+                                    self.models[len(self.plan) if stage is None else stage],
+                                    int(self.params.appearance_samples), float(self.params.appearance_tau),
+                                    float(self.params.appearance), self.cam_fit],
+                            block_dim=self.block_dim, device=self.device, stream=self.stream)
         self._launch(kswarm.update_pbest, P, [self.cam_fit, self.cam_iou, self.cam_valid, self.x, self.fit,
                                               self.pbest, self.pbest_f, self.pbest_cam_fit, self.pbest_cam_iou])
 
@@ -249,10 +290,7 @@ class SwarmEngine:
     def _frame_sequence(self):
         """Everything one frame does, in order; recorded once into the graph."""
         p, s = self.params, self.stream
-        wp.copy(self.sil, self.h_sil, stream=s)
-        wp.copy(self.dist, self.h_dist, stream=s)
-        wp.copy(self.cam_valid, self.h_valid, stream=s)
-        self._prepare_observation()
+        self._upload_observations()
         self._launch(kswarm.rediversify, self.P, [self.center_prev, self.center_prev2, self.motion, self.sigma,
                                                   self.sigma_v, self.lo, self.hi, int(p.wide_every),
                                                   float(p.wide_scale), self.masks, self.rng, self.x, self.v,
@@ -271,7 +309,7 @@ class SwarmEngine:
                     self._launch(kswarm.update_swarm, self.P,
                                  [k - 1, stage, self.masks, float(p.w), float(p.c1), float(p.c2), self.vmax,
                                   self.lo, self.hi, self.r, self.best_key, self.pbest, self.x, self.v])
-                self._evaluate()
+                self._evaluate(stage)
                 self._global_best(k)
                 k += 1
         self._launch(kswarm.finish_frame, 1, [self.best_key, self.pbest, self.pbest_f, self.pbest_cam_fit,
@@ -308,13 +346,22 @@ class SwarmEngine:
             self.graph = None
 
     # -------------------------------------------------------------------- inputs
-    def set_observations(self, silhouettes, distances, valid=None) -> None:
-        """Write the frame's maps (C, H, W) into the staging buffers (uint8 0/1 and float32 [0, 1])."""
+    def set_observations(self, silhouettes, distances, valid=None, images=None) -> None:
+        """Write the frame's maps (C, H, W) into the staging buffers (uint8 0/1 and float32 [0, 1]);
+        with the appearance term also its colour images (C, H, W, 3) uint8 BGR (None: black)."""
         hs = self.h_sil.numpy()
         hd = self.h_dist.numpy()
         for c in range(self.C):
             hs[c] = silhouettes[c]
             hd[c] = distances[c]
+        if self.use_appearance:
+            hi = self.h_image.numpy()
+            for c in range(self.C):
+                im = None if images is None else images[c]
+                if im is None:
+                    hi[c] = 0
+                else:
+                    hi[c] = im
         v = np.ones(self.C, np.int32) if valid is None else np.asarray(valid, np.int32)
         self.h_valid.numpy()[:] = v
 
@@ -326,6 +373,16 @@ class SwarmEngine:
         """The pose the next frame re-diversifies around (``previous``: the one before, for the motion model)."""
         self._write(self.center_prev, state)
         self._write(self.center_prev2, state if previous is None else previous)
+
+    def set_appearance(self, models, enabled) -> None:
+        """The cones' colour models (11, 3) (chromaticity b, g, r; trackerd.appearance) and which
+        cones have one (11,) bool. Each stage samples the cones with a model among those it samples
+        (PSOParams.appearance_stage_cones and appearance_cones)."""
+        m = np.zeros((len(self.stage_cones), NSEG, 4), np.float32)
+        m[:, :, :3] = np.asarray(models, np.float32).reshape(NSEG, 3)
+        has = np.asarray(enabled, bool).reshape(NSEG)
+        m[:, :, 3] = has * (1.0 + self.stage_cones)   # 1: a colour, 2: a colour and sampled
+        wp.copy(self.models, wp.array(m, dtype=wp.vec4, device="cpu"), stream=self.stream)
 
     def set_body(self, body: BodyDims) -> None:
         self._write(self.body, body.as_vector())
@@ -367,10 +424,7 @@ class SwarmEngine:
         xs = saved.copy()
         xs[:n] = states
         wp.copy(self.x, wp.array(xs, dtype=float, device="cpu"), stream=self.stream)
-        wp.copy(self.sil, self.h_sil, stream=self.stream)
-        wp.copy(self.dist, self.h_dist, stream=self.stream)
-        wp.copy(self.cam_valid, self.h_valid, stream=self.stream)
-        self._prepare_observation()
+        self._upload_observations()
         self.pbest_f.fill_(1.0e30)
         self._evaluate()
         if self.stream is not None:

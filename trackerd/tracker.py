@@ -22,8 +22,10 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from .body import (DOF_GROUPS, DOF_INDEX, DOF_LOWER, DOF_NAMES, DOF_UPPER, NDOF, SEGMENTS, BodyDims, forward_kinematics, get_body, neutral_pose)
+from .body import (ALL_CONES, DOF_GROUPS, DOF_INDEX, DOF_LOWER, DOF_NAMES, DOF_UPPER, NDOF, NSEG, SEGMENTS, BodyDims, forward_kinematics, get_body, neutral_pose)
 from .camera import Camera
+from . import appearance as appear
+from .appearance import AppearanceModel
 from .errors import ConfigError
 from .pso import PSOParams, SwarmEngine
 from .types import Observation, PoseEstimate
@@ -92,6 +94,17 @@ class TrackerConfig:
     # "silhouette+canny"). 0: off. inner_cones: the cones (trackerd.body.SEGMENTS) that are sampled
     inner_edges: int = 8
     inner_cones: tuple = ("l_upper_arm", "l_lower_arm", "r_upper_arm", "r_lower_arm")
+    # appearance term (trackerd/appearance.py, kernels/fitness.py appearance_fitness): each cone's
+    # colour is learned when the automatic start has found the pose, and the fitness becomes
+    # 1 - f1^w1 f2^w2 f3^appearance; 0: off (the paper's fitness). appearance_samples points along
+    # each cone (times 3 across), appearance_tau the chromaticity tolerance, appearance_update the
+    # rate at which the colours follow later frames (0: learned once per track)
+    appearance: float = 0.0
+    appearance_samples: int = 4
+    appearance_tau: float = 0.08
+    appearance_cones: tuple = tuple(SEGMENTS)
+    appearance_min_samples: int = 8
+    appearance_update: float = 0.0
     seed: int = 0
     # automatic start
     init_particles: int = 300
@@ -143,10 +156,12 @@ class TrackerConfig:
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(source, f"{prefix}.{n}", "an integer >= 0 (0: off)", v)
         for n in ("particles", "iterations", "init_particles", "init_iterations", "init_rounds",
-                  "init_headings", "lost_frames", "init_min_cameras"):
+                  "init_headings", "lost_frames", "init_min_cameras", "appearance_samples",
+                  "appearance_min_samples"):
             positive_int(n)
         for n in ("w", "c1", "c2", "w1", "w2", "fps", "velocity_clamp", "velocity_init", "motion_gain", "joint_motion_gain",
-                  "lost_fitness", "init_scale_margin", "wide_scale", "limb_reset_scale", "adaptive_spread"):
+                  "lost_fitness", "init_scale_margin", "wide_scale", "limb_reset_scale", "adaptive_spread",
+                  "appearance"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ConfigError(source, f"{prefix}.{n}", "a finite number >= 0", v)
@@ -157,6 +172,16 @@ class TrackerConfig:
         if isinstance(self.adaptive_max, bool) or not isinstance(self.adaptive_max, (int, float)) \
                 or not self.adaptive_max >= 1.0:
             raise ConfigError(source, f"{prefix}.adaptive_max", "a factor >= 1", self.adaptive_max)
+        if (isinstance(self.appearance_cones, str) or not isinstance(self.appearance_cones, (list, tuple))
+                or not set(self.appearance_cones) <= set(SEGMENTS)):
+            raise ConfigError(source, f"{prefix}.appearance_cones", f"a list of cones among {', '.join(SEGMENTS)}",
+                              self.appearance_cones)
+        for n in ("appearance_tau", "appearance_update"):
+            v = getattr(self, n)
+            lo_ok = v > 0 if n == "appearance_tau" else v >= 0
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or not lo_ok or v > 1:
+                raise ConfigError(source, f"{prefix}.{n}",
+                                  "a number in (0, 1]" if n == "appearance_tau" else "a rate in [0, 1]", v)
         c = self.coverage
         if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0.0 <= c <= 1.0:
             raise ConfigError(source, f"{prefix}.coverage", "a share between 0 and 1", c)
@@ -238,6 +263,21 @@ def schedule_stages(schedule, iterations: int):
     return [(n1, first), (iterations - n1, second)]
 
 
+LIMB_CONES = {"l_arm": ("l_upper_arm", "l_lower_arm"), "r_arm": ("r_upper_arm", "r_lower_arm"),
+              "l_leg": ("l_upper_leg", "l_lower_leg"), "r_leg": ("r_upper_leg", "r_lower_leg")}
+
+
+def stage_cones(stages) -> list[int] | None:
+    """Per stage of a schedule (schedule_stages), the bit mask of the cones the appearance term
+    samples there: every cone in a stage that searches an arm, none in the others. A held arm moves
+    with the trunk, so its colour would pull the trunk's and the legs' search towards where the arm
+    was (docs/accuracy.md, Session 9). None (the flat schedule): all cones in its one stage."""
+    if stages is None:
+        return None
+    arms = group_mask(["arms"]) > 0
+    return [ALL_CONES if np.any(np.asarray(mask)[arms] > 0) else 0 for _, mask in stages]
+
+
 def _init_sigma() -> np.ndarray:
     """Search spread around a neutral pose for the automatic start."""
     s = np.empty(NDOF)
@@ -305,6 +345,7 @@ class Tracker:
         motion = np.zeros(NDOF)
         motion[:] = cfg.joint_motion_gain
         motion[:3] = cfg.motion_gain
+        stages = schedule_stages(cfg.schedule, cfg.iterations)
         self.params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, coverage=cfg.coverage, sigma=sigma,
                                 sigma_v=cfg.velocity_init * sigma, vmax=cfg.velocity_clamp * sigma, motion=motion,
                                 wide_every=cfg.wide_every, wide_scale=cfg.wide_scale,
@@ -313,7 +354,11 @@ class Tracker:
                                 reset_fraction=cfg.limb_reset_fraction,
                                 swap_every=cfg.leg_swap_every,
                                 forearm_every=cfg.forearm_reset_every,
-                                stages=schedule_stages(cfg.schedule, cfg.iterations), **cfg.edge_params())
+                                stages=stages, appearance=cfg.appearance,
+                                appearance_samples=cfg.appearance_samples, appearance_tau=cfg.appearance_tau,
+                                appearance_stage_cones=stage_cones(stages),
+                                appearance_cones=sum(1 << SEGMENTS.index(n) for n in set(cfg.appearance_cones)),
+                                **cfg.edge_params())
         self.engine = SwarmEngine(self.cameras, self.body, cfg.particles, cfg.iterations, self.params,
                                   device=device, seed=cfg.seed, use_graph=cfg.use_graph)
         self._init_engine: SwarmEngine | None = None
@@ -323,30 +368,36 @@ class Tracker:
         self.lost_count = 0
         self.last_state: np.ndarray | None = None
         self._spread = np.ones(NDOF)  # the adaptive spread in force, per DOF (1: the configured sigma)
+        self.appearance: AppearanceModel | None = None   # the cones' colours of the current track
 
     # ------------------------------------------------------------------ helpers
     def _obs_arrays(self, observations: list[Observation]):
         """Per-camera maps (references, no copies: the engine copies them once into its staging
-        buffers) and validity; a missing camera gets empty maps, and the kernels ignore it."""
+        buffers), validity and colour images (None where an observation has none); a missing camera
+        gets empty maps, and the kernels ignore it."""
         if len(observations) != len(self.cameras):
             raise ValueError(f"{len(observations)} observations for {len(self.cameras)} cameras")
         h, w = self.engine.height, self.engine.width
         empty_sil = empty_dist = None
-        sils, dists = [], []
+        sils, dists, images = [], [], []
         valid = np.zeros(len(observations), np.int32)
         for c, o in enumerate(observations):
             if o.valid:
                 if o.silhouette.shape != (h, w) or o.distance.shape != (h, w):
                     raise ValueError(f"camera {c}: observation {o.silhouette.shape} != tracking size {(h, w)}")
+                if o.image is not None and o.image.shape != (h, w, 3):
+                    raise ValueError(f"camera {c}: observation image {o.image.shape} != tracking size {(h, w, 3)}")
                 sils.append(o.silhouette)       # any non-zero pixel is silhouette for the kernels
                 dists.append(o.distance)
+                images.append(o.image)
                 valid[c] = 1
             else:
                 if empty_sil is None:
                     empty_sil, empty_dist = np.zeros((h, w), np.uint8), np.ones((h, w), np.float32)
                 sils.append(empty_sil)
                 dists.append(empty_dist)
-        return sils, dists, valid
+                images.append(None)
+        return sils, dists, valid, images
 
     def _get_init_engine(self) -> SwarmEngine:
         if self._init_engine is None:
@@ -463,15 +514,38 @@ class Tracker:
         self.last_state = state
         self._adapt_spread(state, None)
 
-    def start_at(self, state, body: BodyDims) -> None:
+    def start_at(self, state, body: BodyDims, appearance: AppearanceModel | None = None) -> None:
         """Begin tracking from ``state`` with ``body``: the end of the automatic start, or a backward
-        pass from where the forward pass ended."""
+        pass from where the forward pass ended (``appearance``: the forward track's cone colours;
+        else the track has none until :meth:`learn_appearance`)."""
         self.body = body
         self.engine.set_body(body)
+        self._set_appearance(appearance)
         self.initialized = True
         self.lost_count = 0
         self._start = None
         self.adopt(state)
+
+    def _set_appearance(self, model: AppearanceModel | None) -> None:
+        self.appearance = model
+        if self.config.appearance > 0:
+            if model is None:
+                self.engine.set_appearance(np.zeros((NSEG, 3)), np.zeros(NSEG, bool))
+            else:
+                self.engine.set_appearance(model.colours, model.enabled)
+
+    def learn_appearance(self, state, observations: list[Observation]) -> AppearanceModel | None:
+        """With the appearance term on: the cones' colours seen with ``state`` in ``observations``,
+        the track's model from now on (followed at ``appearance_update`` once there is one)."""
+        cfg = self.config
+        if cfg.appearance <= 0:
+            return None
+        seen = appear.learn(state, self.body, self.cameras, [o.image if o.valid else None for o in observations],
+                            [o.silhouette for o in observations], cfg.appearance_samples,
+                            min_samples=cfg.appearance_min_samples)
+        model = seen if self.appearance is None else appear.follow(self.appearance, seen, cfg.appearance_update)
+        self._set_appearance(model)
+        return model
 
     def reset(self) -> None:
         self.initialized = False
@@ -486,7 +560,7 @@ class Tracker:
     # --------------------------------------------------------------------- step
     def step(self, observations: list[Observation], frame: int = 0) -> PoseEstimate:
         t0 = time.perf_counter()
-        sils, dists, valid = self._obs_arrays(observations)
+        sils, dists, valid, images = self._obs_arrays(observations)
         ncam = len(self.cameras)
         if not self.initialized:
             found = self.initialize(sils, dists, valid, observations)
@@ -498,9 +572,11 @@ class Tracker:
             if not finished:        # a sliced start still going on: its best pose so far
                 return self._masked(frame, res, valid, "initializing", t0, body=body)
             self.start_at(res.state, body)
-            log.info("frame %d: initialised (body %s, fitness %.3f)", frame, body.name, res.fitness)
+            model = self.learn_appearance(res.state, observations)
+            log.info("frame %d: initialised (body %s, fitness %.3f%s)", frame, body.name, res.fitness,
+                     f", colours of {model.describe()}" if model is not None else "")
             return self._masked(frame, res, valid, "initializing", t0)
-        self.engine.set_observations(sils, dists, valid)
+        self.engine.set_observations(sils, dists, valid, images)
         res = self.engine.run_frame()
         state = res.state
         status = "tracking"
@@ -529,6 +605,8 @@ class Tracker:
                 res.state = np.nan_to_num(state)
         else:
             self.last_state = state
+            if self.config.appearance_update > 0:
+                self.learn_appearance(state, observations)
         return self._masked(frame, res, valid, status, t0)
 
     def _masked(self, frame, res, valid, status, t0, body=None):

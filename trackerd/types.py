@@ -49,6 +49,8 @@ class Observation:
     edges: np.ndarray           # HxW uint8, 1 = silhouette edge pixel
     distance: np.ndarray        # HxW float32 in [0, 1]: distance to the nearest edge / max distance
     valid: bool = True          # False: the camera is missing or unusable for this frame
+    image: np.ndarray | None = None  # HxWx3 uint8 BGR frame at tracking resolution (the tracker's
+                                     # appearance term; None where not kept)
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -400,3 +400,85 @@ def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype
             if union > 0:
                 iou = float(o) / float(union)
             cam_iou[p, cj] = iou
+
+
+# Appearance term (optional, tracker.appearance > 0): each sampled cone (models[s][3] > 1) is
+# sampled on a grid inside its trapezoid, ``along`` points on the axis parameter t in [0.1, 0.9]
+# times three across it. A sample the camera sees (in the image, no cone whose axis is over
+# INNER_MARGIN nearer covers it) scores exp(-|chromaticity - colour|^2 / tau^2) with the cone's
+# colour, one it does not see APPEAR_HIDDEN. f3 is their mean (a stage that samples no cone: no
+# change) and the camera's fitness becomes 1 - f1^w1 f2^w2 f3^w3. A cone shown over pixels of
+# another colour scores low, and so does a cone that hides another where the image shows that
+# one's colour. Numpy reference: trackerd.fitness_ref.appearance_score.
+APPEAR_EPS = wp.constant(10.0)
+APPEAR_HIDDEN = wp.constant(0.5)
+
+
+@wp.func
+def appearance_score(b: float, g: float, r: float, m: wp.vec4, tau: float) -> float:
+    tot = b + g + r + APPEAR_EPS
+    d = wp.vec3(b / tot - m[0], g / tot - m[1], r / tot - m[2])
+    return wp.exp(-wp.dot(d, d) / (tau * tau))
+
+
+@wp.func
+def model_sample(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
+                 quad_z: wp.array3d(dtype=wp.vec2), image: wp.array4d(dtype=wp.uint8),
+                 models: wp.array(dtype=wp.vec4), p: int, c: int, i: int, along: int,
+                 tau: float) -> wp.vec2:
+    """(1, score) for sample i = (s * along + k) * 3 + j of a sampled cone s (score APPEAR_HIDDEN
+    where the camera does not see it), (0, 0) for a cone not sampled."""
+    per = along * 3
+    s = i // per
+    k = (i - s * per) // 3
+    j = i - s * per - k * 3
+    out = wp.vec2(0.0, 0.0)
+    m = models[s]
+    if m[3] > 1.5:
+        out = wp.vec2(1.0, APPEAR_HIDDEN)
+        ey = quad_y[p, c, s]
+        if ey[0] <= ey[1]:
+            t = INNER_T0 + (1.0 - 2.0 * INNER_T0) * (float(k) + 0.5) / float(along)
+            w = 0.5 * float(j - 1)
+            q0 = quads[p, c, s, 0]
+            q1 = quads[p, c, s, 1]
+            q2 = quads[p, c, s, 2]
+            q3 = quads[p, c, s, 3]
+            plus = q0 + t * (q3 - q0)
+            minus = q1 + t * (q2 - q1)
+            pt = 0.5 * (1.0 + w) * plus + 0.5 * (1.0 - w) * minus
+            u = int(wp.floor(pt[0] + 0.5))
+            v = int(wp.floor(pt[1] + 0.5))
+            if u >= 0 and v >= 0 and u < image.shape[2] and v < image.shape[1]:
+                zs = quad_z[p, c, s]
+                z = zs[0] + t * (zs[1] - zs[0]) - INNER_MARGIN
+                hidden = int(0)
+                for n in range(NSEG):
+                    en = quad_y[p, c, n]
+                    if n != s and en[0] <= en[1] and pt[1] >= en[0] and pt[1] <= en[1]:
+                        if inside_quad(quads, p, c, n, pt) == 1:
+                            if axis_depth(quads, quad_z, p, c, n, pt) < z:
+                                hidden = 1
+                if hidden == 0:
+                    out = wp.vec2(1.0, appearance_score(float(image[c, v, u, 0]), float(image[c, v, u, 1]),
+                                                        float(image[c, v, u, 2]), m, tau))
+    return out
+
+
+@wp.kernel
+def appearance_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
+                       quad_z: wp.array3d(dtype=wp.vec2), image: wp.array4d(dtype=wp.uint8),
+                       models: wp.array(dtype=wp.vec4), along: int, tau: float, w3: float,
+                       cam_fit: wp.array2d(dtype=float)):
+    """A block per (particle, camera) (launch_tiled, dim [P, C]): its threads take the samples in
+    turn, a tile sum reduces them, and thread 0 folds f3^w3 into the camera's fitness (run after
+    rasterize_fitness; a stage that samples no cone leaves it as it is)."""
+    p, c, lane = wp.tid()
+    acc = wp.vec2(0.0, 0.0)
+    for i in range(lane, NSEG * along * 3, wp.block_dim()):
+        acc += model_sample(quads, quad_y, quad_z, image, models, p, c, i, along, tau)
+    total = wp.tile_sum(wp.tile(acc, preserve_type=True))
+    if lane == 0:
+        t = total[0]
+        if t[0] > 0.0:
+            cam_fit[p, c] = 1.0 - (1.0 - cam_fit[p, c]) * wp.pow(t[1] / t[0], w3)

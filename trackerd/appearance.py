@@ -1,0 +1,91 @@
+"""The appearance model: each cone's colour, learned from the frames once the pose is known.
+
+The silhouette and its outline hold a forearm in front of the torso, or turned about its upper arm,
+only weakly (docs/accuracy.md, Session 8); its colour against the shirt (skin, a sleeve of another
+colour) does. When the automatic start has found the pose, every cone is sampled at the points the
+fitness kernel scores (:func:`trackerd.fitness_ref.appearance_points`: a grid inside its projected
+trapezoid) in every camera; the samples another cone hides, or that fall outside the silhouette, are
+left out, and the median chromaticity (b, g, r / (b + g + r + 10): shading changes the brightness,
+not the hue) of the rest is the cone's colour. A cone with fewer than ``min_samples`` usable samples
+(hidden in every view, out of the image) gets no model and is not scored. The kernel
+(kernels/fitness.py appearance_fitness) then scores each particle's samples against these colours.
+
+Nothing is learned offline and no weights ship: the model is the person's own clothes, learned in
+the first frame of each track (and, with ``update`` > 0, followed slowly as the light changes).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .body import NSEG, SEGMENTS, BodyDims
+from .camera import Camera
+from .fitness_ref import (APPEAR_ACROSS, appearance_points, appearance_t, appearance_visible, chromaticity,
+                          project_trapezoids)
+
+
+@dataclass
+class AppearanceModel:
+    """Per cone (trackerd.body.SEGMENTS order): the colour (11, 3) chromaticity, whether it has one
+    (11,) bool, and how many samples it was learned from (11,)."""
+
+    colours: np.ndarray
+    enabled: np.ndarray
+    samples: np.ndarray
+
+    def describe(self) -> str:
+        on = [SEGMENTS[s] for s in range(NSEG) if self.enabled[s]]
+        return f"{len(on)} of {NSEG} cones ({', '.join(on) or 'none'})"
+
+
+def cone_samples(state, body: BodyDims, cameras: list[Camera], images, silhouettes, along: int,
+                 valid=None) -> list[list[np.ndarray]]:
+    """Per cone, the chromaticities of its visible samples that lie on the silhouette, over all
+    valid cameras (``images`` BGR uint8 at tracking resolution, None for a camera without one)."""
+    quads, oks, depth = project_trapezoids(np.asarray(state, np.float64)[None], body, cameras,
+                                           return_depth=True)
+    t = appearance_t(along)
+    out: list[list[np.ndarray]] = [[] for _ in range(NSEG)]
+    for c in range(len(cameras)):
+        if images[c] is None or (valid is not None and not valid[c]):
+            continue
+        chroma = chromaticity(images[c])
+        sil = silhouettes[c]
+        h, w = sil.shape
+        pts = appearance_points(quads[0, c], along)
+        for s in range(NSEG):
+            for k in range(along):
+                for j in range(len(APPEAR_ACROSS)):
+                    px = appearance_visible(quads[0, c], oks[0, c], depth[0, c], s, t[k], pts[s, k, j], w, h)
+                    if px is not None and sil[px[1], px[0]]:
+                        out[s].append(chroma[px[1], px[0]])
+    return out
+
+
+def learn(state, body: BodyDims, cameras: list[Camera], images, silhouettes, along: int = 4,
+          cones=SEGMENTS, min_samples: int = 8, valid=None) -> AppearanceModel:
+    """The cones' colours seen with the pose ``state`` (see the module docstring)."""
+    if along < 1:
+        raise ValueError(f"appearance samples along a cone must be >= 1 (got {along})")
+    samples = cone_samples(state, body, cameras, images, silhouettes, along, valid)
+    colours = np.zeros((NSEG, 3), np.float32)
+    counts = np.array([len(x) for x in samples])
+    wanted = np.array([SEGMENTS[s] in set(cones) for s in range(NSEG)])
+    for s in range(NSEG):
+        if counts[s]:
+            colours[s] = np.median(np.asarray(samples[s]), axis=0)
+    return AppearanceModel(colours=colours, enabled=wanted & (counts >= max(1, min_samples)), samples=counts)
+
+
+def follow(model: AppearanceModel, seen: AppearanceModel, rate: float) -> AppearanceModel:
+    """``model`` moved by ``rate`` towards the colours ``seen`` in a later frame (cones seen there
+    only; a cone first seen now gets its colour)."""
+    colours = model.colours.copy()
+    both = model.enabled & seen.enabled
+    colours[both] = (1.0 - rate) * model.colours[both] + rate * seen.colours[both]
+    new = seen.enabled & ~model.enabled
+    colours[new] = seen.colours[new]
+    return AppearanceModel(colours=colours, enabled=model.enabled | seen.enabled,
+                           samples=np.maximum(model.samples, seen.samples))
+
