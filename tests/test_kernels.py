@@ -173,16 +173,23 @@ def _arm_across_torso(body, elbow):
     return s
 
 
-def test_inner_edges_see_a_forearm_in_front_of_the_torso():
-    """The silhouette cannot tell where a forearm in front of the torso is; the inner edges can.
-    Observation: the silhouette of the true pose and a distance map of every cone's own outline (what
-    Canny finds on clothes of different colours)."""
+def _forearm_scene():
+    """One camera facing a forearm across the torso, the true elbow and a wrong one: (body, camera,
+    truth, wrong, quads, ok, depths of both poses, the true pose's silhouette)."""
     body = BodyDims()
     cam = Camera.looking_at("front", [3.5, 0.3, 1.2], [0.0, 0.0, 1.0], 160, 120, 50.0)
     truth = _arm_across_torso(body, 1.6)
     wrong = _arm_across_torso(body, 2.1)
     quads, ok, depth = ref.project_trapezoids(np.stack([truth, wrong]), body, [cam], return_depth=True)
     sil = ref.model_mask(quads[0, 0], ok[0, 0], cam.width, cam.height)[0].astype(np.uint8)
+    return body, cam, truth, wrong, quads, ok, depth, sil
+
+
+def test_inner_edges_see_a_forearm_in_front_of_the_torso():
+    """The silhouette cannot tell where a forearm in front of the torso is; the inner edges can.
+    Observation: the silhouette of the true pose and a distance map of every cone's own outline (what
+    Canny finds on clothes of different colours)."""
+    body, cam, truth, wrong, quads, ok, depth, sil = _forearm_scene()
     sil_w = ref.model_mask(quads[1, 0], ok[1, 0], cam.width, cam.height)[0].astype(np.uint8)
     assert int((sil != sil_w).sum()) <= 3         # the two poses have (almost) the same silhouette
     edges = np.zeros_like(sil)
@@ -253,24 +260,19 @@ def test_appearance_kernel_matches_reference(along, tau, w3, sampled):
             assert cf[p, c] == pytest.approx(1.0 - (1.0 - cf0[p, c]) * f3 ** w3, abs=2e-5), (p, c)
     f3s = np.array(f3s).reshape(len(states), 3)
     assert f3s[0].mean() > f3s[1:].mean() + 0.1           # the painted truth matches its colours best
+    assert len(np.unique(np.round(f3s, 4))) > 40          # real, varied scores (not a constant)
     # a stage that samples no cone leaves the fitness alone
     off = SwarmEngine(cams, body, len(states), 1, device=DEV, use_graph=False,
                       params=PSOParams(appearance=w3, appearance_cones=0))
     off.set_appearance(models, enabled)
     off.set_observations(sils, dists, np.ones(3), images)
     assert np.allclose(off.evaluate_states(states)[1], cf0, atol=1e-6)
-    assert len(np.unique(np.round(f3s, 4))) > 40          # real, varied scores (not a constant)
 
 
 def test_appearance_sees_a_forearm_the_silhouette_cannot():
     """A forearm in front of the torso, skin against a shirt: the silhouette and its outline can't tell
     where it is; the appearance term can, and without colour models it changes nothing."""
-    body = BodyDims()
-    cam = Camera.looking_at("front", [3.5, 0.3, 1.2], [0.0, 0.0, 1.0], 160, 120, 50.0)
-    truth = _arm_across_torso(body, 1.6)
-    wrong = _arm_across_torso(body, 2.1)
-    quads, ok, depth = ref.project_trapezoids(np.stack([truth, wrong]), body, [cam], return_depth=True)
-    sil = ref.model_mask(quads[0, 0], ok[0, 0], cam.width, cam.height)[0].astype(np.uint8)
+    body, cam, truth, wrong, quads, ok, depth, sil = _forearm_scene()
     edge = sil - cv2.erode(sil, np.ones((3, 3), np.uint8))
     dist = np.clip(cv2.distanceTransform((1 - edge).astype(np.uint8), cv2.DIST_L2, 3) / 15.0, 0, 1)
     shirt, skin, trousers = (40, 40, 190), (140, 170, 225), (60, 50, 40)

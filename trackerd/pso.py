@@ -93,7 +93,7 @@ class PSOParams:
     appearance_samples: int = 4
     appearance_tau: float = 0.08
     # per stage of the plan, the bit mask of the cones the appearance term samples there (None: all;
-    # trackerd.tracker.stage_cones); every cone with a colour model judges the samples it covers
+    # trackerd.tracker.stage_cones)
     appearance_stage_cones: list | None = None
     appearance_cones: int = ALL_CONES  # the cones sampled at all (bit s: SEGMENTS[s])
 
@@ -180,8 +180,8 @@ class SwarmEngine:
         self.h_valid = wp.zeros(C, dtype=wp.int32, device="cpu", pinned=pinned)
         self.pref = wp.zeros((C, H, W + 1), dtype=wp.int32, device=d)
         # the appearance term's colour images and cone models: row i for stage i of the plan, the
-        # last row (all cones) for evaluate_states; models[i, s][3] > 0: cone s is scored (none until
-        # set_appearance)
+        # last row (all sampled cones) for evaluate_states; models[i, s][3]: 0 no colour, 1 a colour,
+        # 2 a colour and sampled in that stage (none until set_appearance)
         self.use_appearance = p.appearance > 0
         ci = (C, H, W, 3) if self.use_appearance else (C, 1, 1, 3)
         self.image = wp.zeros(ci, dtype=wp.uint8, device=d)
@@ -358,10 +358,7 @@ class SwarmEngine:
             hi = self.h_image.numpy()
             for c in range(self.C):
                 im = None if images is None else images[c]
-                if im is None:
-                    hi[c] = 0
-                else:
-                    hi[c] = im
+                hi[c] = 0 if im is None else im
         v = np.ones(self.C, np.int32) if valid is None else np.asarray(valid, np.int32)
         self.h_valid.numpy()[:] = v
 

@@ -263,10 +263,6 @@ def schedule_stages(schedule, iterations: int):
     return [(n1, first), (iterations - n1, second)]
 
 
-LIMB_CONES = {"l_arm": ("l_upper_arm", "l_lower_arm"), "r_arm": ("r_upper_arm", "r_lower_arm"),
-              "l_leg": ("l_upper_leg", "l_lower_leg"), "r_leg": ("r_upper_leg", "r_lower_leg")}
-
-
 def stage_cones(stages) -> list[int] | None:
     """Per stage of a schedule (schedule_stages), the bit mask of the cones the appearance term
     samples there: every cone in a stage that searches an arm, none in the others. A held arm moves
