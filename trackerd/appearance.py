@@ -21,7 +21,7 @@ import numpy as np
 
 from .body import NSEG, SEGMENTS, BodyDims
 from .camera import Camera
-from .fitness_ref import (APPEAR_ACROSS, appearance_points, appearance_t, appearance_visible, chromaticity,
+from .fitness_ref import (APPEAR_ACROSS, appearance_points, appearance_visible, chromaticity, side_t,
                           project_trapezoids)
 
 
@@ -39,16 +39,17 @@ class AppearanceModel:
         return f"{len(on)} of {NSEG} cones ({', '.join(on) or 'none'})"
 
 
-def cone_samples(state, body: BodyDims, cameras: list[Camera], images, silhouettes, along: int,
-                 valid=None) -> list[list[np.ndarray]]:
+def cone_samples(state, body: BodyDims, cameras: list[Camera], images, silhouettes,
+                 along: int) -> list[list[np.ndarray]]:
     """Per cone, the chromaticities of its visible samples that lie on the silhouette, over all
-    valid cameras (``images`` BGR uint8 at tracking resolution, None for a camera without one)."""
+    cameras with an image (``images`` BGR uint8 at tracking resolution, None for a camera without
+    one or not valid in this frame)."""
     quads, oks, depth = project_trapezoids(np.asarray(state, np.float64)[None], body, cameras,
                                            return_depth=True)
-    t = appearance_t(along)
+    t = side_t(along)
     out: list[list[np.ndarray]] = [[] for _ in range(NSEG)]
     for c in range(len(cameras)):
-        if images[c] is None or (valid is not None and not valid[c]):
+        if images[c] is None:
             continue
         chroma = chromaticity(images[c])
         sil = silhouettes[c]
@@ -64,11 +65,11 @@ def cone_samples(state, body: BodyDims, cameras: list[Camera], images, silhouett
 
 
 def learn(state, body: BodyDims, cameras: list[Camera], images, silhouettes, along: int = 4,
-          cones=SEGMENTS, min_samples: int = 8, valid=None) -> AppearanceModel:
+          cones=SEGMENTS, min_samples: int = 8) -> AppearanceModel:
     """The cones' colours seen with the pose ``state`` (see the module docstring)."""
     if along < 1:
         raise ValueError(f"appearance samples along a cone must be >= 1 (got {along})")
-    samples = cone_samples(state, body, cameras, images, silhouettes, along, valid)
+    samples = cone_samples(state, body, cameras, images, silhouettes, along)
     colours = np.zeros((NSEG, 3), np.float32)
     counts = np.array([len(x) for x in samples])
     wanted = np.array([SEGMENTS[s] in set(cones) for s in range(NSEG)])

@@ -127,6 +127,23 @@ def _axis_depth(q: np.ndarray, z: np.ndarray, pt: np.ndarray) -> np.float32:
     return z[0] + t * (z[1] - z[0])
 
 
+def _cover(q: np.ndarray, ok, z: np.ndarray, s: int, pt: np.ndarray, zs) -> tuple[bool, bool]:
+    """(front, hidden) of cone s's point ``pt`` at axis depth ``zs``: it lies on another cone whose
+    axis is over INNER_MARGIN farther from the camera there; another cone whose axis is that much
+    nearer covers it."""
+    front = hidden = False
+    for j in range(q.shape[0]):
+        if j == s or not ok[j] or not (q[j, :, 1].min() <= pt[1] <= q[j, :, 1].max()):
+            continue
+        if _inside_quad(q[j], pt):
+            zj = _axis_depth(q[j], z[j], pt)
+            if zs < zj - INNER_MARGIN:
+                front = True
+            elif zj < zs - INNER_MARGIN:
+                hidden = True
+    return front, hidden
+
+
 def inner_edge_samples(quads, ok, depth, distance, samples: int, cone_mask: int = ALL_CONES):
     """(samples counted, distance sum) of the inner edges for one particle in one camera.
 
@@ -144,22 +161,12 @@ def inner_edge_samples(quads, ok, depth, distance, samples: int, cone_mask: int 
         for ia, ib in ((0, 3), (1, 2)):
             a, b = q[s, ia], q[s, ib]
             for k in range(samples):
-                t = INNER_T0 + (f32(1.0) - f32(2.0) * INNER_T0) * (f32(k) + f32(0.5)) / f32(samples)
+                t = side_t(samples)[k]
                 pt = a + t * (b - a)
                 u, v = int(np.floor(pt[0] + f32(0.5))), int(np.floor(pt[1] + f32(0.5)))
                 if not (0 <= u < w and 0 <= v < h):
                     continue
-                zs = z[s, 0] + t * (z[s, 1] - z[s, 0])
-                front = hidden = False
-                for j in range(q.shape[0]):
-                    if j == s or not ok[j] or not (q[j, :, 1].min() <= pt[1] <= q[j, :, 1].max()):
-                        continue
-                    if _inside_quad(q[j], pt):
-                        zj = _axis_depth(q[j], z[j], pt)
-                        if zs < zj - INNER_MARGIN:
-                            front = True
-                        elif zj < zs - INNER_MARGIN:
-                            hidden = True
+                front, hidden = _cover(q, ok, z, s, pt, z[s, 0] + t * (z[s, 1] - z[s, 0]))
                 if front and not hidden:
                     n += 1
                     dsum += float(distance[v, u])
@@ -234,16 +241,17 @@ def chromaticity(image) -> np.ndarray:
     return c / (c.sum(axis=-1, keepdims=True) + APPEAR_EPS)
 
 
-def appearance_t(along: int) -> np.ndarray:
-    """The axis parameters (along,) of the samples: t in [0.1, 0.9] from the A end to the B end."""
+def side_t(along: int) -> np.ndarray:
+    """The axis parameters (along,) of ``along`` samples along a cone (inner edges, appearance): t in
+    [0.1, 0.9] from the A end to the B end."""
     return INNER_T0 + (f32(1.0) - f32(2.0) * INNER_T0) * (np.arange(along, dtype=f32) + f32(0.5)) / f32(along)
 
 
 def appearance_points(quads, along: int):
     """Image points (11, along, 3, 2) of the appearance samples of every cone: at the axis
-    parameters :func:`appearance_t`, across at APPEAR_ACROSS half-widths (the + side is corners 0, 3)."""
+    parameters :func:`side_t`, across at APPEAR_ACROSS half-widths (the + side is corners 0, 3)."""
     q = np.asarray(quads, dtype=f32)
-    t = appearance_t(along)[None, :, None, None]
+    t = side_t(along)[None, :, None, None]
     plus = q[:, None, None, 0] + t * (q[:, None, None, 3] - q[:, None, None, 0])
     minus = q[:, None, None, 1] + t * (q[:, None, None, 2] - q[:, None, None, 1])
     w = np.asarray(APPEAR_ACROSS, dtype=f32)[None, None, :, None]
@@ -259,13 +267,7 @@ def appearance_visible(quads, ok, depth, s: int, t, pt, width: int, height: int)
     u, v = int(np.floor(pt[0] + f32(0.5))), int(np.floor(pt[1] + f32(0.5)))
     if not ok[s] or not (0 <= u < width and 0 <= v < height):
         return None
-    zs = z[s, 0] + t * (z[s, 1] - z[s, 0]) - INNER_MARGIN
-    for j in range(q.shape[0]):
-        if j == s or not ok[j] or not (q[j, :, 1].min() <= pt[1] <= q[j, :, 1].max()):
-            continue
-        if _inside_quad(q[j], pt) and _axis_depth(q[j], z[j], pt) < zs:
-            return None
-    return u, v
+    return None if _cover(q, ok, z, s, pt, z[s, 0] + t * (z[s, 1] - z[s, 0]))[1] else (u, v)
 
 
 def appearance_score(quads, ok, depth, chroma, models, along: int, tau: float, cone_mask: int = ALL_CONES):
@@ -275,7 +277,7 @@ def appearance_score(quads, ok, depth, chroma, models, along: int, tau: float, c
     the camera's :func:`chromaticity`, ``models`` (11, 3) the cones' colours."""
     h, w = chroma.shape[:2]
     pts = appearance_points(quads, along)
-    t = appearance_t(along)
+    t = side_t(along)
     cols = np.asarray(models, dtype=f32)
     total, n = 0.0, 0
     for s in range(pts.shape[0]):

@@ -180,8 +180,8 @@ class SwarmEngine:
         self.h_valid = wp.zeros(C, dtype=wp.int32, device="cpu", pinned=pinned)
         self.pref = wp.zeros((C, H, W + 1), dtype=wp.int32, device=d)
         # the appearance term's colour images and cone models: row i for stage i of the plan, the
-        # last row (all sampled cones) for evaluate_states; models[i, s][3]: 0 no colour, 1 a colour,
-        # 2 a colour and sampled in that stage (none until set_appearance)
+        # last row (all sampled cones) for evaluate_states; models[i, s][3] 1: cone s has a colour and
+        # is sampled in that stage (none until set_appearance)
         self.use_appearance = p.appearance > 0
         ci = (C, H, W, 3) if self.use_appearance else (C, 1, 1, 3)
         self.image = wp.zeros(ci, dtype=wp.uint8, device=d)
@@ -377,8 +377,7 @@ class SwarmEngine:
         (PSOParams.appearance_stage_cones and appearance_cones)."""
         m = np.zeros((len(self.stage_cones), NSEG, 4), np.float32)
         m[:, :, :3] = np.asarray(models, np.float32).reshape(NSEG, 3)
-        has = np.asarray(enabled, bool).reshape(NSEG)
-        m[:, :, 3] = has * (1.0 + self.stage_cones)   # 1: a colour, 2: a colour and sampled
+        m[:, :, 3] = np.asarray(enabled, bool).reshape(NSEG) & self.stage_cones
         wp.copy(self.models, wp.array(m, dtype=wp.vec4, device="cpu"), stream=self.stream)
 
     def set_body(self, body: BodyDims) -> None:

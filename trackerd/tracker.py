@@ -176,12 +176,11 @@ class TrackerConfig:
                 or not set(self.appearance_cones) <= set(SEGMENTS)):
             raise ConfigError(source, f"{prefix}.appearance_cones", f"a list of cones among {', '.join(SEGMENTS)}",
                               self.appearance_cones)
-        for n in ("appearance_tau", "appearance_update"):
+        for n, ok, expected in (("appearance_tau", lambda v: 0.0 < v <= 1.0, "a number in (0, 1]"),
+                                ("appearance_update", lambda v: 0.0 <= v <= 1.0, "a rate in [0, 1]")):
             v = getattr(self, n)
-            lo_ok = v > 0 if n == "appearance_tau" else v >= 0
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or not lo_ok or v > 1:
-                raise ConfigError(source, f"{prefix}.{n}",
-                                  "a number in (0, 1]" if n == "appearance_tau" else "a rate in [0, 1]", v)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok(v):
+                raise ConfigError(source, f"{prefix}.{n}", expected, v)
         c = self.coverage
         if isinstance(c, bool) or not isinstance(c, (int, float)) or not 0.0 <= c <= 1.0:
             raise ConfigError(source, f"{prefix}.coverage", "a share between 0 and 1", c)
@@ -201,11 +200,16 @@ class TrackerConfig:
     def edge_params(self) -> dict:
         """The edge term's PSOParams fields: inner-edge samples per side and the cone bit mask."""
         return {"inner_edges": int(self.inner_edges),
-                "inner_cones": sum(1 << SEGMENTS.index(n) for n in set(self.inner_cones))}
+                "inner_cones": cone_mask(self.inner_cones)}
 
     def sigma(self) -> np.ndarray:
         speeds = {**TrackerConfig().speed, **self.speed}
         return np.array([speeds[g] / self.fps for g in DOF_GROUPS])
+
+
+def cone_mask(names) -> int:
+    """The bit mask of the named cones (trackerd.body.SEGMENTS; bit s: SEGMENTS[s])."""
+    return sum(1 << SEGMENTS.index(n) for n in set(names))
 
 
 def group_mask(names) -> np.ndarray:
@@ -353,7 +357,7 @@ class Tracker:
                                 stages=stages, appearance=cfg.appearance,
                                 appearance_samples=cfg.appearance_samples, appearance_tau=cfg.appearance_tau,
                                 appearance_stage_cones=stage_cones(stages),
-                                appearance_cones=sum(1 << SEGMENTS.index(n) for n in set(cfg.appearance_cones)),
+                                appearance_cones=cone_mask(cfg.appearance_cones),
                                 **cfg.edge_params())
         self.engine = SwarmEngine(self.cameras, self.body, cfg.particles, cfg.iterations, self.params,
                                   device=device, seed=cfg.seed, use_graph=cfg.use_graph)

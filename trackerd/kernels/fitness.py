@@ -281,6 +281,34 @@ def axis_depth(quads: wp.array4d(dtype=wp.vec2), quad_z: wp.array3d(dtype=wp.vec
 
 
 @wp.func
+def side_t(k: int, n: int) -> float:
+    """Axis parameter of sample k of n along a cone: t in [INNER_T0, 1 - INNER_T0] from A to B."""
+    return INNER_T0 + (1.0 - 2.0 * INNER_T0) * (float(k) + 0.5) / float(n)
+
+
+@wp.func
+def cover(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2), quad_z: wp.array3d(dtype=wp.vec2),
+          p: int, c: int, s: int, t: float, pt: wp.vec2) -> wp.vec2i:
+    """(front, hidden) of the point ``pt`` of cone s at axis parameter t: it lies on another cone
+    whose axis is over INNER_MARGIN farther from the camera there; another cone whose axis is that
+    much nearer covers it. Numpy reference: trackerd.fitness_ref._cover."""
+    zs = quad_z[p, c, s]
+    z = zs[0] + t * (zs[1] - zs[0])
+    front = int(0)
+    hidden = int(0)
+    for j in range(NSEG):
+        ej = quad_y[p, c, j]
+        if j != s and ej[0] <= ej[1] and pt[1] >= ej[0] and pt[1] <= ej[1]:
+            if inside_quad(quads, p, c, j, pt) == 1:
+                zj = axis_depth(quads, quad_z, p, c, j, pt)
+                if z < zj - INNER_MARGIN:
+                    front = 1
+                elif zj < z - INNER_MARGIN:
+                    hidden = 1
+    return wp.vec2i(front, hidden)
+
+
+@wp.func
 def inner_sample(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
                  quad_z: wp.array3d(dtype=wp.vec2), dist: wp.array3d(dtype=float), p: int, c: int,
                  i: int, samples: int, cone_mask: int) -> wp.vec2:
@@ -296,7 +324,7 @@ def inner_sample(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.v
     out = wp.vec2(0.0, 0.0)
     ey = quad_y[p, c, s]
     if ((cone_mask >> s) & 1) != 0 and ey[0] <= ey[1]:
-        t = INNER_T0 + (1.0 - 2.0 * INNER_T0) * (float(k) + 0.5) / float(samples)
+        t = side_t(k, samples)
         a = quads[p, c, s, 0]
         b = quads[p, c, s, 3]
         if h == 1:
@@ -306,20 +334,8 @@ def inner_sample(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.v
         u = int(wp.floor(pt[0] + 0.5))
         v = int(wp.floor(pt[1] + 0.5))
         if u >= 0 and v >= 0 and u < dist.shape[2] and v < dist.shape[1]:
-            zs = quad_z[p, c, s]
-            z = zs[0] + t * (zs[1] - zs[0])
-            front = int(0)
-            hidden = int(0)
-            for j in range(NSEG):
-                ej = quad_y[p, c, j]
-                if j != s and ej[0] <= ej[1] and pt[1] >= ej[0] and pt[1] <= ej[1]:
-                    if inside_quad(quads, p, c, j, pt) == 1:
-                        zj = axis_depth(quads, quad_z, p, c, j, pt)
-                        if z < zj - INNER_MARGIN:
-                            front = 1
-                        elif zj < z - INNER_MARGIN:
-                            hidden = 1
-            if front == 1 and hidden == 0:
+            fh = cover(quads, quad_y, quad_z, p, c, s, t, pt)
+            if fh[0] == 1 and fh[1] == 0:
                 out = wp.vec2(1.0, dist[c, v, u])
     return out
 
@@ -402,7 +418,7 @@ def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype
             cam_iou[p, cj] = iou
 
 
-# Appearance term (optional, tracker.appearance > 0): each sampled cone (models[s][3] > 1) is
+# Appearance term (optional, tracker.appearance > 0): each sampled cone (models[s][3] > 0) is
 # sampled on a grid inside its trapezoid, ``along`` points on the axis parameter t in [0.1, 0.9]
 # times three across it. A sample the camera sees (in the image, no cone whose axis is over
 # INNER_MARGIN nearer covers it) scores exp(-|chromaticity - colour|^2 / tau^2) with the cone's
@@ -434,11 +450,11 @@ def model_sample(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.v
     j = i - s * per - k * 3
     out = wp.vec2(0.0, 0.0)
     m = models[s]
-    if m[3] > 1.5:
+    if m[3] > 0.0:
         out = wp.vec2(1.0, APPEAR_HIDDEN)
         ey = quad_y[p, c, s]
         if ey[0] <= ey[1]:
-            t = INNER_T0 + (1.0 - 2.0 * INNER_T0) * (float(k) + 0.5) / float(along)
+            t = side_t(k, along)
             w = 0.5 * float(j - 1)
             q0 = quads[p, c, s, 0]
             q1 = quads[p, c, s, 1]
@@ -450,16 +466,7 @@ def model_sample(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.v
             u = int(wp.floor(pt[0] + 0.5))
             v = int(wp.floor(pt[1] + 0.5))
             if u >= 0 and v >= 0 and u < image.shape[2] and v < image.shape[1]:
-                zs = quad_z[p, c, s]
-                z = zs[0] + t * (zs[1] - zs[0]) - INNER_MARGIN
-                hidden = int(0)
-                for n in range(NSEG):
-                    en = quad_y[p, c, n]
-                    if n != s and en[0] <= en[1] and pt[1] >= en[0] and pt[1] <= en[1]:
-                        if inside_quad(quads, p, c, n, pt) == 1:
-                            if axis_depth(quads, quad_z, p, c, n, pt) < z:
-                                hidden = 1
-                if hidden == 0:
+                if cover(quads, quad_y, quad_z, p, c, s, t, pt)[1] == 0:
                     out = wp.vec2(1.0, appearance_score(float(image[c, v, u, 0]), float(image[c, v, u, 1]),
                                                         float(image[c, v, u, 2]), m, tau))
     return out
