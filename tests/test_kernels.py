@@ -347,7 +347,7 @@ def test_update_swarm_matches_formula_and_limits():
     k, w, c1, c2 = 1, 0.7, 1.5, 1.5
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
     masks = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
-    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, masks, w, c1, c2, arr(vmax), arr(lo), arr(hi), arr(r), key,
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, masks, w, c1, c2, 0.0, arr(vmax), arr(lo), arr(hi), arr(r), key,
                                                    arr(pbest), xw, vw], device=DEV)
     r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
     r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
@@ -359,6 +359,103 @@ def test_update_swarm_matches_formula_and_limits():
     assert np.abs(xw.numpy() - xe).max() < 1e-5
     assert np.abs(vw.numpy() - ve).max() < 1e-5
     assert np.all(xw.numpy() >= lo) and np.all(xw.numpy() <= hi)
+
+
+def _coupled_update_reference(x, v, pbest, g, r1, r2, w, c1, c2, kc, vmax, lo, hi, mask):
+    """numpy: the PSO step in u = x + kc A x, A taking each pelvis DOF onto its spine DOF."""
+    pairs = [(6, 4), (7, 5), (8, 3)]
+    def to_u(a):
+        u = a.copy()
+        for d, q in pairs:
+            u[..., d] = a[..., d] + kc * mask[q] * mask[d] * a[..., q]
+        return u
+    xu, pu, gu = to_u(x), to_u(pbest), to_u(pbest[g])
+    ve = mask * np.clip(w * v + c1 * r1 * (pu - xu) + c2 * r2 * (gu - xu), -vmax, vmax)
+    un = xu + ve
+    xe = un.copy()
+    for d, q in pairs:
+        xe[:, d] = un[:, d] - kc * mask[q] * mask[d] * xe[:, q]
+    out = (xe < lo) | (xe > hi)
+    ve[out] = 0.0
+    return np.clip(xe, lo, hi), ve
+
+
+@pytest.mark.parametrize("stage_mask", ["all", "spine only"])
+def test_update_swarm_with_trunk_coupling_matches_reference(stage_mask):
+    rng = np.random.default_rng(16)
+    P, K = 60, 2
+    lo, hi = DOF_LOWER.astype(np.float32), DOF_UPPER.astype(np.float32)
+    x = np.clip(random_states(rng, P), lo, hi).astype(np.float32)
+    v = rng.normal(0, 0.2, (P, NDOF)).astype(np.float32)
+    pbest = np.clip(x + rng.normal(0, 0.3, x.shape), lo, hi).astype(np.float32)
+    r = rng.random((P, K * 2 * NDOF)).astype(np.float32)
+    vmax = np.full(NDOF, 0.3, np.float32)
+    mask = np.ones(NDOF, np.float32)
+    if stage_mask == "spine only":
+        mask[:6] = 0.0           # the pelvis held: the coupling changes nothing
+    g, k, w, c1, c2, kc = 9, 1, 0.5, 1.0, 2.0, 1.0
+    key = wp.array(np.array([(5 << 32) | g], dtype=np.uint64), dtype=wp.uint64, device=DEV)
+    arr = lambda a: wp.array(a, dtype=float, device=DEV)
+    xw, vw = arr(x), arr(v)
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), w, c1, c2, kc, arr(vmax), arr(lo),
+                                                   arr(hi), arr(r), key, arr(pbest), xw, vw], device=DEV)
+    r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
+    r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
+    xe, ve = _coupled_update_reference(x.astype(np.float64), v, pbest.astype(np.float64), g, r1, r2, w, c1, c2,
+                                       kc, vmax, lo, hi, mask)
+    assert np.abs(xw.numpy() - xe).max() < 1e-5
+    assert np.abs(vw.numpy() - ve).max() < 1e-5
+    if stage_mask == "spine only":
+        xu, vu = _coupled_update_reference(x.astype(np.float64), v, pbest.astype(np.float64), g, r1, r2, w, c1,
+                                           c2, 0.0, vmax, lo, hi, mask)
+        assert np.abs(xe - xu).max() < 1e-6
+    else:
+        # coupled: pure pelvis steps (pbest and gbest differing from x in the pelvis only) leave the
+        # torso's orientation (spine + pelvis) unchanged where no limit is hit
+        # every particle at one pose, its bests that pose with the pelvis turned and tilted
+        x2 = np.tile(np.clip(neutral_pose(BodyDims()), lo, hi), (P, 1)).astype(np.float32)
+        pb2 = x2.copy()
+        pb2[:, 3:6] += np.array([0.2, 0.1, -0.1], np.float32)
+        pb2[:, 6:9] -= pb2[:, [4, 5, 3]] - x2[:, [4, 5, 3]]
+        x = x2
+        xw2, vw2 = arr(x2), arr(np.zeros_like(v))
+        wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), w, c1, c2, kc, arr(vmax), arr(lo),
+                                                       arr(hi), arr(r), key, arr(pb2), xw2, vw2], device=DEV)
+        xn = xw2.numpy()
+        inside = np.all((xn[:, 3:9] > lo[3:9] + 1e-4) & (xn[:, 3:9] < hi[3:9] - 1e-4), axis=1)
+        head = lambda a: a[:, 6:9] + a[:, [4, 5, 3]]
+        assert inside.sum() > P // 3
+        assert np.abs(head(xn)[inside] - head(x)[inside]).max() < 1e-5
+        assert np.abs(xn[inside, 3:6] - x[inside, 3:6]).max() > 1e-3
+
+
+def test_rediversify_with_trunk_coupling_draws_the_torso_with_the_spine_spread():
+    P = 4000
+    rng_state = wp.zeros(P, dtype=wp.uint32, device=DEV)
+    wp.launch(kswarm.seed_rng, dim=P, inputs=[11, rng_state], device=DEV)
+    center = neutral_pose(BodyDims()).astype(np.float32)
+    sigma = np.full(NDOF, 0.02, np.float32)
+    sigma[3:6] = 0.05          # the pelvis spread larger than the spine's
+    arr = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device=DEV)
+    ones = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
+    draws = {}
+    for kc in (0.0, 1.0):
+        wp.launch(kswarm.seed_rng, dim=P, inputs=[11, rng_state], device=DEV)
+        x = wp.zeros((P, NDOF), dtype=float, device=DEV)
+        v = wp.zeros((P, NDOF), dtype=float, device=DEV)
+        pf = wp.zeros(P, dtype=float, device=DEV)
+        wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
+                                                      arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, kc,
+                                                      ones, rng_state, x, v, pf], device=DEV)
+        draws[kc] = x.numpy().copy()
+    a, b = draws[0.0], draws[1.0]
+    assert np.array_equal(b[0], center)
+    others = [d for d in range(NDOF) if d not in (6, 7, 8)]
+    assert np.array_equal(a[:, others], b[:, others])     # the same draw; only the spine moves
+    head = b[1:, 6:9] + b[1:, [4, 5, 3]] - (center[6:9] + center[[4, 5, 3]])
+    assert np.all(np.abs(head.std(axis=0) / 0.02 - 1) < 0.1)   # the torso: the spine's spread
+    head0 = a[1:, 6:9] + a[1:, [4, 5, 3]] - (center[6:9] + center[[4, 5, 3]])
+    assert np.all(head0.std(axis=0) > 0.05)                     # uncoupled: spine and pelvis add up
 
 
 def test_rediversify_statistics():
@@ -373,7 +470,7 @@ def test_rediversify_statistics():
     pf = wp.zeros(P, dtype=float, device=DEV)
     ones = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, ones, rng_state,
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, ones, rng_state,
                                                   x, v, pf], device=DEV)
     xs = x.numpy().copy()   # on the CPU device .numpy() is a view
     assert np.array_equal(xs[0], center)                  # the previous best survives
@@ -385,7 +482,7 @@ def test_rediversify_statistics():
     assert np.all(pf.numpy() > 1e29)
     # a second draw is different (the state advanced)
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, ones, rng_state,
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, ones, rng_state,
                                                   x, v, pf], device=DEV)
     assert not np.allclose(x.numpy()[1:], xs[1:])
 
