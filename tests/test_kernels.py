@@ -347,7 +347,7 @@ def test_update_swarm_matches_formula_and_limits():
     k, w, c1, c2 = 1, 0.7, 1.5, 1.5
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
     masks = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
-    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, masks, w, c1, c2, 0.0, arr(vmax), arr(lo), arr(hi), arr(r), key,
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, masks, w, c1, c2, 0.0, 0.0, arr(vmax), arr(lo), arr(hi), arr(r), key,
                                                    arr(pbest), xw, vw], device=DEV)
     r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
     r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
@@ -361,20 +361,29 @@ def test_update_swarm_matches_formula_and_limits():
     assert np.all(xw.numpy() >= lo) and np.all(xw.numpy() <= hi)
 
 
+def _coupled_pairs(kc):
+    """(DOF, pelvis DOF, coefficient) of the couplings: the spine (kc[0]) and the hips (kc[1], with
+    the sign of the thigh's rotation about the pelvis DOF's axis)."""
+    pairs = [(6, 4, kc[0]), (7, 5, kc[0]), (8, 3, kc[0])]
+    for side, d0 in ((1.0, 18), (-1.0, 22)):
+        pairs += [(d0, 4, -kc[1]), (d0 + 1, 5, side * kc[1]), (d0 + 2, 3, side * kc[1])]
+    return pairs
+
+
 def _coupled_update_reference(x, v, pbest, g, r1, r2, w, c1, c2, kc, vmax, lo, hi, mask):
-    """numpy: the PSO step in u = x + kc A x, A taking each pelvis DOF onto its spine DOF."""
-    pairs = [(6, 4), (7, 5), (8, 3)]
+    """numpy: the PSO step in u = x + A x, A taking each pelvis DOF onto the DOFs coupled to it."""
+    pairs = _coupled_pairs(kc)
     def to_u(a):
         u = a.copy()
-        for d, q in pairs:
-            u[..., d] = a[..., d] + kc * mask[q] * mask[d] * a[..., q]
+        for d, q, c in pairs:
+            u[..., d] = a[..., d] + c * mask[q] * mask[d] * a[..., q]
         return u
     xu, pu, gu = to_u(x), to_u(pbest), to_u(pbest[g])
     ve = mask * np.clip(w * v + c1 * r1 * (pu - xu) + c2 * r2 * (gu - xu), -vmax, vmax)
     un = xu + ve
     xe = un.copy()
-    for d, q in pairs:
-        xe[:, d] = un[:, d] - kc * mask[q] * mask[d] * xe[:, q]
+    for d, q, c in pairs:
+        xe[:, d] = un[:, d] - c * mask[q] * mask[d] * xe[:, q]
     out = (xe < lo) | (xe > hi)
     ve[out] = 0.0
     return np.clip(xe, lo, hi), ve
@@ -393,11 +402,11 @@ def test_update_swarm_with_trunk_coupling_matches_reference(stage_mask):
     mask = np.ones(NDOF, np.float32)
     if stage_mask == "spine only":
         mask[:6] = 0.0           # the pelvis held: the coupling changes nothing
-    g, k, w, c1, c2, kc = 9, 1, 0.5, 1.0, 2.0, 1.0
+    g, k, w, c1, c2, kc = 9, 1, 0.5, 1.0, 2.0, (1.0, 0.7)
     key = wp.array(np.array([(5 << 32) | g], dtype=np.uint64), dtype=wp.uint64, device=DEV)
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
     xw, vw = arr(x), arr(v)
-    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), w, c1, c2, kc, arr(vmax), arr(lo),
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), w, c1, c2, *kc, arr(vmax), arr(lo),
                                                    arr(hi), arr(r), key, arr(pbest), xw, vw], device=DEV)
     r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
     r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
@@ -407,55 +416,63 @@ def test_update_swarm_with_trunk_coupling_matches_reference(stage_mask):
     assert np.abs(vw.numpy() - ve).max() < 1e-5
     if stage_mask == "spine only":
         xu, vu = _coupled_update_reference(x.astype(np.float64), v, pbest.astype(np.float64), g, r1, r2, w, c1,
-                                           c2, 0.0, vmax, lo, hi, mask)
+                                           c2, (0.0, 0.0), vmax, lo, hi, mask)
         assert np.abs(xe - xu).max() < 1e-6
     else:
-        # coupled: pure pelvis steps (pbest and gbest differing from x in the pelvis only) leave the
-        # torso's orientation (spine + pelvis) unchanged where no limit is hit
-        # every particle at one pose, its bests that pose with the pelvis turned and tilted
+        # coupled: pure pelvis steps (the bests differ from x in the pelvis and, to first order, in
+        # nothing else) leave the torso's and the thighs' orientations (the u of the coupled DOFs)
+        # unchanged where no limit is hit. Every particle at one pose, its bests that pose with the
+        # pelvis turned and tilted and the spine and hips compensated
+        full = (1.0, 1.0)
         x2 = np.tile(np.clip(neutral_pose(BodyDims()), lo, hi), (P, 1)).astype(np.float32)
+        x2[:, [18, 22]] = 0.3     # hips flexed a little, off their limits
         pb2 = x2.copy()
         pb2[:, 3:6] += np.array([0.2, 0.1, -0.1], np.float32)
-        pb2[:, 6:9] -= pb2[:, [4, 5, 3]] - x2[:, [4, 5, 3]]
-        x = x2
+        for d, q, c in _coupled_pairs(full):
+            pb2[:, d] -= c * (pb2[:, q] - x2[:, q])
         xw2, vw2 = arr(x2), arr(np.zeros_like(v))
-        wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), w, c1, c2, kc, arr(vmax), arr(lo),
-                                                       arr(hi), arr(r), key, arr(pb2), xw2, vw2], device=DEV)
+        wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), w, c1, c2, *full, arr(vmax),
+                                                       arr(lo), arr(hi), arr(r), key, arr(pb2), xw2, vw2], device=DEV)
         xn = xw2.numpy()
-        inside = np.all((xn[:, 3:9] > lo[3:9] + 1e-4) & (xn[:, 3:9] < hi[3:9] - 1e-4), axis=1)
-        head = lambda a: a[:, 6:9] + a[:, [4, 5, 3]]
+        moved = [3, 4, 5] + [d for d, _, _ in _coupled_pairs(full)]
+        inside = np.all((xn[:, moved] > lo[moved] + 1e-4) & (xn[:, moved] < hi[moved] - 1e-4), axis=1)
         assert inside.sum() > P // 3
-        assert np.abs(head(xn)[inside] - head(x)[inside]).max() < 1e-5
-        assert np.abs(xn[inside, 3:6] - x[inside, 3:6]).max() > 1e-3
+        for d, q, c in _coupled_pairs(full):
+            assert np.abs((xn[inside, d] + c * xn[inside, q]) - (x2[inside, d] + c * x2[inside, q])).max() < 1e-5
+        assert np.abs(xn[inside, 3:6] - x2[inside, 3:6]).max() > 1e-3
 
 
-def test_rediversify_with_trunk_coupling_draws_the_torso_with_the_spine_spread():
+def test_rediversify_with_pelvis_coupling_draws_torso_and_thighs_with_their_own_spread():
     P = 4000
     rng_state = wp.zeros(P, dtype=wp.uint32, device=DEV)
-    wp.launch(kswarm.seed_rng, dim=P, inputs=[11, rng_state], device=DEV)
     center = neutral_pose(BodyDims()).astype(np.float32)
+    center[[18, 22]] = 0.5     # hips flexed, away from their limits
     sigma = np.full(NDOF, 0.02, np.float32)
-    sigma[3:6] = 0.05          # the pelvis spread larger than the spine's
+    sigma[3:6] = 0.05          # the pelvis spread larger than the others'
     arr = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device=DEV)
     ones = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
     draws = {}
-    for kc in (0.0, 1.0):
+    for kc in ((0.0, 0.0), (1.0, 1.0)):
         wp.launch(kswarm.seed_rng, dim=P, inputs=[11, rng_state], device=DEV)
         x = wp.zeros((P, NDOF), dtype=float, device=DEV)
         v = wp.zeros((P, NDOF), dtype=float, device=DEV)
         pf = wp.zeros(P, dtype=float, device=DEV)
         wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                      arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, kc,
+                                                      arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, *kc,
                                                       ones, rng_state, x, v, pf], device=DEV)
         draws[kc] = x.numpy().copy()
-    a, b = draws[0.0], draws[1.0]
+    a, b = draws[(0.0, 0.0)], draws[(1.0, 1.0)]
     assert np.array_equal(b[0], center)
-    others = [d for d in range(NDOF) if d not in (6, 7, 8)]
-    assert np.array_equal(a[:, others], b[:, others])     # the same draw; only the spine moves
-    head = b[1:, 6:9] + b[1:, [4, 5, 3]] - (center[6:9] + center[[4, 5, 3]])
-    assert np.all(np.abs(head.std(axis=0) / 0.02 - 1) < 0.1)   # the torso: the spine's spread
-    head0 = a[1:, 6:9] + a[1:, [4, 5, 3]] - (center[6:9] + center[[4, 5, 3]])
-    assert np.all(head0.std(axis=0) > 0.05)                     # uncoupled: spine and pelvis add up
+    pairs = _coupled_pairs((1.0, 1.0))
+    coupled = [d for d, _, _ in pairs]
+    others = [d for d in range(NDOF) if d not in coupled]
+    assert np.array_equal(a[:, others], b[:, others])     # the same draw; only the coupled DOFs move
+    # free of the limits: abduction and twist of the hips are drawn around 0 within wide limits
+    for d, q, c in pairs:
+        own = b[1:, d] + c * b[1:, q] - (center[d] + c * center[q])
+        assert abs(own.std() / 0.02 - 1) < 0.1, (d, own.std())       # u: its own spread
+        raw = a[1:, d] + c * a[1:, q] - (center[d] + c * center[q])
+        assert raw.std() > 0.05                                      # uncoupled: the spreads add up
 
 
 def test_rediversify_statistics():
@@ -470,7 +487,7 @@ def test_rediversify_statistics():
     pf = wp.zeros(P, dtype=float, device=DEV)
     ones = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, ones, rng_state,
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, ones, rng_state,
                                                   x, v, pf], device=DEV)
     xs = x.numpy().copy()   # on the CPU device .numpy() is a view
     assert np.array_equal(xs[0], center)                  # the previous best survives
@@ -482,7 +499,7 @@ def test_rediversify_statistics():
     assert np.all(pf.numpy() > 1e29)
     # a second draw is different (the state advanced)
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, ones, rng_state,
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, ones, rng_state,
                                                   x, v, pf], device=DEV)
     assert not np.allclose(x.numpy()[1:], xs[1:])
 

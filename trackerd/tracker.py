@@ -70,10 +70,12 @@ class TrackerConfig:
                                      # "hierarchical": trunk and legs first, then arms (each stage
                                      # re-diversified); or a list of [iterations, [groups]] stages
                                      # (schedule_stages)
-    # trunk coupling (kernels/swarm.py couple_spine): where a stage searches the pelvis's orientation
-    # and the spine, the swarm moves the spine as spine + k x pelvis, so that turning or tilting the
-    # pelvis alone leaves the torso where it was (0: the DOFs as they are; docs/accuracy.md, Session 10)
+    # pelvis couplings (kernels/swarm.py coupling_of): where a stage searches the pelvis's orientation
+    # and the spine (the hips), the swarm moves the torso's (the thighs') own orientation in place of
+    # the spine's (the hips') angles, so that turning or tilting the pelvis alone leaves the torso (the
+    # thighs) where they were (0: the DOFs as they are; docs/accuracy.md, Session 10)
     trunk_coupling: float = 0.0
+    hip_coupling: float = 0.0
     wide_every: int = 4              # every n-th particle searches wide_scale x further (recovers lost limbs)
     wide_scale: float = 3.0
     # limb resets (kernels/swarm.py reset_limbs): every n-th particle re-samples one limb, the four
@@ -182,7 +184,8 @@ class TrackerConfig:
                               self.appearance_cones)
         for n, ok, expected in (("appearance_tau", lambda v: 0.0 < v <= 1.0, "a number in (0, 1]"),
                                 ("appearance_update", lambda v: 0.0 <= v <= 1.0, "a rate in [0, 1]"),
-                                ("trunk_coupling", lambda v: 0.0 <= v <= 1.0, "a number in [0, 1]")):
+                                ("trunk_coupling", lambda v: 0.0 <= v <= 1.0, "a number in [0, 1]"),
+                                ("hip_coupling", lambda v: 0.0 <= v <= 1.0, "a number in [0, 1]")):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok(v):
                 raise ConfigError(source, f"{prefix}.{n}", expected, v)
@@ -354,6 +357,7 @@ class Tracker:
         self.params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, coverage=cfg.coverage, sigma=sigma,
                                 sigma_v=cfg.velocity_init * sigma, vmax=cfg.velocity_clamp * sigma, motion=motion,
                                 wide_every=cfg.wide_every, wide_scale=cfg.wide_scale, coupling=cfg.trunk_coupling,
+                                hip_coupling=cfg.hip_coupling,
                                 rest=neutral_pose(self.body), reset_every=cfg.limb_reset_every,
                                 reset_scale=cfg.limb_reset_scale, reset_uniform=cfg.limb_reset_uniform,
                                 reset_fraction=cfg.limb_reset_fraction,

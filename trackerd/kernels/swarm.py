@@ -11,11 +11,12 @@ import warp as wp
 from .common import LIMB_ABD, LIMB_BEND, LIMB_DOF0, LIMB_DOFS, LIMB_TWIST, NDOF
 
 KEY_NONE = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
-# trunk coupling: the spine DOFs torso_flex, torso_lateral, torso_twist (6, 7, 8) turn about nearly
-# the same axes as the pelvis's root_pitch, root_roll, root_yaw (4, 5, 3). With coupling k the swarm
-# moves and samples u = spine + k * pelvis in place of the spine DOF, so a step of the pelvis alone
-# leaves the torso where it was (docs/accuracy.md, Session 10)
-SPINE_DOF0 = wp.constant(6)
+# pelvis coupling: the spine DOFs torso_flex, torso_lateral, torso_twist (6, 7, 8) turn about nearly
+# the same axes as the pelvis's root_pitch, root_roll, root_yaw (4, 5, 3), and so do the hips' flexion,
+# abduction and twist (18-20, 22-24; the thigh's rotation is Ry(-flex) Rx(side abd) Rz(side twist) in
+# the pelvis frame). With couplings k the swarm samples and moves u = x + k s pelvis in place of such a
+# DOF x (s its sign, below), so that a step of the pelvis alone leaves the torso (trunk coupling) and
+# the thighs (hip coupling) where they were, to first order (docs/accuracy.md, Session 10)
 FIT_SCALE = wp.constant(1.0e6)
 FIT_MAX = wp.constant(4000.0)
 
@@ -37,29 +38,48 @@ def spread_scale(p: int, wide_every: int, wide_scale: float) -> float:
 
 
 @wp.func
-def coupled_parent(d: int) -> int:
-    """The pelvis DOF that spine DOF d is coupled to (trunk coupling), or -1."""
+def coupling_of(d: int, trunk: float, hip: float) -> wp.vec2:
+    """(pelvis DOF q, coefficient k s) of DOF d's coupling, or (-1, 0) where d is not coupled."""
     q = int(-1)
-    if d == 6:
-        q = 4
-    if d == 7:
-        q = 5
-    if d == 8:
+    c = float(0.0)
+    if d >= 6 and d <= 8:          # spine: u = spine + k pelvis
+        c = trunk
         q = 3
-    return q
+        if d == 6:
+            q = 4
+        if d == 7:
+            q = 5
+    if (d >= 18 and d <= 20) or (d >= 22 and d <= 24):
+        side = float(1.0)
+        j = d - 18
+        if d >= 22:
+            side = -1.0
+            j = d - 22
+        if j == 0:                 # thigh pitch = pitch - flex: u = flex - k pitch
+            q = 4
+            c = -hip
+        if j == 1:                 # thigh roll = roll + side abd: u = abd + k side roll
+            q = 5
+            c = side * hip
+        if j == 2:                 # thigh yaw = yaw + side twist: u = twist + k side yaw
+            q = 3
+            c = side * hip
+    return wp.vec2(float(q), c)
 
 
 @wp.func
-def couple_spine(p: int, coupling: float, masks: wp.array2d(dtype=float), stage: int, centre_q: wp.vec3,
-                 lo: wp.array(dtype=float), hi: wp.array(dtype=float), x: wp.array2d(dtype=float)):
-    """After a draw around a centre (its pelvis DOFs centre_q: yaw, pitch, roll): each spine DOF
-    whose pelvis DOF is drawn too takes away k times the pelvis DOF's offset (trunk coupling k), so
-    the torso's own orientation is drawn with the spine's spread."""
-    for i in range(3):
-        d = SPINE_DOF0 + i
-        q = coupled_parent(d)
-        k = coupling * masks[stage, q] * masks[stage, d]
-        x[p, d] = wp.clamp(x[p, d] - k * (x[p, q] - centre_q[q - 3]), lo[d], hi[d])
+def couple_to_pelvis(p: int, trunk: float, hip: float, masks: wp.array2d(dtype=float), stage: int,
+                     centre_q: wp.vec3, lo: wp.array(dtype=float), hi: wp.array(dtype=float),
+                     x: wp.array2d(dtype=float)):
+    """After a draw around a centre (its pelvis DOFs centre_q: yaw, pitch, roll): each coupled DOF
+    whose pelvis DOF is drawn too takes away k s times the pelvis DOF's offset, so the torso and the
+    thighs are drawn with their own spread (coupling_of)."""
+    for d in range(6, NDOF):
+        qc = coupling_of(d, trunk, hip)
+        q = int(qc[0])
+        if q >= 0:
+            k = qc[1] * masks[stage, q] * masks[stage, d]
+            x[p, d] = wp.clamp(x[p, d] - k * (x[p, q] - centre_q[q - 3]), lo[d], hi[d])
 
 
 @wp.func
@@ -83,14 +103,15 @@ def sample_dof(p: int, c: float, m: float, scale: float, sd: float, sd_v: float,
 def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype=float),
                 motion: wp.array(dtype=float), sigma: wp.array(dtype=float),
                 sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
-                wide_every: int, wide_scale: float, coupling: float, masks: wp.array2d(dtype=float),
+                wide_every: int, wide_scale: float, coupling: float, hip_coupling: float,
+                masks: wp.array2d(dtype=float),
                 rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float), v: wp.array2d(dtype=float),
                 pbest_f: wp.array(dtype=float)):
     """x ~ N(c, diag(sigma^2)) around the motion-predicted last best c; particle 0 keeps c exactly.
     Every ``wide_every``-th particle samples with ``wide_scale`` times the spread, so a limb the
     track has lost can be found again (0 disables). Only the DOFs of the first stage's mask
     (``masks[0]``) are sampled; the others stay at c. With trunk coupling the spine is drawn relative
-    to the pelvis's draw (couple_spine)."""
+    to the pelvis's draw (couple_to_pelvis)."""
     p = wp.tid()
     state = rng[p]
     scale = spread_scale(p, wide_every, wide_scale)
@@ -102,11 +123,11 @@ def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype
         xv = sample_dof(p, c, masks[0, d], scale, sigma[d], sigma_v[d], nx, nv, lo[d], hi[d])
         x[p, d] = xv[0]
         v[p, d] = xv[1]
-    if coupling != 0.0:
+    if coupling != 0.0 or hip_coupling != 0.0:
         cq = wp.vec3(predicted(3, center_prev, center_prev2, motion, lo, hi),
                      predicted(4, center_prev, center_prev2, motion, lo, hi),
                      predicted(5, center_prev, center_prev2, motion, lo, hi))
-        couple_spine(p, coupling, masks, 0, cq, lo, hi, x)
+        couple_to_pelvis(p, coupling, hip_coupling, masks, 0, cq, lo, hi, x)
     rng[p] = state
     pbest_f[p] = 1.0e30
 
@@ -114,7 +135,8 @@ def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype
 @wp.kernel
 def restage(stage: int, masks: wp.array2d(dtype=float), sigma: wp.array(dtype=float),
             sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
-            wide_every: int, wide_scale: float, coupling: float, best_key: wp.array(dtype=wp.uint64),
+            wide_every: int, wide_scale: float, coupling: float, hip_coupling: float,
+            best_key: wp.array(dtype=wp.uint64),
             pbest: wp.array2d(dtype=float), rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float),
             v: wp.array2d(dtype=float), pbest_f: wp.array(dtype=float)):
     """Start a stage of a hierarchical schedule: the swarm re-diversifies around the global best on
@@ -129,8 +151,9 @@ def restage(stage: int, masks: wp.array2d(dtype=float), sigma: wp.array(dtype=fl
         xv = sample_dof(p, pbest[g, d], masks[stage, d], scale, sigma[d], sigma_v[d], nx, nv, lo[d], hi[d])
         x[p, d] = xv[0]
         v[p, d] = xv[1]
-    if coupling != 0.0:
-        couple_spine(p, coupling, masks, stage, wp.vec3(pbest[g, 3], pbest[g, 4], pbest[g, 5]), lo, hi, x)
+    if coupling != 0.0 or hip_coupling != 0.0:
+        couple_to_pelvis(p, coupling, hip_coupling, masks, stage, wp.vec3(pbest[g, 3], pbest[g, 4], pbest[g, 5]),
+                         lo, hi, x)
     rng[p] = state
     pbest_f[p] = 1.0e30
 
@@ -211,14 +234,14 @@ def record_history(best_key: wp.array(dtype=wp.uint64), pbest_f: wp.array(dtype=
 
 @wp.kernel
 def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), w: float, c1: float, c2: float,
-                 coupling: float, vmax: wp.array(dtype=float),
+                 coupling: float, hip_coupling: float, vmax: wp.array(dtype=float),
                  lo: wp.array(dtype=float), hi: wp.array(dtype=float), r: wp.array2d(dtype=float),
                  best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=float),
                  x: wp.array2d(dtype=float), v: wp.array2d(dtype=float)):
     """v <- w v + c1 r1 (pbest - x) + c2 r2 (gbest - x), clamped per DOF; x <- x + v within limits.
-    DOFs outside the stage's mask keep their values. With trunk coupling k, a spine DOF coupled to a
-    pelvis DOF that moves in this stage moves as u = spine + k pelvis: its velocity is u's, and its
-    new value is u's new value less k times the pelvis's new value."""
+    DOFs outside the stage's mask keep their values. A DOF coupled to a pelvis DOF that moves in this
+    stage (coupling_of) moves as u = x + k s pelvis: its velocity is u's, and its new value is u's
+    new value less k s times the pelvis's new value."""
     p = wp.tid()
     g = best_index(best_key)
     base = k * 2 * NDOF
@@ -228,9 +251,10 @@ def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), w: float, c
         dp = pbest[p, d] - xd
         dg = pbest[g, d] - xd
         kc = float(0.0)
-        q = coupled_parent(d)
+        qc = coupling_of(d, coupling, hip_coupling)
+        q = int(qc[0])
         if q >= 0:
-            kc = coupling * masks[stage, q] * masks[stage, d]
+            kc = qc[1] * masks[stage, q] * masks[stage, d]
             dp = dp + kc * (pbest[p, q] - xq[q - 3])
             dg = dg + kc * (pbest[g, q] - xq[q - 3])
         vd = w * v[p, d] + c1 * r[p, base + d] * dp + c2 * r[p, base + NDOF + d] * dg
