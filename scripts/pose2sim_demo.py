@@ -46,6 +46,7 @@ from trackerd.processing import (ProcessingConfig, StaticPlate, build_observatio
                                  resize_to_tracking)
 from trackerd.realscene import CaptureVolume, MaskedBackground, RealScenePlate, TrainedAdaptive
 from trackerd.recording import Recording, write_manifest
+from trackerd.commands import json_option
 from trackerd.tracker import Tracker, TrackerConfig
 from trackerd.viewer import RerunViewer, cone_outlines, fitness_color
 
@@ -231,7 +232,9 @@ def track(rec: Recording, method: str, out: Path, frames: list[np.ndarray], full
     t0 = time.perf_counter()
     models, plates = make_models(method, frames, stills, rois)
     t_model = time.perf_counter() - t0
-    cfg = TrackerConfig(particles=args.particles, iterations=args.iterations, seed=args.seed, fps=FPS)
+    extra = json_option(args.tracker, "--tracker", "TrackerConfig fields")
+    cfg = TrackerConfig.from_dict({"particles": args.particles, "iterations": args.iterations, "seed": args.seed,
+                                   "fps": FPS, **extra}, source="--tracker")
     tracker = Tracker(cams, "auto", cfg, device=args.device)
     viewer = None
     n = min(frames[0].shape[0], args.frames)
@@ -372,6 +375,8 @@ def main(argv=None) -> int:
     ap.add_argument("--components", type=int, default=3, help="largest silhouette components kept")
     ap.add_argument("--pictures", default="0,33,66,99", help="frames shown in the pictures")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--tracker", default=None, help="JSON object of extra TrackerConfig fields, e.g. "
+                    "'{\"appearance\": 0.3, \"trunk_coupling\": 1.0}'")
     ap.add_argument("--no-rrd", action="store_true", help="do not write track.rrd")
     ap.add_argument("--verbose", "-v", action="store_true")
     args = ap.parse_args(argv)
