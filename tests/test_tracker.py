@@ -121,7 +121,7 @@ def test_custom_schedule_stages_and_their_validation():
         with pytest.raises(ConfigError, match=f"tracker.{key}.*a number in \\[0, 1\\]"):
             TrackerConfig.from_dict({key: 1.5}, source="x.yaml")
     p = Tracker(rig(), "medium", TrackerConfig(**{**FAST, "trunk_coupling": 1.0, "hip_coupling": 0.5})).params
-    assert (p.coupling, p.hip_coupling) == (1.0, 0.5)
+    assert (p.trunk_coupling, p.hip_coupling) == (1.0, 0.5)
 
 
 def test_reset_limbs_resamples_one_limb_per_chosen_particle_around_the_rest_pose():

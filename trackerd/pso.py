@@ -70,9 +70,10 @@ class PSOParams:
     min_depth: float = 0.05    # corners closer than this to the camera plane (m) invalidate a cone
     wide_every: int = 0        # every n-th particle re-diversifies with wide_scale x sigma (0: none)
     wide_scale: float = 3.0
-    coupling: float = 0.0      # pelvis couplings (kernels/swarm.py coupling_of): the spine (coupling) and
-    hip_coupling: float = 0.0  # the hips (hip_coupling) move relative to the pelvis's orientation where
-                               # both are searched (0: the DOFs as they are)
+    # pelvis couplings (kernels/swarm.py coupling_of): the spine (trunk_coupling) and the hips
+    # (hip_coupling) move relative to the pelvis's orientation where both are searched (0: as they are)
+    trunk_coupling: float = 0.0
+    hip_coupling: float = 0.0
     # hierarchical schedule: (iterations, DOF mask) per stage; None = the paper's flat PSO, one stage
     # of all iterations over all DOFs. Each later stage re-diversifies around the global best.
     stages: list | None = None
@@ -296,7 +297,7 @@ class SwarmEngine:
         self._upload_observations()
         self._launch(kswarm.rediversify, self.P, [self.center_prev, self.center_prev2, self.motion, self.sigma,
                                                   self.sigma_v, self.lo, self.hi, int(p.wide_every),
-                                                  float(p.wide_scale), float(p.coupling), float(p.hip_coupling),
+                                                  float(p.wide_scale), float(p.trunk_coupling), float(p.hip_coupling),
                                                   self.masks, self.rng,
                                                   self.x, self.v, self.pbest_f])
         self._hypotheses(0)
@@ -305,7 +306,7 @@ class SwarmEngine:
         for stage, (n_it, _) in enumerate(self.plan):
             if stage > 0:
                 self._launch(kswarm.restage, self.P, [stage, self.masks, self.sigma, self.sigma_v, self.lo, self.hi,
-                                                      int(p.wide_every), float(p.wide_scale), float(p.coupling),
+                                                      int(p.wide_every), float(p.wide_scale), float(p.trunk_coupling),
                                                       float(p.hip_coupling), self.best_key,
                                                       self.pbest, self.rng, self.x, self.v, self.pbest_f])
                 self._hypotheses(stage)
@@ -313,7 +314,7 @@ class SwarmEngine:
                 if i > 0:
                     self._launch(kswarm.update_swarm, self.P,
                                  [k - 1, stage, self.masks, float(p.w), float(p.c1), float(p.c2),
-                                  float(p.coupling), float(p.hip_coupling), self.vmax,
+                                  float(p.trunk_coupling), float(p.hip_coupling), self.vmax,
                                   self.lo, self.hi, self.r, self.best_key, self.pbest, self.x, self.v])
                 self._evaluate(stage)
                 self._global_best(k)

@@ -356,7 +356,7 @@ class Tracker:
         stages = schedule_stages(cfg.schedule, cfg.iterations)
         self.params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, coverage=cfg.coverage, sigma=sigma,
                                 sigma_v=cfg.velocity_init * sigma, vmax=cfg.velocity_clamp * sigma, motion=motion,
-                                wide_every=cfg.wide_every, wide_scale=cfg.wide_scale, coupling=cfg.trunk_coupling,
+                                wide_every=cfg.wide_every, wide_scale=cfg.wide_scale, trunk_coupling=cfg.trunk_coupling,
                                 hip_coupling=cfg.hip_coupling,
                                 rest=neutral_pose(self.body), reset_every=cfg.limb_reset_every,
                                 reset_scale=cfg.limb_reset_scale, reset_uniform=cfg.limb_reset_uniform,

@@ -8,15 +8,10 @@ from __future__ import annotations
 
 import warp as wp
 
-from .common import LIMB_ABD, LIMB_BEND, LIMB_DOF0, LIMB_DOFS, LIMB_TWIST, NDOF
+from .common import (LEG_DOF0, LIMB_ABD, LIMB_BEND, LIMB_DOF0, LIMB_DOFS, LIMB_TWIST, NDOF, ROOT_PITCH, ROOT_ROLL,
+                     ROOT_YAW, TORSO_FLEX, TORSO_LATERAL, TORSO_TWIST)
 
 KEY_NONE = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
-# pelvis coupling: the spine DOFs torso_flex, torso_lateral, torso_twist (6, 7, 8) turn about nearly
-# the same axes as the pelvis's root_pitch, root_roll, root_yaw (4, 5, 3), and so do the hips' flexion,
-# abduction and twist (18-20, 22-24; the thigh's rotation is Ry(-flex) Rx(side abd) Rz(side twist) in
-# the pelvis frame). With couplings k the swarm samples and moves u = x + k s pelvis in place of such a
-# DOF x (s its sign, below), so that a step of the pelvis alone leaves the torso (trunk coupling) and
-# the thighs (hip coupling) where they were, to first order (docs/accuracy.md, Session 10)
 FIT_SCALE = wp.constant(1.0e6)
 FIT_MAX = wp.constant(4000.0)
 
@@ -39,30 +34,38 @@ def spread_scale(p: int, wide_every: int, wide_scale: float) -> float:
 
 @wp.func
 def coupling_of(d: int, trunk: float, hip: float) -> wp.vec2:
-    """(pelvis DOF q, coefficient k s) of DOF d's coupling, or (-1, 0) where d is not coupled."""
+    """(pelvis DOF q, coefficient k s) of DOF d's pelvis coupling, or (-1, 0) where d has none.
+
+    The spine's torso_flex, torso_lateral and torso_twist turn about nearly the same axes as the
+    pelvis's root_pitch, root_roll and root_yaw, and so do each hip's flexion, abduction and twist
+    (the thigh's rotation is Ry(-flex) Rx(side abd) Rz(side twist) in the pelvis frame). With
+    coupling k the swarm samples and moves u = x + k s x_q in place of such a DOF x, so that a step of
+    the pelvis alone leaves the torso (``trunk``) and the thighs (``hip``) where they were, to first
+    order (docs/accuracy.md, Session 10)."""
     q = int(-1)
     c = float(0.0)
-    if d >= 6 and d <= 8:          # spine: u = spine + k pelvis
+    if d == TORSO_FLEX:
+        q = ROOT_PITCH
         c = trunk
-        q = 3
-        if d == 6:
-            q = 4
-        if d == 7:
-            q = 5
-    if (d >= 18 and d <= 20) or (d >= 22 and d <= 24):
+    if d == TORSO_LATERAL:
+        q = ROOT_ROLL
+        c = trunk
+    if d == TORSO_TWIST:
+        q = ROOT_YAW
+        c = trunk
+    if d >= LEG_DOF0:
+        j = (d - LEG_DOF0) % LIMB_DOFS
         side = float(1.0)
-        j = d - 18
-        if d >= 22:
+        if d >= LEG_DOF0 + LIMB_DOFS:
             side = -1.0
-            j = d - 22
         if j == 0:                 # thigh pitch = pitch - flex: u = flex - k pitch
-            q = 4
+            q = ROOT_PITCH
             c = -hip
-        if j == 1:                 # thigh roll = roll + side abd: u = abd + k side roll
-            q = 5
+        if j == LIMB_ABD:          # thigh roll = roll + side abd: u = abd + k side roll
+            q = ROOT_ROLL
             c = side * hip
-        if j == 2:                 # thigh yaw = yaw + side twist: u = twist + k side yaw
-            q = 3
+        if j == LIMB_TWIST:        # thigh yaw = yaw + side twist: u = twist + k side yaw
+            q = ROOT_YAW
             c = side * hip
     return wp.vec2(float(q), c)
 
@@ -74,12 +77,12 @@ def couple_to_pelvis(p: int, trunk: float, hip: float, masks: wp.array2d(dtype=f
     """After a draw around a centre (its pelvis DOFs centre_q: yaw, pitch, roll): each coupled DOF
     whose pelvis DOF is drawn too takes away k s times the pelvis DOF's offset, so the torso and the
     thighs are drawn with their own spread (coupling_of)."""
-    for d in range(6, NDOF):
+    for d in range(TORSO_FLEX, NDOF):
         qc = coupling_of(d, trunk, hip)
         q = int(qc[0])
         if q >= 0:
             k = qc[1] * masks[stage, q] * masks[stage, d]
-            x[p, d] = wp.clamp(x[p, d] - k * (x[p, q] - centre_q[q - 3]), lo[d], hi[d])
+            x[p, d] = wp.clamp(x[p, d] - k * (x[p, q] - centre_q[q - ROOT_YAW]), lo[d], hi[d])
 
 
 @wp.func
@@ -103,15 +106,15 @@ def sample_dof(p: int, c: float, m: float, scale: float, sd: float, sd_v: float,
 def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype=float),
                 motion: wp.array(dtype=float), sigma: wp.array(dtype=float),
                 sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
-                wide_every: int, wide_scale: float, coupling: float, hip_coupling: float,
+                wide_every: int, wide_scale: float, trunk_coupling: float, hip_coupling: float,
                 masks: wp.array2d(dtype=float),
                 rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float), v: wp.array2d(dtype=float),
                 pbest_f: wp.array(dtype=float)):
     """x ~ N(c, diag(sigma^2)) around the motion-predicted last best c; particle 0 keeps c exactly.
     Every ``wide_every``-th particle samples with ``wide_scale`` times the spread, so a limb the
     track has lost can be found again (0 disables). Only the DOFs of the first stage's mask
-    (``masks[0]``) are sampled; the others stay at c. With trunk coupling the spine is drawn relative
-    to the pelvis's draw (couple_to_pelvis)."""
+    (``masks[0]``) are sampled; the others stay at c. With the pelvis couplings the spine and the hips
+    are drawn relative to the pelvis's draw (couple_to_pelvis)."""
     p = wp.tid()
     state = rng[p]
     scale = spread_scale(p, wide_every, wide_scale)
@@ -123,11 +126,11 @@ def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype
         xv = sample_dof(p, c, masks[0, d], scale, sigma[d], sigma_v[d], nx, nv, lo[d], hi[d])
         x[p, d] = xv[0]
         v[p, d] = xv[1]
-    if coupling != 0.0 or hip_coupling != 0.0:
-        cq = wp.vec3(predicted(3, center_prev, center_prev2, motion, lo, hi),
-                     predicted(4, center_prev, center_prev2, motion, lo, hi),
-                     predicted(5, center_prev, center_prev2, motion, lo, hi))
-        couple_to_pelvis(p, coupling, hip_coupling, masks, 0, cq, lo, hi, x)
+    if trunk_coupling != 0.0 or hip_coupling != 0.0:
+        cq = wp.vec3(predicted(ROOT_YAW, center_prev, center_prev2, motion, lo, hi),
+                     predicted(ROOT_PITCH, center_prev, center_prev2, motion, lo, hi),
+                     predicted(ROOT_ROLL, center_prev, center_prev2, motion, lo, hi))
+        couple_to_pelvis(p, trunk_coupling, hip_coupling, masks, 0, cq, lo, hi, x)
     rng[p] = state
     pbest_f[p] = 1.0e30
 
@@ -135,7 +138,7 @@ def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype
 @wp.kernel
 def restage(stage: int, masks: wp.array2d(dtype=float), sigma: wp.array(dtype=float),
             sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
-            wide_every: int, wide_scale: float, coupling: float, hip_coupling: float,
+            wide_every: int, wide_scale: float, trunk_coupling: float, hip_coupling: float,
             best_key: wp.array(dtype=wp.uint64),
             pbest: wp.array2d(dtype=float), rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float),
             v: wp.array2d(dtype=float), pbest_f: wp.array(dtype=float)):
@@ -151,9 +154,9 @@ def restage(stage: int, masks: wp.array2d(dtype=float), sigma: wp.array(dtype=fl
         xv = sample_dof(p, pbest[g, d], masks[stage, d], scale, sigma[d], sigma_v[d], nx, nv, lo[d], hi[d])
         x[p, d] = xv[0]
         v[p, d] = xv[1]
-    if coupling != 0.0 or hip_coupling != 0.0:
-        couple_to_pelvis(p, coupling, hip_coupling, masks, stage, wp.vec3(pbest[g, 3], pbest[g, 4], pbest[g, 5]),
-                         lo, hi, x)
+    if trunk_coupling != 0.0 or hip_coupling != 0.0:
+        cq = wp.vec3(pbest[g, ROOT_YAW], pbest[g, ROOT_PITCH], pbest[g, ROOT_ROLL])
+        couple_to_pelvis(p, trunk_coupling, hip_coupling, masks, stage, cq, lo, hi, x)
     rng[p] = state
     pbest_f[p] = 1.0e30
 
@@ -234,7 +237,7 @@ def record_history(best_key: wp.array(dtype=wp.uint64), pbest_f: wp.array(dtype=
 
 @wp.kernel
 def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), w: float, c1: float, c2: float,
-                 coupling: float, hip_coupling: float, vmax: wp.array(dtype=float),
+                 trunk_coupling: float, hip_coupling: float, vmax: wp.array(dtype=float),
                  lo: wp.array(dtype=float), hi: wp.array(dtype=float), r: wp.array2d(dtype=float),
                  best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=float),
                  x: wp.array2d(dtype=float), v: wp.array2d(dtype=float)):
@@ -245,23 +248,26 @@ def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), w: float, c
     p = wp.tid()
     g = best_index(best_key)
     base = k * 2 * NDOF
-    xq = wp.vec3(x[p, 3], x[p, 4], x[p, 5])   # the pelvis DOFs before the step
+    coupled = trunk_coupling != 0.0 or hip_coupling != 0.0
+    xq = wp.vec3(x[p, ROOT_YAW], x[p, ROOT_PITCH], x[p, ROOT_ROLL])   # the pelvis DOFs before the step
     for d in range(NDOF):
         xd = x[p, d]
         dp = pbest[p, d] - xd
         dg = pbest[g, d] - xd
         kc = float(0.0)
-        qc = coupling_of(d, coupling, hip_coupling)
-        q = int(qc[0])
-        if q >= 0:
-            kc = qc[1] * masks[stage, q] * masks[stage, d]
-            dp = dp + kc * (pbest[p, q] - xq[q - 3])
-            dg = dg + kc * (pbest[g, q] - xq[q - 3])
+        q = int(-1)
+        if coupled:
+            qc = coupling_of(d, trunk_coupling, hip_coupling)
+            q = int(qc[0])
+            if q >= 0:
+                kc = qc[1] * masks[stage, q] * masks[stage, d]
+                dp = dp + kc * (pbest[p, q] - xq[q - ROOT_YAW])
+                dg = dg + kc * (pbest[g, q] - xq[q - ROOT_YAW])
         vd = w * v[p, d] + c1 * r[p, base + d] * dp + c2 * r[p, base + NDOF + d] * dg
         vd = masks[stage, d] * wp.clamp(vd, -vmax[d], vmax[d])
         xd = xd + vd
         if q >= 0:
-            xd = xd - kc * (x[p, q] - xq[q - 3])
+            xd = xd - kc * (x[p, q] - xq[q - ROOT_YAW])
         if xd < lo[d]:
             xd = lo[d]
             vd = 0.0
