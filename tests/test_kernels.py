@@ -332,15 +332,21 @@ def test_global_best_is_argmin():
         assert int(key.numpy()[0]) & 0xFFFFFFFF == int(np.argmin(f))
 
 
+def _random_swarm(rng, P, K, v_sd, pbest_sd, vmax):
+    """Limits, positions, velocities, personal bests, K iterations' uniforms and the velocity clamp
+    of a random swarm (float32) for the update kernel's tests."""
+    lo, hi = DOF_LOWER.astype(np.float32), DOF_UPPER.astype(np.float32)
+    x = np.clip(random_states(rng, P), lo, hi).astype(np.float32)
+    v = rng.normal(0, v_sd, (P, NDOF)).astype(np.float32)
+    pbest = np.clip(x + rng.normal(0, pbest_sd, x.shape), lo, hi).astype(np.float32)
+    r = rng.random((P, K * 2 * NDOF)).astype(np.float32)
+    return lo, hi, x, v, pbest, r, np.full(NDOF, vmax, np.float32)
+
+
 def test_update_swarm_matches_formula_and_limits():
     rng = np.random.default_rng(6)
     P, K = 50, 3
-    lo, hi = DOF_LOWER.astype(np.float32), DOF_UPPER.astype(np.float32)
-    x = np.clip(random_states(rng, P), lo, hi).astype(np.float32)
-    v = rng.normal(0, 0.3, (P, NDOF)).astype(np.float32)
-    pbest = np.clip(x + rng.normal(0, 0.5, x.shape), lo, hi).astype(np.float32)
-    r = rng.random((P, K * 2 * NDOF)).astype(np.float32)
-    vmax = np.full(NDOF, 0.4, np.float32)
+    lo, hi, x, v, pbest, r, vmax = _random_swarm(rng, P, K, 0.3, 0.5, 0.4)
     g = 17
     key = wp.array(np.array([(123 << 32) | g], dtype=np.uint64), dtype=wp.uint64, device=DEV)
     xw, vw = wp.array(x, dtype=float, device=DEV), wp.array(v, dtype=float, device=DEV)
@@ -393,12 +399,7 @@ def _coupled_update_reference(x, v, pbest, g, r1, r2, w, c1, c2, kc, vmax, lo, h
 def test_update_swarm_with_trunk_coupling_matches_reference(stage_mask):
     rng = np.random.default_rng(16)
     P, K = 60, 2
-    lo, hi = DOF_LOWER.astype(np.float32), DOF_UPPER.astype(np.float32)
-    x = np.clip(random_states(rng, P), lo, hi).astype(np.float32)
-    v = rng.normal(0, 0.2, (P, NDOF)).astype(np.float32)
-    pbest = np.clip(x + rng.normal(0, 0.3, x.shape), lo, hi).astype(np.float32)
-    r = rng.random((P, K * 2 * NDOF)).astype(np.float32)
-    vmax = np.full(NDOF, 0.3, np.float32)
+    lo, hi, x, v, pbest, r, vmax = _random_swarm(rng, P, K, 0.2, 0.3, 0.3)
     mask = np.ones(NDOF, np.float32)
     if stage_mask == "spine only":
         mask[:6] = 0.0           # the pelvis held: the coupling changes nothing
