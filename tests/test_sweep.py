@@ -43,11 +43,11 @@ def _passes(rec_dir, seed=1):
     first = Tracker(cams, "auto", cfg)
     fwd = track_observations(first, seq)
     back = track_observations(Tracker(cams, "auto", cfg), seq[::-1])[::-1]
-    return rec, seq, fwd, back, first.body
+    return rec, seq, fwd, back, first.body, first.appearance
 
 
 def test_merge_takes_the_lower_fitness_of_each_frame(rec_dir):
-    rec, seq, fwd, back, _ = _passes(rec_dir)
+    rec, seq, fwd, back, _, _ = _passes(rec_dir)
     assert [e.frame for e in fwd] == [e.frame for e in back] == list(range(8))
     # the backward pass started on the last frame: its first estimate is there
     assert back[-1].tracking_state == "initializing" and fwd[0].tracking_state == "initializing"
@@ -62,7 +62,7 @@ def test_merge_takes_the_lower_fitness_of_each_frame(rec_dir):
 
 
 def test_a_backward_pass_with_hints_adopts_the_better_forward_estimates(rec_dir):
-    rec, seq, fwd, back, _ = _passes(rec_dir)
+    rec, seq, fwd, back, _, _ = _passes(rec_dir)
     cams = tracking_cameras(rec, SIZE)
     cfg = TrackerConfig.from_dict({**tiny_tracker(1), "fps": 25.0})
     hinted = track_observations(Tracker(cams, "auto", cfg), seq[::-1], fwd[::-1])[::-1]
@@ -146,11 +146,13 @@ def test_observation_store_gives_back_the_observations_exactly(rec_dir, tmp_path
 
 def test_two_pass_tracking_writes_the_merged_estimates(rec_dir, tmp_path):
     from trackerd.offline import track_recording
-    rec, seq, fwd, _, body = _passes(rec_dir)
+    rec, seq, fwd, _, body, colours = _passes(rec_dir)
     cams = tracking_cameras(rec, SIZE)
     cfg = TrackerConfig.from_dict({**tiny_tracker(1), "fps": 25.0})
     starter = Tracker(cams, "auto", cfg)
-    back, want = backward_pass(starter, fwd, seq[::-1], body=body)
+    # the forward track's colours go on into the backward pass (appearance on by default)
+    assert colours is not None
+    back, want = backward_pass(starter, fwd, seq[::-1], body=body, appearance=colours)
     # the backward pass began where the forward one ended: no automatic start of its own
     assert back[-1].tracking_state == "tracking" and starter.body == body
     assert want == merge_by_fitness(fwd, back)

@@ -65,7 +65,7 @@ class TrackerConfig:
     velocity_clamp: float = 1.0      # |v| <= velocity_clamp * sigma
     velocity_init: float = 0.25      # initial velocity sd = velocity_init * sigma
     motion_gain: float = 0.7         # constant-velocity prediction of the root position
-    joint_motion_gain: float = 0.3   # the same for the angles
+    joint_motion_gain: float = 0.5   # the same for the angles (0.3 before session 10)
     schedule: str | list = "hierarchical"  # "flat": the paper's single PSO over all DOFs;
                                      # "hierarchical": trunk and legs first, then arms (each stage
                                      # re-diversified); or a list of [iterations, [groups]] stages
@@ -73,8 +73,9 @@ class TrackerConfig:
     # pelvis couplings (kernels/swarm.py coupling_of): where a stage searches the pelvis's orientation
     # and the spine (the hips), the swarm moves the torso's (the thighs') own orientation in place of
     # the spine's (the hips') angles, so that turning or tilting the pelvis alone leaves the torso (the
-    # thighs) where they were (0: the DOFs as they are; docs/accuracy.md, Session 10)
-    trunk_coupling: float = 0.0
+    # thighs) where they were (0: the DOFs as they are; docs/accuracy.md, Session 10). The trunk's on
+    # by default since session 10 (0 before)
+    trunk_coupling: float = 1.0
     hip_coupling: float = 0.0
     wide_every: int = 4              # every n-th particle searches wide_scale x further (recovers lost limbs)
     wide_scale: float = 3.0
@@ -105,7 +106,7 @@ class TrackerConfig:
     # 1 - f1^w1 f2^w2 f3^appearance; 0: off (the paper's fitness). appearance_samples points along
     # each cone (times 3 across), appearance_tau the chromaticity tolerance, appearance_update the
     # rate at which the colours follow later frames (0: learned once per track)
-    appearance: float = 0.0
+    appearance: float = 0.3          # on by default since session 10 (0 before)
     appearance_samples: int = 4
     appearance_tau: float = 0.08
     appearance_cones: tuple = tuple(SEGMENTS)
