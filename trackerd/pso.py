@@ -274,10 +274,11 @@ class SwarmEngine:
                                 int(self.params.inner_cones), cpb, self.counts, self.cam_fit,
                                 self.cam_iou],
                         block_dim=self.block_dim * cpb, device=self.device, stream=self.stream)
-        if self.use_appearance:
+        row = len(self.plan) if stage is None else stage
+        if self.use_appearance and self.stage_cones[row].any():   # a stage that samples no cone: nothing to add
             wp.launch_tiled(kfit.appearance_fitness, dim=[P, C],
                             inputs=[self.quads, self.quad_y, self.quad_z, self.image,
-                                    self.models[len(self.plan) if stage is None else stage],
+                                    self.models[row],
                                     int(self.params.appearance_samples), float(self.params.appearance_tau),
                                     float(self.params.appearance), self.cam_fit],
                             block_dim=self.block_dim, device=self.device, stream=self.stream)
