@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import socket
 import threading
 import time
@@ -331,7 +332,8 @@ def test_serve_binds_loopback_only():
             time.sleep(0.05)
         addrs = _listeners(port)
         assert addrs == ["0100007F"], addrs             # 127.0.0.1, no wildcard listener
-        assert v.uri.endswith(f":{port}/proxy")
+        # rerun's own URI for the server: /proxy up to 0.2x, /relay later (both accepted by viewers)
+        assert re.fullmatch(rf"rerun\+http://127\.0\.0\.1:{port}/(proxy|relay)", v.uri), v.uri
         with socket.create_connection(("127.0.0.1", port), timeout=2):
             pass
     finally:
