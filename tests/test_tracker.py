@@ -4,7 +4,7 @@ import pytest
 
 from trackerd.body import DOF_INDEX, forward_kinematics, get_body
 from trackerd.errors import ConfigError
-from trackerd.tracker import Tracker, TrackerConfig, silhouette_center
+from trackerd.tracker import Tracker, TrackerConfig, extent_scale, silhouette_center
 from trackerd.types import Observation
 
 from synthrig import model_observations, rig, walking_pose
@@ -12,7 +12,7 @@ from synthrig import model_observations, rig, walking_pose
 # the model-rendered observations (synthrig) have the silhouette's boundary as their only edges: no
 # inner edges to sample (TrackerConfig.inner_edges 0, as edge_cue_warning asks)
 FAST = dict(particles=120, iterations=8, init_particles=120, init_iterations=8, init_rounds=1, init_headings=4,
-            init_bodies=("medium", "large"), init_scales=(), fps=25, inner_edges=0)
+            init_bodies=("medium", "large"), init_scale="fitness", init_scales=(), fps=25, inner_edges=0)
 
 
 def joint_error_mm(est, state, body):
@@ -54,6 +54,43 @@ def test_automatic_start_then_tracking():
     assert sum(b.startswith("medium") for b in bodies) >= 2, bodies   # the right preset among medium / large
 
 
+def test_extent_scale_reads_the_body_scale_off_the_silhouettes():
+    """The silhouettes of a body rendered 6 % larger than the model ask for a scale of 1.06 (to a
+    pixel's worth of the person's height), of the same body for 1; a camera where the person is cut
+    off at the image border gives no height."""
+    body = get_body("medium")
+    cams = rig()
+    s = walking_pose(body, 0.2)
+    big = s.copy()
+    big[DOF_INDEX["root_z"]] *= 1.06
+    obs = model_observations(big, body.scaled(1.06), cams)
+    height_px = min(np.ptp(np.nonzero(o.silhouette)[0]) for o in obs)
+    tol = 1.5 / height_px
+    assert abs(extent_scale(cams, model_observations(s, body, cams), s, body) - 1.0) < tol
+    assert abs(extent_scale(cams, obs, s, body) - 1.06) < tol
+    # the same person, but three cameras see the head cut off by the image's top edge
+    cut = [Observation(o.silhouette.copy(), o.edges, o.distance) for o in obs]
+    for o in cut[1:]:
+        top = np.nonzero(o.silhouette)[0].min()
+        o.silhouette[:top + 5] = 0
+        o.silhouette[0, np.nonzero(o.silhouette[top + 5])[0]] = 1     # ... and touching the border
+    assert extent_scale(cams, cut, s, body, min_cameras=2) is None
+    assert abs(extent_scale(cams, cut, s, body, min_cameras=1) - 1.06) < tol
+
+
+def test_the_automatic_start_scales_the_body_to_the_silhouettes():
+    """A person 10 % larger than the only preset: the start's extent scale finds the height to
+    within 3 % (the fitness's variants, init_scale "fitness", reach 1.06 at most)."""
+    body = get_body("medium").scaled(1.10)
+    cams = rig(4, 480, 270)
+    s = walking_pose(body, 0.0)
+    obs = model_observations(s, body, cams)
+    trk = Tracker(cams, "auto", TrackerConfig(**{**FAST, "init_bodies": ("medium",), "init_scale": "extent"}))
+    est = trk.step(obs, 0)
+    assert trk.initialized and trk.body.name.startswith("mediumx") and np.all(np.isfinite(est.joints))
+    assert abs(trk.body.height / body.height - 1.0) < 0.03, trk.body.name
+
+
 def test_no_person_keeps_initializing():
     body = get_body("medium")
     cams = rig(3, 120, 68)
@@ -88,6 +125,10 @@ def test_config_rejects_bad_values_naming_the_key():
         TrackerConfig.from_dict({"nonsense": 1}, source="x.yaml")
     with pytest.raises(ConfigError, match="tracker.speed.arms"):
         TrackerConfig.from_dict({"speed": {"arms": -1}}, source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.init_scale: expected extent or fitness"):
+        TrackerConfig.from_dict({"init_scale": "height"}, source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.init_scale_range"):
+        TrackerConfig.from_dict({"init_scale_range": 1.5}, source="x.yaml")
 
 
 def test_custom_schedule_stages_and_their_validation():
@@ -321,21 +362,30 @@ def test_track_command_takes_processing_and_inner_edge_options(tmp_path, capsys)
     assert "tracker.inner_cones" in capsys.readouterr().err
 
 
-def test_a_sliced_start_spreads_the_searches_over_frames_and_ends_where_the_whole_start_does():
+@pytest.mark.parametrize("scale", ["fitness", "extent"])
+def test_a_sliced_start_spreads_the_searches_over_frames_and_ends_where_the_whole_start_does(scale):
     """init_slice k: each frame runs at most k of the automatic start's searches and reports
     "initializing" with the best pose so far; on the same observations the sliced start ends with
-    exactly the pose and body of the start made in one frame."""
-    body = get_body("medium")
+    exactly the pose and body of the start made in one frame (either way of scaling the body)."""
+    body = get_body("medium").scaled(1.04)
     cams = rig()
     s = walking_pose(body, 0.0)
     obs = model_observations(s, body, cams)
-    whole = Tracker(cams, "auto", TrackerConfig(**FAST))
+    whole = Tracker(cams, "auto", TrackerConfig(**{**FAST, "init_scale": scale}))
+    wcalls = []
+    wsearch = whole._search
+    whole._search = lambda *a, **k: wcalls.append(1) or wsearch(*a, **k)
     first = whole.step(obs, 0)
-    sliced = Tracker(cams, "auto", TrackerConfig(**{**FAST, "init_slice": 3}))
+    sliced = Tracker(cams, "auto", TrackerConfig(**{**FAST, "init_scale": scale, "init_slice": 3}))
     calls = []
     search = sliced._search
     sliced._search = lambda *a, **k: calls.append(1) or search(*a, **k)
-    searches = len(FAST["init_bodies"]) * FAST["init_headings"] + 3     # + flip, keep, refine (no scales)
+    searches = len(FAST["init_bodies"]) * FAST["init_headings"] + 3     # + flip, keep, polish
+    if scale == "fitness":
+        assert len(wcalls) == searches                                   # (no init_scales)
+    else:
+        assert searches < len(wcalls) <= searches + 2 and whole.body.name != "medium"   # + up to 2 rescales
+        searches = len(wcalls)
     per_frame, f = [], 0
     while not sliced.initialized:
         n0 = len(calls)

@@ -10,7 +10,9 @@ Automatic start (better than the paper's manual first pose):
      closest to all rays is the body centre, its ground projection the start position;
   2. search orientation and pose with a larger swarm, from several heading hypotheses, for every
      candidate body preset; keep the best;
-  3. refine the subject's scale around the chosen preset (a few scale factors, short searches).
+  3. refine the subject's scale around the chosen preset: scale the body so that the model's
+     projected height matches the silhouettes' (extent_scale) and polish the pose, twice (or, with
+     init_scale "fitness", a few scale factors compared by short searches).
 Lost track: fitness above ``lost_fitness`` for ``lost_frames`` frames, a non-finite pose, or a
 pelvis outside the capture volume -> state "lost", and the next frame re-initialises.
 """
@@ -27,6 +29,7 @@ from .camera import Camera
 from . import appearance as appear
 from .appearance import AppearanceModel
 from .errors import ConfigError
+from .fitness_ref import project_trapezoids
 from .pso import PSOParams, SwarmEngine
 from .types import Observation, PoseEstimate
 
@@ -119,6 +122,12 @@ class TrackerConfig:
     init_rounds: int = 2             # PSO frames per hypothesis
     init_headings: int = 8
     init_bodies: tuple = ("xsmall", "small", "medium", "large")
+    # the body's scale after the best preset: "extent" scales it so that the model's projected height
+    # matches the silhouettes' (extent_scale; within init_scale_range); "fitness" tries the
+    # init_scales variants and keeps one that fits better by init_scale_margin (before session 11:
+    # biased 2-5 % large, docs/accuracy.md, Session 11)
+    init_scale: str = "extent"
+    init_scale_range: float = 0.15
     init_scales: tuple = (0.94, 0.97, 1.03, 1.06)
     init_scale_margin: float = 0.02  # relative fitness gain a scaled body needs over the preset
     init_min_cameras: int = 2
@@ -148,6 +157,11 @@ class TrackerConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(source, f"{prefix}.{name}", "an integer >= 1", v)
+        if self.init_scale not in ("extent", "fitness"):
+            raise ConfigError(source, f"{prefix}.init_scale", "extent or fitness", self.init_scale)
+        r = self.init_scale_range
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= r < 1.0:
+            raise ConfigError(source, f"{prefix}.init_scale_range", "a relative range in [0, 1)", r)
         if isinstance(self.schedule, str):
             if self.schedule not in ("flat", "hierarchical"):
                 raise ConfigError(source, f"{prefix}.schedule", "flat, hierarchical or a list of stages",
@@ -319,6 +333,46 @@ def silhouette_center(cameras: list[Camera], observations: list[Observation], mi
     return np.linalg.solve(A, b)
 
 
+def extent_scale(cameras: list[Camera], observations: list[Observation], state, body: BodyDims,
+                 min_cameras: int = 2) -> float | None:
+    """The body scale the silhouettes ask for: per camera, the silhouette's extent along the image of
+    the world's up axis (at the body's root) over the model's (pose ``state`` with ``body``, its
+    trapezoids' corners), the median over the cameras; None with fewer than ``min_cameras`` cameras
+    where both lie wholly inside the image (a person cut off at the border gives no height).
+
+    The fitness can't tell the scale at the start: a body a few per cent too large covers the pose's
+    errors, so fitness-picked scales came out 2-5 % large (docs/accuracy.md, Session 11). The
+    extents compare the same pose's outline with the silhouette's, pixel for pixel."""
+    quads, ok = project_trapezoids(np.asarray(state, dtype=np.float64)[None], body, cameras)
+    root = np.asarray(state, dtype=np.float64)[:3]
+    ratios = []
+    for c, (cam, obs) in enumerate(zip(cameras, observations)):
+        if not obs.valid or not ok[0, c].any():
+            continue
+        ys, xs = np.nonzero(obs.silhouette)
+        h, w = obs.silhouette.shape
+        if xs.size < 20 or xs.min() == 0 or ys.min() == 0 or xs.max() == w - 1 or ys.max() == h - 1:
+            continue
+        corners = quads[0, c][ok[0, c]].reshape(-1, 2)
+        if corners.min() < 0 or np.any(corners.max(axis=0) > (w, h)):
+            continue
+        up = cam.project(np.stack([root, root + (0.0, 0.0, 0.5)]))
+        d = up[0] - up[1]                 # image direction of "up", pointing down the person
+        n = np.linalg.norm(d)
+        if not np.isfinite(n) or n < 1e-6:
+            continue
+        d = d / n
+        t_sil = (xs + 0.5) * d[0] + (ys + 0.5) * d[1]
+        t_model = corners @ d
+        model = t_model.max() - t_model.min()
+        if model > 1.0:
+            # pixel centres span one pixel less than the area they cover
+            ratios.append((t_sil.max() - t_sil.min() + 1.0) / model)
+    if len(ratios) < min_cameras:
+        return None
+    return float(np.median(ratios))
+
+
 def flipped_pose(state: np.ndarray) -> np.ndarray:
     """The front/back mirror hypothesis: heading turned by pi, left and right limbs swapped,
     forward flexion of shoulders and hips negated, twists negated."""
@@ -373,7 +427,7 @@ class Tracker:
                                   device=device, seed=cfg.seed, use_graph=cfg.use_graph)
         self._init_engine: SwarmEngine | None = None
         self._start = None          # the automatic start in progress (init_slice > 0), a generator
-        self._start_center = None
+        self._start_center = self._start_obs = None
         self.initialized = False
         self.lost_count = 0
         self.last_state: np.ndarray | None = None
@@ -432,10 +486,11 @@ class Tracker:
         eng.set_center(best.state)
         return best
 
-    def _start_searches(self, eng: SwarmEngine, center_of):
+    def _start_searches(self, eng: SwarmEngine, center_of, observations_of):
         """The automatic start as a sequence of short searches on the init engine, with whatever
         observations it holds: yields (best FrameResult so far, its body) after each search and
-        returns the final (FrameResult, body). ``center_of()`` gives the person's latest position."""
+        returns the final (FrameResult, body). ``center_of()`` gives the person's latest position,
+        ``observations_of()`` the latest observations."""
         cfg = self.config
         bodies = [get_body(n) for n in cfg.init_bodies] if self.body_mode == "auto" else [self.body]
         best, best_body = None, None
@@ -456,12 +511,28 @@ class Tracker:
         keep = self._search(eng, best_body, best.state, cfg.init_rounds, sigma_scale=0.5)
         best = flip if flip.fitness < keep.fitness else keep
         yield best, best_body
-        # scale: the chosen preset and its scaled variants get the same short search from the same
-        # pose; a variant must beat the preset by a margin (the comparison is noisy)
+        # a short polish of the chosen pose, then the scale (TrackerConfig.init_scale): "extent" scales
+        # the body to the silhouettes' height and polishes again; "fitness" gives the scaled variants
+        # the same short search from the same pose, and a variant must beat the preset by a margin
         r = self._search(eng, best_body, best.state, cfg.init_rounds, sigma_scale=0.3)
         if r.fitness < best.fitness:
             best = r
-        if self.body_mode != "fixed":
+        if self.body_mode == "fixed":
+            return best, best_body
+        if cfg.init_scale == "extent":
+            base, factor = best_body, 1.0
+            for _ in range(2):      # the pose fitted to a wrong body makes up for part of it: twice
+                s = extent_scale(self.cameras, observations_of(), best.state, best_body, cfg.init_min_cameras)
+                if s is None or abs(s - 1.0) < 0.005:
+                    break
+                yield best, best_body
+                s = float(np.clip(factor * s, 1.0 - cfg.init_scale_range, 1.0 + cfg.init_scale_range)) / factor
+                factor *= s
+                body = base.scaled(factor, name=f"{base.name}x{factor:.3f}")
+                start = best.state.copy()
+                start[DOF_INDEX["root_z"]] *= s   # the feet stay on the floor
+                best, best_body = self._search(eng, body, start, cfg.init_rounds, sigma_scale=0.3), body
+        else:
             base, base_fit = best_body, best.fitness
             for s in cfg.init_scales:
                 yield best, best_body
@@ -485,9 +556,9 @@ class Tracker:
             return None
         eng = self._get_init_engine()
         eng.set_observations(sils, dists, valid)
-        self._start_center = center
+        self._start_center, self._start_obs = center, observations
         if self._start is None:
-            self._start = self._start_searches(eng, lambda: self._start_center)
+            self._start = self._start_searches(eng, lambda: self._start_center, lambda: self._start_obs)
         n = 0
         while cfg.init_slice == 0 or n < cfg.init_slice:
             try:
