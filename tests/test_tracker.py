@@ -512,11 +512,14 @@ def test_reset_forearms_redraws_twist_and_elbow_of_one_arm_per_chosen_particle()
         rng0 = rng.numpy().copy()
         x = wp.array(spread, dtype=float, device="cpu")
         v = wp.array(v0, dtype=float, device="cpu")
+        handicap = wp.array(np.full(P, 7.0, np.float32), dtype=float, device="cpu")
         wp.launch(kswarm.reset_forearms, dim=P,
-                  inputs=[stage, wp.array(masks, dtype=float, device="cpu"), every, arr(sigma_v), arr(DOF_LOWER),
-                          arr(DOF_UPPER), rng, x, v], device="cpu")
+                  inputs=[stage, wp.array(masks, dtype=float, device="cpu"), every, 0.01, arr(sigma_v), arr(DOF_LOWER),
+                          arr(DOF_UPPER), rng, x, v, handicap], device="cpu")
         xs, vs = x.numpy(), v.numpy()
         chosen = (np.arange(P) % every == 3)
+        # the re-drawn particles carry the margin as their handicap, every other particle none
+        np.testing.assert_array_equal(handicap.numpy(), np.where(chosen & (stage == 0), 0.01, 0.0).astype(np.float32))
         assert np.array_equal(xs[~chosen], spread[~chosen]) and np.array_equal(vs[~chosen], v0[~chosen])
         assert np.array_equal(rng.numpy()[~chosen], rng0[~chosen])
         if stage == 1:
@@ -553,12 +556,14 @@ def test_forearm_resets_unfold_a_forearm_folded_onto_its_upper_arm():
     folded[D["r_shoulder_twist"]] = -1.2
     wrist = J["r_wrist"]
 
-    def wrist_error(every, seed):
+    def wrist_error(every, seed, margin=0.0):
         trk = Tracker(cams, body, TrackerConfig(**{**FAST, "limb_reset_every": 0, "forearm_reset_every": every,
-                                                   "seed": seed}))
+                                                   "forearm_margin": margin, "seed": seed}))
         trk.start_at(folded, body)
         for f in range(4):
             est = trk.step(obs, f)
+        # the reported fitness is the pose's own, without a winning hypothesis's handicap
+        assert abs(est.fitness - trk.engine.evaluate_states(est.state[None])[0][0]) < 1e-5
         return float(np.linalg.norm(est.joints[wrist] - forward_kinematics(truth, body).joints[wrist]) * 1000)
 
     start = np.linalg.norm(forward_kinematics(folded, body).joints[wrist]
@@ -568,3 +573,7 @@ def test_forearm_resets_unfold_a_forearm_folded_onto_its_upper_arm():
         with_resets, without = wrist_error(8, seed), wrist_error(0, seed)
         assert with_resets < 60.0, (seed, with_resets)
         assert without > 150.0, (seed, without)
+    # a margin the unfolded forearm clears (it fits far better) is no obstacle; one no hypothesis can
+    # clear keeps the forearm folded, as without resets
+    assert wrist_error(8, 0, margin=0.002) < 60.0
+    assert wrist_error(8, 0, margin=1.0) > 150.0

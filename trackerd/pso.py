@@ -86,6 +86,7 @@ class PSOParams:
     reset_fraction: float = 1.0  # probability that each of the reset limb's DOFs is re-drawn
     swap_every: int = 0        # every n-th particle takes the legs swapped left/right (kernels/swarm.py swap_legs; 0: off)
     forearm_every: int = 0     # every n-th particle re-draws one forearm (kernels/swarm.py reset_forearms; 0: off)
+    forearm_margin: float = 0.0  # the fitness by which such a particle must beat the rest to become the best
     outline: str = "rows+columns"  # where the edge term samples the model outline: run ends along
                                # rows and columns, or along rows only ("rows")
     inner_edges: int = 0       # inner-edge samples per cone side (0: off): where a cone lies in front
@@ -204,6 +205,7 @@ class SwarmEngine:
         self.v = wp.zeros((P, NDOF), dtype=float, device=d)
         self.pbest = wp.zeros((P, NDOF), dtype=float, device=d)
         self.pbest_f = wp.zeros(P, dtype=float, device=d)
+        self.handicap = wp.zeros(P, dtype=float, device=d)   # per particle, added to pbest_f (reset_forearms)
         self.fit = wp.zeros(P, dtype=float, device=d)
         self.r = wp.zeros((P, self.K * 2 * NDOF), dtype=float, device=d)
         self.cones_a = wp.zeros((P, NSEG), dtype=wp.vec3, device=d)
@@ -282,7 +284,7 @@ class SwarmEngine:
                                     int(self.params.appearance_samples), float(self.params.appearance_tau),
                                     float(self.params.appearance), self.cam_fit],
                             block_dim=self.block_dim, device=self.device, stream=self.stream)
-        self._launch(kswarm.update_pbest, P, [self.cam_fit, self.cam_iou, self.cam_valid, self.x, self.fit,
+        self._launch(kswarm.update_pbest, P, [self.cam_fit, self.cam_iou, self.cam_valid, self.x, self.handicap, self.fit,
                                               self.pbest, self.pbest_f, self.pbest_cam_fit, self.pbest_cam_iou])
 
     def _global_best(self, k: int):
@@ -290,7 +292,7 @@ class SwarmEngine:
         nblocks = (self.P + self.gb_block - 1) // self.gb_block
         wp.launch_tiled(kswarm.global_best, dim=[nblocks], inputs=[self.pbest_f, self.best_key],
                         block_dim=self.gb_block, device=self.device, stream=self.stream)
-        self._launch(kswarm.record_history, 1, [self.best_key, self.pbest_f, int(k), self.history])
+        self._launch(kswarm.record_history, 1, [self.best_key, self.pbest_f, self.handicap, int(k), self.history])
 
     def _frame_sequence(self):
         """Everything one frame does, in order; recorded once into the graph."""
@@ -320,7 +322,7 @@ class SwarmEngine:
                 self._evaluate(stage)
                 self._global_best(k)
                 k += 1
-        self._launch(kswarm.finish_frame, 1, [self.best_key, self.pbest, self.pbest_f, self.pbest_cam_fit,
+        self._launch(kswarm.finish_frame, 1, [self.best_key, self.pbest, self.pbest_f, self.handicap, self.pbest_cam_fit,
                                               self.pbest_cam_iou, self.center_prev, self.center_prev2, self.out])
         wp.copy(self.h_out, self.out, stream=s)
         wp.copy(self.h_history, self.history, stream=s)
@@ -337,8 +339,9 @@ class SwarmEngine:
                                                       self.sigma_v, self.lo,
                                                       self.hi, self.rng, self.x, self.v])
         if p.forearm_every > 0:
-            self._launch(kswarm.reset_forearms, self.P, [int(stage), self.masks, int(p.forearm_every), self.sigma_v,
-                                                         self.lo, self.hi, self.rng, self.x, self.v])
+            self._launch(kswarm.reset_forearms, self.P, [int(stage), self.masks, int(p.forearm_every),
+                                                         float(p.forearm_margin), self.sigma_v, self.lo, self.hi,
+                                                         self.rng, self.x, self.v, self.handicap])
         if p.swap_every > 0:
             self._launch(kswarm.swap_legs, self.P, [int(stage), self.masks, int(p.swap_every), self.x, self.v])
 

@@ -96,8 +96,10 @@ class TrackerConfig:
     leg_swap_every: int = 0
     # forearm resets (kernels/swarm.py reset_forearms): every n-th particle re-draws one arm's
     # shoulder twist and elbow uniformly, the shoulder's swing kept, so a forearm folded onto its
-    # upper arm or turned the wrong way is found again (0: off)
-    forearm_reset_every: int = 0
+    # upper arm or turned the wrong way is found again (0: off; 4 since session 11); forearm_margin:
+    # the fitness by which such a hypothesis must beat the rest to be taken (swarm.py update_pbest)
+    forearm_reset_every: int = 4
+    forearm_margin: float = 0.002
     # inner edges (kernels/fitness.py inner_sample): where a cone lies in front of another (an arm
     # across the torso), inner_edges points on each of its two sides are sampled in the edge distance
     # map as well; needs image edges inside the silhouette (processing edge_method
@@ -182,7 +184,7 @@ class TrackerConfig:
             positive_int(n)
         for n in ("w", "c1", "c2", "w1", "w2", "fps", "velocity_clamp", "velocity_init", "motion_gain", "joint_motion_gain",
                   "lost_fitness", "init_scale_margin", "wide_scale", "limb_reset_scale", "adaptive_spread",
-                  "appearance"):
+                  "appearance", "forearm_margin"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
                 raise ConfigError(source, f"{prefix}.{n}", "a finite number >= 0", v)
@@ -417,7 +419,7 @@ class Tracker:
                                 reset_scale=cfg.limb_reset_scale, reset_uniform=cfg.limb_reset_uniform,
                                 reset_fraction=cfg.limb_reset_fraction,
                                 swap_every=cfg.leg_swap_every,
-                                forearm_every=cfg.forearm_reset_every,
+                                forearm_every=cfg.forearm_reset_every, forearm_margin=cfg.forearm_margin,
                                 stages=stages, appearance=cfg.appearance,
                                 appearance_samples=cfg.appearance_samples, appearance_tau=cfg.appearance_tau,
                                 appearance_stage_cones=stage_cones(stages),

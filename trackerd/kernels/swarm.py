@@ -173,10 +173,11 @@ def draw_uniforms(rng: wp.array(dtype=wp.uint32), r: wp.array2d(dtype=float)):
 
 @wp.kernel
 def update_pbest(cam_fit: wp.array2d(dtype=float), cam_iou: wp.array2d(dtype=float),
-                 cam_valid: wp.array(dtype=wp.int32), x: wp.array2d(dtype=float),
+                 cam_valid: wp.array(dtype=wp.int32), x: wp.array2d(dtype=float), handicap: wp.array(dtype=float),
                  fit: wp.array(dtype=float), pbest: wp.array2d(dtype=float), pbest_f: wp.array(dtype=float),
                  pbest_cam_fit: wp.array2d(dtype=float), pbest_cam_iou: wp.array2d(dtype=float)):
-    """F = mean fitness over the valid cameras; keep the particle's best position."""
+    """F = mean fitness over the valid cameras; keep the particle's best position. pbest_f holds F
+    plus the particle's handicap (:func:`reset_forearms`), so that the global best is chosen with it."""
     p = wp.tid()
     ncam = cam_fit.shape[1]
     acc = float(0.0)
@@ -191,6 +192,7 @@ def update_pbest(cam_fit: wp.array2d(dtype=float), cam_iou: wp.array2d(dtype=flo
     if not wp.isfinite(f):
         f = FIT_MAX
     fit[p] = f
+    f += handicap[p]
     if f < pbest_f[p]:
         pbest_f[p] = f
         for d in range(NDOF):
@@ -230,9 +232,10 @@ def best_index(best_key: wp.array(dtype=wp.uint64)) -> int:
 
 
 @wp.kernel
-def record_history(best_key: wp.array(dtype=wp.uint64), pbest_f: wp.array(dtype=float), k: int,
-                   history: wp.array(dtype=float)):
-    history[k] = pbest_f[best_index(best_key)]
+def record_history(best_key: wp.array(dtype=wp.uint64), pbest_f: wp.array(dtype=float),
+                   handicap: wp.array(dtype=float), k: int, history: wp.array(dtype=float)):
+    g = best_index(best_key)
+    history[k] = pbest_f[g] - handicap[g]
 
 
 @wp.kernel
@@ -280,7 +283,7 @@ def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), w: float, c
 
 @wp.kernel
 def finish_frame(best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=float),
-                 pbest_f: wp.array(dtype=float), pbest_cam_fit: wp.array2d(dtype=float),
+                 pbest_f: wp.array(dtype=float), handicap: wp.array(dtype=float), pbest_cam_fit: wp.array2d(dtype=float),
                  pbest_cam_iou: wp.array2d(dtype=float), center_prev: wp.array(dtype=float),
                  center_prev2: wp.array(dtype=float), out: wp.array(dtype=float)):
     """out = [state (26), fitness, per-camera fitness (C), per-camera IoU (C)]; shift the motion history."""
@@ -290,7 +293,7 @@ def finish_frame(best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=fl
         center_prev2[d] = center_prev[d]
         center_prev[d] = pbest[g, d]
         out[d] = pbest[g, d]
-    out[NDOF] = pbest_f[g]
+    out[NDOF] = pbest_f[g] - handicap[g]
     for c in range(ncam):
         out[NDOF + 1 + c] = pbest_cam_fit[g, c]
         out[NDOF + 1 + ncam + c] = pbest_cam_iou[g, c]
@@ -386,9 +389,10 @@ def forearm_arm(p: int, forearm_every: int) -> int:
 
 
 @wp.kernel
-def reset_forearms(stage: int, masks: wp.array2d(dtype=float), forearm_every: int,
+def reset_forearms(stage: int, masks: wp.array2d(dtype=float), forearm_every: int, margin: float,
                    sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
-                   rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float), v: wp.array2d(dtype=float)):
+                   rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float), v: wp.array2d(dtype=float),
+                   handicap: wp.array(dtype=float)):
     """Launched after the limb resets of a stage that searches the arms: each chosen particle
     (:func:`forearm_arm`) becomes the stage's centre (particle 0, which the (re-)diversification
     keeps there) with one forearm re-drawn: its arm's shoulder twist and elbow flexion uniform within
@@ -398,10 +402,16 @@ def reset_forearms(stage: int, masks: wp.array2d(dtype=float), forearm_every: in
     of these DOFs from the truth: no spread around the centre reaches it, a limb reset that re-draws
     the shoulder too loses the upper arm, and a hypothesis whose other DOFs are spread as well fits
     worse than the folded centre even where its forearm is right (docs/accuracy.md, Session 7).
-    The copied DOFs start at rest (velocity 0); the other particles are untouched."""
+    The copied DOFs start at rest (velocity 0); the other particles are untouched. Each re-drawn
+    particle carries ``margin`` as its handicap through the stage (:func:`update_pbest`): it becomes
+    the global best only where it fits better than the rest by that much, so that where two forearm
+    poses fit about equally (real silhouettes) the track does not hop between them from frame to
+    frame (docs/accuracy.md, Session 11); every other particle's handicap is 0."""
     p = wp.tid()
     arm = forearm_arm(p, forearm_every)
+    handicap[p] = 0.0
     if arm >= 0 and masks[stage, LIMB_DOF0 + arm * LIMB_DOFS + LIMB_BEND] > 0.0:
+        handicap[p] = margin
         state = rng[p]
         for d in range(NDOF):
             x[p, d] = x[0, d]
