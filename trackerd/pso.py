@@ -284,8 +284,9 @@ class SwarmEngine:
                                     int(self.params.appearance_samples), float(self.params.appearance_tau),
                                     float(self.params.appearance), self.cam_fit],
                             block_dim=self.block_dim, device=self.device, stream=self.stream)
-        self._launch(kswarm.update_pbest, P, [self.cam_fit, self.cam_iou, self.cam_valid, self.x, self.handicap, self.fit,
-                                              self.pbest, self.pbest_f, self.pbest_cam_fit, self.pbest_cam_iou])
+        self._launch(kswarm.update_pbest, P, [self.cam_fit, self.cam_iou, self.cam_valid, self.x, self.handicap,
+                                              self.fit, self.pbest, self.pbest_f, self.pbest_cam_fit,
+                                              self.pbest_cam_iou])
 
     def _global_best(self, k: int):
         self._launch(kswarm.reset_best, 1, [self.best_key])
@@ -322,8 +323,9 @@ class SwarmEngine:
                 self._evaluate(stage)
                 self._global_best(k)
                 k += 1
-        self._launch(kswarm.finish_frame, 1, [self.best_key, self.pbest, self.pbest_f, self.handicap, self.pbest_cam_fit,
-                                              self.pbest_cam_iou, self.center_prev, self.center_prev2, self.out])
+        self._launch(kswarm.finish_frame, 1, [self.best_key, self.pbest, self.pbest_f, self.handicap,
+                                              self.pbest_cam_fit, self.pbest_cam_iou, self.center_prev,
+                                              self.center_prev2, self.out])
         wp.copy(self.h_out, self.out, stream=s)
         wp.copy(self.h_history, self.history, stream=s)
 

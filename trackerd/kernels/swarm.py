@@ -173,9 +173,10 @@ def draw_uniforms(rng: wp.array(dtype=wp.uint32), r: wp.array2d(dtype=float)):
 
 @wp.kernel
 def update_pbest(cam_fit: wp.array2d(dtype=float), cam_iou: wp.array2d(dtype=float),
-                 cam_valid: wp.array(dtype=wp.int32), x: wp.array2d(dtype=float), handicap: wp.array(dtype=float),
-                 fit: wp.array(dtype=float), pbest: wp.array2d(dtype=float), pbest_f: wp.array(dtype=float),
-                 pbest_cam_fit: wp.array2d(dtype=float), pbest_cam_iou: wp.array2d(dtype=float)):
+                 cam_valid: wp.array(dtype=wp.int32), x: wp.array2d(dtype=float),
+                 handicap: wp.array(dtype=float), fit: wp.array(dtype=float), pbest: wp.array2d(dtype=float),
+                 pbest_f: wp.array(dtype=float), pbest_cam_fit: wp.array2d(dtype=float),
+                 pbest_cam_iou: wp.array2d(dtype=float)):
     """F = mean fitness over the valid cameras; keep the particle's best position. pbest_f holds F
     plus the particle's handicap (:func:`reset_forearms`), so that the global best is chosen with it."""
     p = wp.tid()
@@ -283,9 +284,10 @@ def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), w: float, c
 
 @wp.kernel
 def finish_frame(best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=float),
-                 pbest_f: wp.array(dtype=float), handicap: wp.array(dtype=float), pbest_cam_fit: wp.array2d(dtype=float),
-                 pbest_cam_iou: wp.array2d(dtype=float), center_prev: wp.array(dtype=float),
-                 center_prev2: wp.array(dtype=float), out: wp.array(dtype=float)):
+                 pbest_f: wp.array(dtype=float), handicap: wp.array(dtype=float),
+                 pbest_cam_fit: wp.array2d(dtype=float), pbest_cam_iou: wp.array2d(dtype=float),
+                 center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype=float),
+                 out: wp.array(dtype=float)):
     """out = [state (26), fitness, per-camera fitness (C), per-camera IoU (C)]; shift the motion history."""
     g = best_index(best_key)
     ncam = pbest_cam_fit.shape[1]
