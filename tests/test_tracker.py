@@ -371,15 +371,15 @@ def test_a_sliced_start_spreads_the_searches_over_frames_and_ends_where_the_whol
     cams = rig()
     s = walking_pose(body, 0.0)
     obs = model_observations(s, body, cams)
-    whole = Tracker(cams, "auto", TrackerConfig(**{**FAST, "init_scale": scale}))
-    wcalls = []
-    wsearch = whole._search
-    whole._search = lambda *a, **k: wcalls.append(1) or wsearch(*a, **k)
+    def counted(trk):
+        """The tracker, and a list that grows by one at each of its start's searches."""
+        calls, search = [], trk._search
+        trk._search = lambda *a, **k: calls.append(1) or search(*a, **k)
+        return trk, calls
+
+    whole, wcalls = counted(Tracker(cams, "auto", TrackerConfig(**{**FAST, "init_scale": scale})))
     first = whole.step(obs, 0)
-    sliced = Tracker(cams, "auto", TrackerConfig(**{**FAST, "init_scale": scale, "init_slice": 3}))
-    calls = []
-    search = sliced._search
-    sliced._search = lambda *a, **k: calls.append(1) or search(*a, **k)
+    sliced, calls = counted(Tracker(cams, "auto", TrackerConfig(**{**FAST, "init_scale": scale, "init_slice": 3})))
     searches = len(FAST["init_bodies"]) * FAST["init_headings"] + 3     # + flip, keep, polish
     if scale == "fitness":
         assert len(wcalls) == searches                                   # (no init_scales)
