@@ -459,7 +459,7 @@ def test_rediversify_with_pelvis_coupling_draws_torso_and_thighs_with_their_own_
         v = wp.zeros((P, NDOF), dtype=float, device=DEV)
         pf = wp.zeros(P, dtype=float, device=DEV)
         wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                      arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, *kc, 0.0,
+                                                      arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, *kc,
                                                       ones, rng_state, x, v, pf], device=DEV)
         draws[kc] = x.numpy().copy()
     a, b = draws[(0.0, 0.0)], draws[(1.0, 1.0)]
@@ -488,7 +488,7 @@ def test_rediversify_statistics():
     pf = wp.zeros(P, dtype=float, device=DEV)
     ones = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, 0.0, ones, rng_state,
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, ones, rng_state,
                                                   x, v, pf], device=DEV)
     xs = x.numpy().copy()   # on the CPU device .numpy() is a view
     assert np.array_equal(xs[0], center)                  # the previous best survives
@@ -500,7 +500,7 @@ def test_rediversify_statistics():
     assert np.all(pf.numpy() > 1e29)
     # a second draw is different (the state advanced)
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, 0.0, ones, rng_state,
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, ones, rng_state,
                                                   x, v, pf], device=DEV)
     assert not np.allclose(x.numpy()[1:], xs[1:])
 

@@ -438,7 +438,7 @@ def test_adaptive_spread_widens_the_sampling_of_the_dofs_that_moved():
             np.testing.assert_allclose(trk.engine.vmax.numpy(), cfg.velocity_clamp * want, rtol=1e-5)
         prev = est.state
     assert widened > 0 and np.all(sig <= base * 2.5 * (1 + 1e-6))
-    off = Tracker(cams, body, TrackerConfig(**{**FAST, "init_bodies": ("medium",)}))
+    off = Tracker(cams, body, TrackerConfig(**{**FAST, "init_bodies": ("medium",), "adaptive_spread": 0.0}))
     for f in range(3):
         off.step(model_observations(walking_pose(body, f / 8), body, cams), f)
     np.testing.assert_allclose(off.engine.sigma.numpy(), base, rtol=1e-6)

@@ -67,10 +67,6 @@ class PSOParams:
     sigma_v: np.ndarray = field(default_factory=lambda: np.full(NDOF, 0.02))   # initial velocity sd
     vmax: np.ndarray = field(default_factory=lambda: np.full(NDOF, 0.1))       # velocity clamp
     motion: np.ndarray = field(default_factory=lambda: np.zeros(NDOF))         # constant-velocity prediction gain
-    centre_tau: float = 0.0     # > 0: each stage's estimate is the pbests' mean weighted by exp(-df / tau)
-    motion_smoothing: float = 1.0  # the motion model's velocity: this share of the last change, the rest the old
-    centre_last: bool = False   # only the last stage's (the frame's result); the others: the global best
-    motion_spread: float = 0.0  # each particle's gain is motion x (1 + motion_spread U(-1, 1)), per chain
     min_depth: float = 0.05    # corners closer than this to the camera plane (m) invalidate a cone
     wide_every: int = 0        # every n-th particle re-diversifies with wide_scale x sigma (0: none)
     wide_scale: float = 3.0
@@ -229,7 +225,6 @@ class SwarmEngine:
         self.history = wp.zeros(self.K, dtype=float, device=d)
         self.center_prev = wp.zeros(NDOF, dtype=float, device=d)
         self.center_prev2 = wp.zeros(NDOF, dtype=float, device=d)
-        self.centre = wp.zeros(NDOF, dtype=float, device=d)
         nout = NDOF + 1 + 2 * C
         self.out = wp.zeros(nout, dtype=float, device=d)
         self.h_out = wp.zeros(nout, dtype=float, device="cpu", pinned=pinned)
@@ -307,18 +302,17 @@ class SwarmEngine:
         self._launch(kswarm.rediversify, self.P, [self.center_prev, self.center_prev2, self.motion, self.sigma,
                                                   self.sigma_v, self.lo, self.hi, int(p.wide_every),
                                                   float(p.wide_scale), float(p.trunk_coupling), float(p.hip_coupling),
-                                                  float(p.motion_spread), self.masks, self.rng,
+                                                  self.masks, self.rng,
                                                   self.x, self.v, self.pbest_f])
         self._hypotheses(0)
         self._launch(kswarm.draw_uniforms, (self.P, self.K * 2 * NDOF), [self.rng, self.r])
         k = 0
         for stage, (n_it, _) in enumerate(self.plan):
             if stage > 0:
-                self._best_centre(0.0 if p.centre_last else p.centre_tau)
                 self._launch(kswarm.restage, self.P, [stage, self.masks, self.sigma, self.sigma_v, self.lo, self.hi,
                                                       int(p.wide_every), float(p.wide_scale), float(p.trunk_coupling),
-                                                      float(p.hip_coupling), self.centre,
-                                                      self.rng, self.x, self.v, self.pbest_f])
+                                                      float(p.hip_coupling), self.best_key,
+                                                      self.pbest, self.rng, self.x, self.v, self.pbest_f])
                 self._hypotheses(stage)
             for i in range(n_it):
                 if i > 0:
@@ -329,17 +323,11 @@ class SwarmEngine:
                 self._evaluate(stage)
                 self._global_best(k)
                 k += 1
-        self._best_centre(p.centre_tau)
-        self._launch(kswarm.finish_frame, 1, [self.best_key, self.centre, self.pbest_f, self.handicap,
-                                              self.pbest_cam_fit, self.pbest_cam_iou,
-                                              float(p.motion_smoothing), self.center_prev,
+        self._launch(kswarm.finish_frame, 1, [self.best_key, self.pbest, self.pbest_f, self.handicap,
+                                              self.pbest_cam_fit, self.pbest_cam_iou, self.center_prev,
                                               self.center_prev2, self.out])
         wp.copy(self.h_out, self.out, stream=s)
         wp.copy(self.h_history, self.history, stream=s)
-
-    def _best_centre(self, tau: float) -> None:
-        self._launch(kswarm.best_centre, 1, [self.best_key, self.pbest, self.pbest_f, self.handicap,
-                                             float(tau), self.centre])
 
     def _hypotheses(self, stage: int) -> None:
         """After a stage's (re-)diversification: the limb-reset particles (PSOParams.reset_every; none

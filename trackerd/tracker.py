@@ -58,24 +58,21 @@ class TrackerConfig:
                                      # rest is overlap / model. The paper: 1/2. More penalises limbs the
                                      # model hides (a forearm or shank folded into its parent cone)
     fps: float = 25.0
-    # expected speed of each DOF group (m/s for position, rad/s for angles): sigma = speed / fps
-    speed: dict = field(default_factory=lambda: {"position": 0.5, "orientation": 1.2, "spine": 1.0,
-                                                  "arms": 4.0, "legs": 3.0})
+    # expected speed of each DOF group (m/s for position, rad/s for angles): sigma = speed / fps.
+    # Half the speeds of sessions 7-11 (0.5, 1.2, 1.0, 4.0, 3.0) since session 12, with the adaptive
+    # spread on: the swarm samples tightly while the body moves slowly and widens where a DOF moved
+    # fast in the last frame (docs/accuracy.md, Session 12)
+    speed: dict = field(default_factory=lambda: {"position": 0.25, "orientation": 0.6, "spine": 0.5,
+                                                  "arms": 2.0, "legs": 1.5})
     # adaptive spread: each DOF's spread is max(sigma, adaptive_spread x its change over the last
-    # frame), at most adaptive_max x sigma, so a fast kick or swing is still sampled (0: off)
-    adaptive_spread: float = 0.0
+    # frame), at most adaptive_max x sigma, so a fast kick or swing is still sampled (0: off; 1 since
+    # session 12)
+    adaptive_spread: float = 1.0
     adaptive_max: float = 3.0
     velocity_clamp: float = 1.0      # |v| <= velocity_clamp * sigma
     velocity_init: float = 0.25      # initial velocity sd = velocity_init * sigma
     motion_gain: float = 0.7         # constant-velocity prediction of the root position
     joint_motion_gain: float = 0.5   # the same for the angles (0.3 before session 10)
-    motion_gains: dict = field(default_factory=dict)  # per DOF group (GROUPS), in place of the two above
-    centre_tau: float = 0.0          # > 0: each stage's estimate is the pbests' mean weighted by
-                                     # exp(-(f - f_best) / centre_tau) (kernels/swarm.py best_centre)
-    centre_last: bool = False
-    motion_smoothing: float = 1.0
-    motion_spread: float = 0.0       # each particle predicts with the gains x (1 + motion_spread U(-1, 1)),
-                                     # one factor per chain (kernels/swarm.py motion_factor)
     schedule: str | list = "hierarchical"  # "flat": the paper's single PSO over all DOFs;
                                      # "hierarchical": trunk and legs first, then arms (each stage
                                      # re-diversified); or a list of [iterations, [groups]] stages
@@ -190,7 +187,7 @@ class TrackerConfig:
                   "appearance_min_samples"):
             positive_int(n)
         for n in ("w", "c1", "c2", "w1", "w2", "fps", "velocity_clamp", "velocity_init", "motion_gain", "joint_motion_gain",
-                  "motion_spread", "centre_tau", "lost_fitness", "init_scale_margin", "wide_scale", "limb_reset_scale", "adaptive_spread",
+                  "lost_fitness", "init_scale_margin", "wide_scale", "limb_reset_scale", "adaptive_spread",
                   "appearance", "forearm_margin"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
@@ -223,12 +220,6 @@ class TrackerConfig:
             raise ConfigError(source, f"{prefix}.limb_reset_uniform", "true or false", self.limb_reset_uniform)
         if self.fps <= 0:
             raise ConfigError(source, f"{prefix}.fps", "a frame rate > 0", self.fps)
-        if not isinstance(self.motion_gains, dict) or set(self.motion_gains) - set(GROUPS):
-            raise ConfigError(source, f"{prefix}.motion_gains", f"a mapping with keys among {GROUPS}",
-                              self.motion_gains)
-        for g, v in self.motion_gains.items():
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v) or v < 0:
-                raise ConfigError(source, f"{prefix}.motion_gains.{g}", "a finite gain >= 0", v)
         if not isinstance(self.speed, dict) or set(self.speed) - set(GROUPS):
             raise ConfigError(source, f"{prefix}.speed", f"a mapping with keys among {GROUPS}", self.speed)
         for g, v in self.speed.items():
@@ -423,13 +414,9 @@ class Tracker:
         motion = np.zeros(NDOF)
         motion[:] = cfg.joint_motion_gain
         motion[:3] = cfg.motion_gain
-        for g, gain in cfg.motion_gains.items():
-            motion[np.array(DOF_GROUPS) == g] = gain
         stages = schedule_stages(cfg.schedule, cfg.iterations)
         self.params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, coverage=cfg.coverage, sigma=sigma,
                                 sigma_v=cfg.velocity_init * sigma, vmax=cfg.velocity_clamp * sigma, motion=motion,
-                                motion_spread=cfg.motion_spread, centre_tau=cfg.centre_tau,
-                                centre_last=cfg.centre_last, motion_smoothing=cfg.motion_smoothing,
                                 wide_every=cfg.wide_every, wide_scale=cfg.wide_scale, trunk_coupling=cfg.trunk_coupling,
                                 hip_coupling=cfg.hip_coupling,
                                 rest=neutral_pose(self.body), reset_every=cfg.limb_reset_every,

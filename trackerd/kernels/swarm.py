@@ -93,37 +93,6 @@ def predicted(d: int, center_prev: wp.array(dtype=float), center_prev2: wp.array
 
 
 @wp.func
-def chain_of(d: int) -> int:
-    """The kinematic chain of DOF d: 0 the trunk (position, orientation, spine, head), 1-2 the arms,
-    3-4 the legs."""
-    c = int(0)
-    if d >= LIMB_DOF0:
-        c = 1 + (d - LIMB_DOF0) / LIMB_DOFS
-    return c
-
-
-@wp.func
-def motion_factor(p: int, d: int, state: wp.uint32, spread: float) -> float:
-    """Particle p's factor on the motion prediction of DOF d: 1 + spread (2u - 1), u uniform, one u per
-    particle and chain (chain_of), so that the swarm spreads along each chain's velocity as well as
-    across it. Drawn from a generator seeded by the particle's state, which it does not advance (so
-    spread 0 leaves every other draw as it was); particle 0 and spread 0: 1."""
-    f = float(1.0)
-    if spread > 0.0 and p > 0:
-        aux = wp.rand_init(int(state), 7919 + chain_of(d))
-        f = 1.0 + spread * (2.0 * wp.randf(aux) - 1.0)
-    return f
-
-
-@wp.func
-def predicted_spread(d: int, center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype=float),
-                     motion: wp.array(dtype=float), factor: float, lo: wp.array(dtype=float),
-                     hi: wp.array(dtype=float)) -> float:
-    """predicted() with the motion gain times ``factor`` (motion_factor)."""
-    return wp.clamp(center_prev[d] + factor * motion[d] * (center_prev[d] - center_prev2[d]), lo[d], hi[d])
-
-
-@wp.func
 def sample_dof(p: int, c: float, m: float, scale: float, sd: float, sd_v: float, nx: float, nv: float,
                lo: float, hi: float) -> wp.vec2:
     """(position, velocity) of one DOF around c with spread m * scale * sd; particle 0 keeps c."""
@@ -138,7 +107,7 @@ def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype
                 motion: wp.array(dtype=float), sigma: wp.array(dtype=float),
                 sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
                 wide_every: int, wide_scale: float, trunk_coupling: float, hip_coupling: float,
-                motion_spread: float, masks: wp.array2d(dtype=float),
+                masks: wp.array2d(dtype=float),
                 rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float), v: wp.array2d(dtype=float),
                 pbest_f: wp.array(dtype=float)):
     """x ~ N(c, diag(sigma^2)) around the motion-predicted last best c; particle 0 keeps c exactly.
@@ -148,11 +117,9 @@ def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype
     are drawn relative to the pelvis's draw (couple_to_pelvis)."""
     p = wp.tid()
     state = rng[p]
-    seed = state
     scale = spread_scale(p, wide_every, wide_scale)
     for d in range(NDOF):
-        c = predicted_spread(d, center_prev, center_prev2, motion, motion_factor(p, d, seed, motion_spread),
-                             lo, hi)
+        c = predicted(d, center_prev, center_prev2, motion, lo, hi)
         # draw unconditionally: a random call inside a branch would not advance the stored state
         nx = wp.randn(state)
         nv = wp.randn(state)
@@ -160,10 +127,9 @@ def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype
         x[p, d] = xv[0]
         v[p, d] = xv[1]
     if trunk_coupling != 0.0 or hip_coupling != 0.0:
-        g = motion_factor(p, ROOT_YAW, seed, motion_spread)
-        cq = wp.vec3(predicted_spread(ROOT_YAW, center_prev, center_prev2, motion, g, lo, hi),
-                     predicted_spread(ROOT_PITCH, center_prev, center_prev2, motion, g, lo, hi),
-                     predicted_spread(ROOT_ROLL, center_prev, center_prev2, motion, g, lo, hi))
+        cq = wp.vec3(predicted(ROOT_YAW, center_prev, center_prev2, motion, lo, hi),
+                     predicted(ROOT_PITCH, center_prev, center_prev2, motion, lo, hi),
+                     predicted(ROOT_ROLL, center_prev, center_prev2, motion, lo, hi))
         couple_to_pelvis(p, trunk_coupling, hip_coupling, masks, 0, cq, lo, hi, x)
     rng[p] = state
     pbest_f[p] = 1.0e30
@@ -173,22 +139,23 @@ def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype
 def restage(stage: int, masks: wp.array2d(dtype=float), sigma: wp.array(dtype=float),
             sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
             wide_every: int, wide_scale: float, trunk_coupling: float, hip_coupling: float,
-            centre: wp.array(dtype=float), rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float),
+            best_key: wp.array(dtype=wp.uint64),
+            pbest: wp.array2d(dtype=float), rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float),
             v: wp.array2d(dtype=float), pbest_f: wp.array(dtype=float)):
-    """Start a stage of a hierarchical schedule: the swarm re-diversifies around the stage's centre
-    (best_centre: the global best, or the best pbests' weighted mean) on the stage's DOFs
-    (``masks[stage]``); the other DOFs take the centre's values."""
+    """Start a stage of a hierarchical schedule: the swarm re-diversifies around the global best on
+    the stage's DOFs (``masks[stage]``); the other DOFs take the global best's values."""
     p = wp.tid()
+    g = best_index(best_key)
     state = rng[p]
     scale = spread_scale(p, wide_every, wide_scale)
     for d in range(NDOF):
         nx = wp.randn(state)
         nv = wp.randn(state)
-        xv = sample_dof(p, centre[d], masks[stage, d], scale, sigma[d], sigma_v[d], nx, nv, lo[d], hi[d])
+        xv = sample_dof(p, pbest[g, d], masks[stage, d], scale, sigma[d], sigma_v[d], nx, nv, lo[d], hi[d])
         x[p, d] = xv[0]
         v[p, d] = xv[1]
     if trunk_coupling != 0.0 or hip_coupling != 0.0:
-        cq = wp.vec3(centre[ROOT_YAW], centre[ROOT_PITCH], centre[ROOT_ROLL])
+        cq = wp.vec3(pbest[g, ROOT_YAW], pbest[g, ROOT_PITCH], pbest[g, ROOT_ROLL])
         couple_to_pelvis(p, trunk_coupling, hip_coupling, masks, stage, cq, lo, hi, x)
     rng[p] = state
     pbest_f[p] = 1.0e30
@@ -316,50 +283,18 @@ def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), w: float, c
 
 
 @wp.kernel
-def best_centre(best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=float),
-                pbest_f: wp.array(dtype=float), handicap: wp.array(dtype=float), tau: float,
-                centre: wp.array(dtype=float)):
-    """The swarm's estimate after a stage: the global best (``tau`` 0), or the mean of the pbests
-    weighted by exp(-(f - f_best) / tau) (f with its handicap: a re-drawn forearm counts only where it
-    beats the margin), so that the estimate is not the one luckiest hypothesis but the best few's
-    consensus."""
-    g = best_index(best_key)
-    for d in range(NDOF):
-        centre[d] = pbest[g, d]
-    if tau > 0.0:
-        fb = pbest_f[g]
-        wsum = float(0.0)
-        for d in range(NDOF):
-            centre[d] = 0.0
-        for q in range(pbest_f.shape[0]):
-            f = pbest_f[q]
-            wq = wp.exp(-wp.max(f - fb, 0.0) / tau)
-            if f > 1.0e20 or wq < 1.0e-6:
-                wq = 0.0
-            wsum += wq
-            for d in range(NDOF):
-                centre[d] = centre[d] + wq * (pbest[q, d] - pbest[g, d])
-        for d in range(NDOF):
-            centre[d] = pbest[g, d] + centre[d] / wsum
-
-
-@wp.kernel
-def finish_frame(best_key: wp.array(dtype=wp.uint64), centre: wp.array(dtype=float),
+def finish_frame(best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=float),
                  pbest_f: wp.array(dtype=float), handicap: wp.array(dtype=float),
                  pbest_cam_fit: wp.array2d(dtype=float), pbest_cam_iou: wp.array2d(dtype=float),
-                 alpha: float, center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype=float),
+                 center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype=float),
                  out: wp.array(dtype=float)):
-    """out = [state (26): the centre (best_centre), fitness, per-camera fitness (C), per-camera IoU (C)
-    of the global best]; shift the motion history: the motion model's velocity center_prev -
-    center_prev2 becomes alpha x this frame's change + (1 - alpha) x the last velocity (alpha 1: the
-    change)."""
+    """out = [state (26), fitness, per-camera fitness (C), per-camera IoU (C)]; shift the motion history."""
     g = best_index(best_key)
     ncam = pbest_cam_fit.shape[1]
     for d in range(NDOF):
-        vel = alpha * (centre[d] - center_prev[d]) + (1.0 - alpha) * (center_prev[d] - center_prev2[d])
-        center_prev2[d] = centre[d] - vel
-        center_prev[d] = centre[d]
-        out[d] = centre[d]
+        center_prev2[d] = center_prev[d]
+        center_prev[d] = pbest[g, d]
+        out[d] = pbest[g, d]
     out[NDOF] = pbest_f[g] - handicap[g]
     for c in range(ncam):
         out[NDOF + 1 + c] = pbest_cam_fit[g, c]
