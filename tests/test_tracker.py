@@ -438,6 +438,21 @@ def test_adaptive_spread_widens_the_sampling_of_the_dofs_that_moved():
             np.testing.assert_allclose(trk.engine.vmax.numpy(), cfg.velocity_clamp * want, rtol=1e-5)
         prev = est.state
     assert widened > 0 and np.all(sig <= base * 2.5 * (1 + 1e-6))
+    # the defaults (since session 12): half the old spread, widened by the adaptive spread at factor 1
+    dflt = TrackerConfig(**{**FAST, "init_bodies": ("medium",)})
+    assert dflt.adaptive_spread == 1.0 and dflt.adaptive_max == 3.0
+    old = TrackerConfig(**{**FAST, "speed": {"position": 0.5, "orientation": 1.2, "spine": 1.0, "arms": 4.0,
+                                             "legs": 3.0}})
+    np.testing.assert_allclose(dflt.sigma(), 0.5 * old.sigma())
+    trk = Tracker(cams, body, dflt)
+    prev = None
+    for f in range(3):
+        est = trk.step(model_observations(walking_pose(body, f / 8), body, cams), f)
+        if prev is not None:
+            want = dflt.sigma() * np.clip(np.abs(est.state - prev) / dflt.sigma(), 1.0, 3.0)
+            np.testing.assert_allclose(trk.engine.sigma.numpy(), want, rtol=1e-5)
+        prev = est.state
+    assert np.any(trk.engine.sigma.numpy() > dflt.sigma() * 1.01)
     off = Tracker(cams, body, TrackerConfig(**{**FAST, "init_bodies": ("medium",), "adaptive_spread": 0.0}))
     for f in range(3):
         off.step(model_observations(walking_pose(body, f / 8), body, cams), f)
