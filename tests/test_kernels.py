@@ -505,6 +505,39 @@ def test_rediversify_statistics():
     assert not np.allclose(x.numpy()[1:], xs[1:])
 
 
+def adapt_spread_ref(c1, c2, sigma0, factor, cap):
+    """numpy reference of kernels/swarm.py adapt_spread: the spread's scale per DOF."""
+    ch = np.asarray(c1, np.float64) - np.asarray(c2, np.float64)
+    yaw = DOF_INDEX["root_yaw"]
+    ch[yaw] = (ch[yaw] + np.pi) % (2 * np.pi) - np.pi
+    with np.errstate(invalid="ignore"):
+        scale = np.clip(factor * np.abs(ch) / sigma0, 1.0, cap)
+    return np.where(np.isfinite(ch), scale, 1.0)
+
+
+@pytest.mark.parametrize("factor,cap", [(1.0, 3.0), (2.0, 2.5)])
+def test_adapt_spread_matches_reference(factor, cap):
+    """The next frame's spreads: the configured ones x clip(factor |change| / sigma, 1, cap), the
+    heading's change modulo 2 pi (a turn across +-pi is a small change), a NaN change: the configured."""
+    rng = np.random.default_rng(5)
+    sigma0 = rng.uniform(0.01, 0.1, NDOF).astype(np.float32)
+    c2 = rng.uniform(-1, 1, NDOF).astype(np.float32)
+    c1 = (c2 + rng.normal(0, 1, NDOF) * sigma0 * 2).astype(np.float32)
+    yaw = DOF_INDEX["root_yaw"]
+    c2[yaw], c1[yaw] = 3.10, -3.10                    # 0.083 rad across the wrap, not 6.2
+    c1[DOF_INDEX["l_knee_flex"]] = np.nan
+    arr = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device=DEV)
+    out = [wp.zeros(NDOF, dtype=float, device=DEV) for _ in range(3)]
+    wp.launch(kswarm.adapt_spread, dim=NDOF, inputs=[arr(c1), arr(c2), arr(sigma0), arr(0.25 * sigma0),
+                                                     arr(2 * sigma0), factor, cap, *out], device=DEV)
+    want = adapt_spread_ref(c1, c2, sigma0, factor, cap)
+    np.testing.assert_allclose(out[0].numpy(), sigma0 * want, rtol=1e-5)
+    np.testing.assert_allclose(out[1].numpy(), 0.25 * sigma0 * want, rtol=1e-5)
+    np.testing.assert_allclose(out[2].numpy(), 2 * sigma0 * want, rtol=1e-5)
+    assert want[yaw] == pytest.approx(np.clip(factor * 0.0832 / sigma0[yaw], 1, cap), rel=1e-2)
+    assert want[DOF_INDEX["l_knee_flex"]] == 1.0 and (want > 1).any() and (want == 1).any()
+
+
 def test_draw_uniforms_in_unit_interval():
     P, n = 64, 3 * 2 * NDOF
     st = wp.zeros(P, dtype=wp.uint32, device=DEV)

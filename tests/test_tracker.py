@@ -433,9 +433,9 @@ def test_adaptive_spread_widens_the_sampling_of_the_dofs_that_moved():
         else:
             change = np.abs(est.state - prev)
             want = base * np.clip(2.0 * change / base, 1.0, 2.5)
-            np.testing.assert_allclose(sig, want, rtol=1e-5)
+            np.testing.assert_allclose(sig, want, rtol=1e-4)
             widened += int((want > base * 1.01).sum())
-            np.testing.assert_allclose(trk.engine.vmax.numpy(), cfg.velocity_clamp * want, rtol=1e-5)
+            np.testing.assert_allclose(trk.engine.vmax.numpy(), cfg.velocity_clamp * want, rtol=1e-4)
         prev = est.state
     assert widened > 0 and np.all(sig <= base * 2.5 * (1 + 1e-6))
     # the defaults (since session 12): half the old spread, widened by the adaptive spread at factor 1
@@ -450,9 +450,11 @@ def test_adaptive_spread_widens_the_sampling_of_the_dofs_that_moved():
         est = trk.step(model_observations(walking_pose(body, f / 8), body, cams), f)
         if prev is not None:
             want = dflt.sigma() * np.clip(np.abs(est.state - prev) / dflt.sigma(), 1.0, 3.0)
-            np.testing.assert_allclose(trk.engine.sigma.numpy(), want, rtol=1e-5)
+            np.testing.assert_allclose(trk.engine.sigma.numpy(), want, rtol=1e-4)
         prev = est.state
     assert np.any(trk.engine.sigma.numpy() > dflt.sigma() * 1.01)
+    trk.adopt(prev)                            # a pose found elsewhere: the spread starts again
+    np.testing.assert_allclose(trk.engine.sigma.numpy(), dflt.sigma(), rtol=1e-6)
     off = Tracker(cams, body, TrackerConfig(**{**FAST, "init_bodies": ("medium",), "adaptive_spread": 0.0}))
     for f in range(3):
         off.step(model_observations(walking_pose(body, f / 8), body, cams), f)

@@ -67,6 +67,11 @@ class PSOParams:
     sigma_v: np.ndarray = field(default_factory=lambda: np.full(NDOF, 0.02))   # initial velocity sd
     vmax: np.ndarray = field(default_factory=lambda: np.full(NDOF, 0.1))       # velocity clamp
     motion: np.ndarray = field(default_factory=lambda: np.zeros(NDOF))         # constant-velocity prediction gain
+    # adaptive spread (kernels/swarm.py adapt_spread, at the end of every frame, in the graph): the
+    # next frame samples each DOF with sigma x clip(adaptive_spread |change| / sigma, 1, adaptive_max),
+    # its velocities likewise (0: the configured spread always)
+    adaptive_spread: float = 0.0
+    adaptive_max: float = 3.0
     min_depth: float = 0.05    # corners closer than this to the camera plane (m) invalidate a cone
     wide_every: int = 0        # every n-th particle re-diversifies with wide_scale x sigma (0: none)
     wide_scale: float = 3.0
@@ -167,6 +172,10 @@ class SwarmEngine:
         self.sigma = arr(p.sigma)
         self.sigma_v = arr(p.sigma_v)
         self.vmax = arr(p.vmax)
+        # the configured spreads; sigma, sigma_v and vmax above are the ones in force (adapt_spread)
+        self.sigma0 = arr(p.sigma)
+        self.sigma_v0 = arr(p.sigma_v)
+        self.vmax0 = arr(p.vmax)
         self.motion = arr(p.motion)
         self.rest = arr(np.zeros(NDOF) if p.rest is None else p.rest)
         self.plan = p.stage_plan(self.K)
@@ -326,6 +335,10 @@ class SwarmEngine:
         self._launch(kswarm.finish_frame, 1, [self.best_key, self.pbest, self.pbest_f, self.handicap,
                                               self.pbest_cam_fit, self.pbest_cam_iou, self.center_prev,
                                               self.center_prev2, self.out])
+        if p.adaptive_spread > 0:
+            self._launch(kswarm.adapt_spread, NDOF, [self.center_prev, self.center_prev2, self.sigma0, self.sigma_v0,
+                                                     self.vmax0, float(p.adaptive_spread), float(p.adaptive_max),
+                                                     self.sigma, self.sigma_v, self.vmax])
         wp.copy(self.h_out, self.out, stream=s)
         wp.copy(self.h_history, self.history, stream=s)
 
@@ -397,9 +410,17 @@ class SwarmEngine:
         self._write(self.body, body.as_vector())
 
     def set_sampling(self, sigma=None, sigma_v=None, vmax=None, motion=None) -> None:
-        for dst, val in ((self.sigma, sigma), (self.sigma_v, sigma_v), (self.vmax, vmax), (self.motion, motion)):
+        """New configured spreads (and motion gains); the adaptive spread starts again from them."""
+        for dst, val in ((self.sigma0, sigma), (self.sigma_v0, sigma_v), (self.vmax0, vmax), (self.motion, motion)):
             if val is not None:
                 self._write(dst, val)
+        self.reset_spread()
+
+    def reset_spread(self) -> None:
+        """The next frame samples with the configured spreads (the adaptive spread's history is gone:
+        a new start, an adopted pose, a lost track)."""
+        for dst, src in ((self.sigma, self.sigma0), (self.sigma_v, self.sigma_v0), (self.vmax, self.vmax0)):
+            wp.copy(dst, src, stream=self.stream)
 
     # --------------------------------------------------------------------- frame
     def run_frame(self) -> FrameResult:

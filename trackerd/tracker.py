@@ -417,6 +417,7 @@ class Tracker:
         stages = schedule_stages(cfg.schedule, cfg.iterations)
         self.params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, coverage=cfg.coverage, sigma=sigma,
                                 sigma_v=cfg.velocity_init * sigma, vmax=cfg.velocity_clamp * sigma, motion=motion,
+                                adaptive_spread=cfg.adaptive_spread, adaptive_max=cfg.adaptive_max,
                                 wide_every=cfg.wide_every, wide_scale=cfg.wide_scale, trunk_coupling=cfg.trunk_coupling,
                                 hip_coupling=cfg.hip_coupling,
                                 rest=neutral_pose(self.body), reset_every=cfg.limb_reset_every,
@@ -437,7 +438,6 @@ class Tracker:
         self.initialized = False
         self.lost_count = 0
         self.last_state: np.ndarray | None = None
-        self._spread = np.ones(NDOF)  # the adaptive spread in force, per DOF (1: the configured sigma)
         self.appearance: AppearanceModel | None = None   # the cones' colours of the current track
 
     # ------------------------------------------------------------------ helpers
@@ -575,31 +575,13 @@ class Tracker:
             n += 1
         return best, body, False
 
-    def _adapt_spread(self, state: np.ndarray, previous: np.ndarray | None) -> None:
-        """tracker.adaptive_spread: the next frame's spread per DOF from this frame's change."""
-        cfg = self.config
-        if cfg.adaptive_spread <= 0:
-            return
-        sigma = self.params.sigma
-        scale = np.ones(NDOF)
-        if previous is not None and np.all(np.isfinite(state)):
-            change = np.abs(state - previous)
-            yaw = DOF_INDEX["root_yaw"]
-            change[yaw] = abs((state[yaw] - previous[yaw] + np.pi) % (2 * np.pi) - np.pi)
-            scale = np.clip(cfg.adaptive_spread * change / sigma, 1.0, cfg.adaptive_max)
-        if np.array_equal(scale, self._spread):
-            return
-        self._spread = scale
-        sig = sigma * scale
-        self.engine.set_sampling(sigma=sig, sigma_v=cfg.velocity_init * sig, vmax=cfg.velocity_clamp * sig)
-
     def adopt(self, state) -> None:
         """Go on from ``state`` (a pose of this frame found elsewhere, e.g. another pass over the
         recording) as if this frame's search had found it; the motion model restarts from rest."""
         state = np.asarray(state, dtype=np.float64)
         self.engine.set_center(state)
         self.last_state = state
-        self._adapt_spread(state, None)
+        self.engine.reset_spread()
 
     def start_at(self, state, body: BodyDims, appearance: AppearanceModel | None = None) -> None:
         """Begin tracking from ``state`` with ``body``: the end of the automatic start, or a backward
@@ -679,14 +661,13 @@ class Tracker:
             self.lost_count += 1
         else:
             self.lost_count = 0
-        self._adapt_spread(state, self.last_state)
         if bad or self.lost_count >= self.config.lost_frames:
             status = "lost"
             log.warning("frame %d: track lost (fitness %.3f, pose %s); re-initialising", frame, res.fitness,
                         "invalid" if bad else "valid")
             held = self.last_state          # read before reset() forgets it
             self.reset()
-            self._adapt_spread(state, None)
+            self.engine.reset_spread()
             if bad:
                 state = held if held is not None else state
                 res.state = np.nan_to_num(state)

@@ -14,6 +14,7 @@ from .common import (LEG_DOF0, LIMB_ABD, LIMB_BEND, LIMB_DOF0, LIMB_DOFS, LIMB_T
 KEY_NONE = wp.constant(wp.uint64(0xFFFFFFFFFFFFFFFF))
 FIT_SCALE = wp.constant(1.0e6)
 FIT_MAX = wp.constant(4000.0)
+TWO_PI = wp.constant(6.283185307179586)
 
 
 @wp.kernel
@@ -299,6 +300,27 @@ def finish_frame(best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=fl
     for c in range(ncam):
         out[NDOF + 1 + c] = pbest_cam_fit[g, c]
         out[NDOF + 1 + ncam + c] = pbest_cam_iou[g, c]
+
+
+@wp.kernel
+def adapt_spread(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype=float),
+                 sigma0: wp.array(dtype=float), sigma_v0: wp.array(dtype=float), vmax0: wp.array(dtype=float),
+                 factor: float, cap: float, sigma: wp.array(dtype=float), sigma_v: wp.array(dtype=float),
+                 vmax: wp.array(dtype=float)):
+    """The adaptive spread (after finish_frame, so center_prev - center_prev2 is this frame's change):
+    each DOF's next spread, initial-velocity spread and velocity clamp are the configured ones
+    (sigma0, sigma_v0, vmax0) times clip(factor |change| / sigma0, 1, cap); the heading's change is
+    taken modulo 2 pi. A change that is not finite gives the configured spread."""
+    d = wp.tid()
+    ch = center_prev[d] - center_prev2[d]
+    if d == ROOT_YAW:
+        ch = ch - TWO_PI * wp.floor((ch + wp.pi) / TWO_PI)
+    scale = float(1.0)
+    if ch == ch and wp.abs(ch) < 1.0e30 and sigma0[d] > 0.0:
+        scale = wp.clamp(factor * wp.abs(ch) / sigma0[d], 1.0, cap)
+    sigma[d] = sigma0[d] * scale
+    sigma_v[d] = sigma_v0[d] * scale
+    vmax[d] = vmax0[d] * scale
 
 
 @wp.func
