@@ -666,8 +666,7 @@ class Tracker:
             log.warning("frame %d: track lost (fitness %.3f, pose %s); re-initialising", frame, res.fitness,
                         "invalid" if bad else "valid")
             held = self.last_state          # read before reset() forgets it
-            self.reset()
-            self.engine.reset_spread()
+            self.reset()                    # the next start's start_at -> adopt resets the spread
             if bad:
                 state = held if held is not None else state
                 res.state = np.nan_to_num(state)

@@ -316,7 +316,7 @@ def adapt_spread(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtyp
     if d == ROOT_YAW:
         ch = ch - TWO_PI * wp.floor((ch + wp.pi) / TWO_PI)
     scale = float(1.0)
-    if ch == ch and wp.abs(ch) < 1.0e30 and sigma0[d] > 0.0:
+    if wp.isfinite(ch) and sigma0[d] > 0.0:
         scale = wp.clamp(factor * wp.abs(ch) / sigma0[d], 1.0, cap)
     sigma[d] = sigma0[d] * scale
     sigma_v[d] = sigma_v0[d] * scale
