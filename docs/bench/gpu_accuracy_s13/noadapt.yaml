@@ -1,0 +1,2 @@
+tracker:
+  adaptive_spread: 0.0
