@@ -353,7 +353,7 @@ def test_update_swarm_matches_formula_and_limits():
     k, w, c1, c2 = 1, 0.7, 1.5, 1.5
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
     masks = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
-    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, masks, w, c1, c2, 0.0, 0.0, arr(vmax), arr(lo), arr(hi), arr(r), key,
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, masks, 0, w, c1, c2, 0.0, 0.0, arr(vmax), arr(lo), arr(hi), arr(r), key,
                                                    arr(pbest), xw, vw], device=DEV)
     r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
     r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
@@ -407,7 +407,7 @@ def test_update_swarm_with_trunk_coupling_matches_reference(stage_mask):
     key = wp.array(np.array([(5 << 32) | g], dtype=np.uint64), dtype=wp.uint64, device=DEV)
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
     xw, vw = arr(x), arr(v)
-    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), w, c1, c2, *kc, arr(vmax), arr(lo),
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), 0, w, c1, c2, *kc, arr(vmax), arr(lo),
                                                    arr(hi), arr(r), key, arr(pbest), xw, vw], device=DEV)
     r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
     r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
@@ -432,7 +432,7 @@ def test_update_swarm_with_trunk_coupling_matches_reference(stage_mask):
         for d, q, c in _coupled_pairs(full):
             pb2[:, d] -= c * (pb2[:, q] - x2[:, q])
         xw2, vw2 = arr(x2), arr(np.zeros_like(v))
-        wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), w, c1, c2, *full, arr(vmax),
+        wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), 0, w, c1, c2, *full, arr(vmax),
                                                        arr(lo), arr(hi), arr(r), key, arr(pb2), xw2, vw2], device=DEV)
         xn = xw2.numpy()
         moved = [3, 4, 5] + [d for d, _, _ in _coupled_pairs(full)]
@@ -460,7 +460,7 @@ def test_rediversify_with_pelvis_coupling_draws_torso_and_thighs_with_their_own_
         pf = wp.zeros(P, dtype=float, device=DEV)
         wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
                                                       arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, *kc,
-                                                      ones, rng_state, x, v, pf], device=DEV)
+                                                      ones, 0, rng_state, x, v, pf], device=DEV)
         draws[kc] = x.numpy().copy()
     a, b = draws[(0.0, 0.0)], draws[(1.0, 1.0)]
     assert np.array_equal(b[0], center)
@@ -488,7 +488,7 @@ def test_rediversify_statistics():
     pf = wp.zeros(P, dtype=float, device=DEV)
     ones = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, ones, rng_state,
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, ones, 0, rng_state,
                                                   x, v, pf], device=DEV)
     xs = x.numpy().copy()   # on the CPU device .numpy() is a view
     assert np.array_equal(xs[0], center)                  # the previous best survives
@@ -500,7 +500,7 @@ def test_rediversify_statistics():
     assert np.all(pf.numpy() > 1e29)
     # a second draw is different (the state advanced)
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, ones, rng_state,
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, ones, 0, rng_state,
                                                   x, v, pf], device=DEV)
     assert not np.allclose(x.numpy()[1:], xs[1:])
 

@@ -185,7 +185,7 @@ def test_reset_limbs_resamples_one_limb_per_chosen_particle_around_the_rest_pose
         x = wp.array(np.tile(centre, (P, 1)), dtype=float, device="cpu")
         v = wp.zeros((P, NDOF), dtype=float, device="cpu")
         wp.launch(kswarm.reset_limbs, dim=P,
-                  inputs=[stage, wp.array(masks, dtype=float, device="cpu"), arr(rest), every, scale, 0, 1.0, arr(sigma),
+                  inputs=[stage, wp.array(masks, dtype=float, device="cpu"), 0, arr(rest), every, scale, 0, 1.0, arr(sigma),
                           arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), rng, x, v], device="cpu")
         xs, vs = x.numpy().copy(), v.numpy().copy()
         chosen = np.arange(P) % every == 1
@@ -239,7 +239,7 @@ def test_swap_legs_kernel_matches_reference(every):
     for stage in range(3):
         x = wp.array(x0, dtype=float, device="cpu")
         v = wp.array(v0, dtype=float, device="cpu")
-        wp.launch(kswarm.swap_legs, dim=P, inputs=[stage, wp.array(masks, dtype=float, device="cpu"), every, x, v],
+        wp.launch(kswarm.swap_legs, dim=P, inputs=[stage, wp.array(masks, dtype=float, device="cpu"), 0, every, x, v],
                   device="cpu")
         xr, vr = swap_legs_reference(x0, v0, masks, stage, every)
         assert np.array_equal(x.numpy(), xr) and np.array_equal(v.numpy(), vr)
@@ -276,7 +276,7 @@ def test_reset_limbs_uniform_mode_covers_the_joint_range():
     v = wp.zeros((P, NDOF), dtype=float, device="cpu")
     sigma = np.full(NDOF, 0.05, np.float32)
     wp.launch(kswarm.reset_limbs, dim=P,
-              inputs=[0, wp.array(np.ones((1, NDOF), np.float32), dtype=float, device="cpu"), arr(rest), every, 3.0, 1, 1.0,
+              inputs=[0, wp.array(np.ones((1, NDOF), np.float32), dtype=float, device="cpu"), 0, arr(rest), every, 3.0, 1, 1.0,
                       arr(sigma), arr(sigma), arr(DOF_LOWER), arr(DOF_UPPER), rng, x, v], device="cpu")
     xs = x.numpy().copy()
     ps = np.nonzero((np.arange(P) % every == 1) & ((np.arange(P) // every) % 4 == 3))[0]   # right leg
@@ -307,7 +307,7 @@ def test_reset_limbs_fraction_redraws_only_some_of_the_limbs_dofs():
         x = wp.array(np.tile(rest, (P, 1)), dtype=float, device="cpu")
         v = wp.zeros((P, NDOF), dtype=float, device="cpu")
         wp.launch(kswarm.reset_limbs, dim=P,
-                  inputs=[0, wp.array(np.ones((1, NDOF), np.float32), dtype=float, device="cpu"), arr(rest), every,
+                  inputs=[0, wp.array(np.ones((1, NDOF), np.float32), dtype=float, device="cpu"), 0, arr(rest), every,
                           3.0, 1, fraction, arr(sigma), arr(sigma), arr(DOF_LOWER), arr(DOF_UPPER), rng, x, v],
                   device="cpu")
         return x.numpy().copy()
@@ -531,7 +531,7 @@ def test_reset_forearms_redraws_twist_and_elbow_of_one_arm_per_chosen_particle()
         v = wp.array(v0, dtype=float, device="cpu")
         handicap = wp.array(np.full(P, 7.0, np.float32), dtype=float, device="cpu")
         wp.launch(kswarm.reset_forearms, dim=P,
-                  inputs=[stage, wp.array(masks, dtype=float, device="cpu"), every, 0.01, arr(sigma_v), arr(DOF_LOWER),
+                  inputs=[stage, wp.array(masks, dtype=float, device="cpu"), 0, every, 0.01, arr(sigma_v), arr(DOF_LOWER),
                           arr(DOF_UPPER), rng, x, v, handicap], device="cpu")
         xs, vs = x.numpy(), v.numpy()
         chosen = (np.arange(P) % every == 3)

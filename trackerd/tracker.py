@@ -76,7 +76,15 @@ class TrackerConfig:
     schedule: str | list = "hierarchical"  # "flat": the paper's single PSO over all DOFs;
                                      # "hierarchical": trunk and legs first, then arms (each stage
                                      # re-diversified); or a list of [iterations, [groups]] stages
-                                     # (schedule_stages)
+                                     # (schedule_stages); "cooperative": two particle groups search
+                                     # side by side through all the iterations (cooperative_groups)
+    # the cooperative schedule (kernels/swarm.py mask_row): the first cooperative_share of the
+    # particles search the first list of groups, the others the second, all iterations long, each
+    # group in the context of the best pose found so far (the DOFs it does not search are the global
+    # best's), so both get every iteration where the hierarchical schedule gives each half of them
+    cooperative_groups: list = field(default_factory=lambda: [["position", "orientation", "spine", "legs"],
+                                                              ["arms", "spine"]])
+    cooperative_share: float = 0.5
     # pelvis couplings (kernels/swarm.py coupling_of): where a stage searches the pelvis's orientation
     # and the spine (the hips), the swarm moves the torso's (the thighs') own orientation in place of
     # the spine's (the hips') angles, so that turning or tilting the pelvis alone leaves the torso (the
@@ -169,14 +177,25 @@ class TrackerConfig:
         if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= r < 1.0:
             raise ConfigError(source, f"{prefix}.init_scale_range", "a relative range in [0, 1)", r)
         if isinstance(self.schedule, str):
-            if self.schedule not in ("flat", "hierarchical"):
-                raise ConfigError(source, f"{prefix}.schedule", "flat, hierarchical or a list of stages",
+            if self.schedule not in ("flat", "hierarchical", "cooperative"):
+                raise ConfigError(source, f"{prefix}.schedule", "flat, hierarchical, cooperative or a list of stages",
                                   self.schedule)
         else:
             try:
                 schedule_stages(self.schedule, self.iterations)
             except ValueError as e:
                 raise ConfigError(source, f"{prefix}.schedule", str(e), self.schedule) from None
+        g = self.cooperative_groups
+        if (isinstance(g, str) or not isinstance(g, (list, tuple)) or len(g) != 2
+                or any(isinstance(x, str) or not isinstance(x, (list, tuple)) or not x for x in g)):
+            raise ConfigError(source, f"{prefix}.cooperative_groups", "two non-empty lists of stage groups", g)
+        try:
+            cooperative_masks(g)
+        except ValueError as e:
+            raise ConfigError(source, f"{prefix}.cooperative_groups", str(e), g) from None
+        v = self.cooperative_share
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 < v < 1.0:
+            raise ConfigError(source, f"{prefix}.cooperative_share", "a share in (0, 1)", v)
         for n in ("wide_every", "limb_reset_every", "leg_swap_every", "forearm_reset_every", "inner_edges",
                   "init_slice"):
             v = getattr(self, n)
@@ -269,6 +288,11 @@ def edge_cue_warning(cfg: TrackerConfig, edge_method: str) -> str | None:
     return None
 
 
+def cooperative_masks(groups) -> np.ndarray:
+    """The (2, 26) DOF masks of the cooperative schedule's two particle groups (group_mask each)."""
+    return np.stack([group_mask(g) for g in groups])
+
+
 def schedule_stages(schedule, iterations: int):
     """PSO stages for a schedule: None (flat) or [(iterations, DOF mask), ...].
 
@@ -288,7 +312,7 @@ def schedule_stages(schedule, iterations: int):
         if not stages or sum(n for n, _ in stages) != iterations:
             raise ValueError(f"stages whose iterations sum to {iterations} (got {[n for n, _ in stages]})")
         return stages
-    if schedule == "flat" or iterations < 2:
+    if schedule in ("flat", "cooperative") or iterations < 2:
         return None
     first = group_mask(["position", "orientation", "spine", "legs"])
     second = group_mask(["arms", "spine"])
@@ -425,7 +449,10 @@ class Tracker:
                                 reset_fraction=cfg.limb_reset_fraction,
                                 swap_every=cfg.leg_swap_every,
                                 forearm_every=cfg.forearm_reset_every, forearm_margin=cfg.forearm_margin,
-                                stages=stages, appearance=cfg.appearance,
+                                stages=stages,
+                                cooperative=(cooperative_masks(cfg.cooperative_groups)
+                                             if cfg.schedule == "cooperative" else None),
+                                cooperative_share=cfg.cooperative_share, appearance=cfg.appearance,
                                 appearance_samples=cfg.appearance_samples, appearance_tau=cfg.appearance_tau,
                                 appearance_stage_cones=stage_cones(stages),
                                 appearance_cones=cone_mask(cfg.appearance_cones),

@@ -103,35 +103,49 @@ def sample_dof(p: int, c: float, m: float, scale: float, sd: float, sd_v: float,
     return wp.vec2(xd, m * scale * sd_v * nv)
 
 
+@wp.func
+def mask_row(p: int, stage: int, split: int) -> int:
+    """The row of ``masks`` that particle ``p`` searches: the stage's, or, in a cooperative stage
+    (``split`` > 0: the masks hold one row per particle group), row 0 for the particles below
+    ``split`` and row 1 for the rest."""
+    row = stage
+    if split > 0:
+        if p >= split:
+            row = stage + 1
+    return row
+
+
 @wp.kernel
 def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype=float),
                 motion: wp.array(dtype=float), sigma: wp.array(dtype=float),
                 sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
                 wide_every: int, wide_scale: float, trunk_coupling: float, hip_coupling: float,
-                masks: wp.array2d(dtype=float),
+                masks: wp.array2d(dtype=float), split: int,
                 rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float), v: wp.array2d(dtype=float),
                 pbest_f: wp.array(dtype=float)):
     """x ~ N(c, diag(sigma^2)) around the motion-predicted last best c; particle 0 keeps c exactly.
     Every ``wide_every``-th particle samples with ``wide_scale`` times the spread, so a limb the
     track has lost can be found again (0 disables). Only the DOFs of the first stage's mask
-    (``masks[0]``) are sampled; the others stay at c. With the pelvis couplings the spine and the hips
-    are drawn relative to the pelvis's draw (couple_to_pelvis)."""
+    (``masks[0]``; in a cooperative stage the particle's group's row, mask_row) are sampled; the others
+    stay at c. With the pelvis couplings the spine and the hips are drawn relative to the pelvis's draw
+    (couple_to_pelvis)."""
     p = wp.tid()
     state = rng[p]
     scale = spread_scale(p, wide_every, wide_scale)
+    row = mask_row(p, 0, split)
     for d in range(NDOF):
         c = predicted(d, center_prev, center_prev2, motion, lo, hi)
         # draw unconditionally: a random call inside a branch would not advance the stored state
         nx = wp.randn(state)
         nv = wp.randn(state)
-        xv = sample_dof(p, c, masks[0, d], scale, sigma[d], sigma_v[d], nx, nv, lo[d], hi[d])
+        xv = sample_dof(p, c, masks[row, d], scale, sigma[d], sigma_v[d], nx, nv, lo[d], hi[d])
         x[p, d] = xv[0]
         v[p, d] = xv[1]
     if trunk_coupling != 0.0 or hip_coupling != 0.0:
         cq = wp.vec3(predicted(ROOT_YAW, center_prev, center_prev2, motion, lo, hi),
                      predicted(ROOT_PITCH, center_prev, center_prev2, motion, lo, hi),
                      predicted(ROOT_ROLL, center_prev, center_prev2, motion, lo, hi))
-        couple_to_pelvis(p, trunk_coupling, hip_coupling, masks, 0, cq, lo, hi, x)
+        couple_to_pelvis(p, trunk_coupling, hip_coupling, masks, row, cq, lo, hi, x)
     rng[p] = state
     pbest_f[p] = 1.0e30
 
@@ -241,17 +255,20 @@ def record_history(best_key: wp.array(dtype=wp.uint64), pbest_f: wp.array(dtype=
 
 
 @wp.kernel
-def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), w: float, c1: float, c2: float,
+def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), split: int, w: float, c1: float, c2: float,
                  trunk_coupling: float, hip_coupling: float, vmax: wp.array(dtype=float),
                  lo: wp.array(dtype=float), hi: wp.array(dtype=float), r: wp.array2d(dtype=float),
                  best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=float),
                  x: wp.array2d(dtype=float), v: wp.array2d(dtype=float)):
     """v <- w v + c1 r1 (pbest - x) + c2 r2 (gbest - x), clamped per DOF; x <- x + v within limits.
-    DOFs outside the stage's mask keep their values. A DOF coupled to a pelvis DOF that moves in this
+    DOFs outside the stage's mask keep their values; in a cooperative stage (``split`` > 0, mask_row)
+    they take the global best's, so that each group searches its DOFs in the context of the best the
+    other group has found so far. A DOF coupled to a pelvis DOF that moves in this
     stage (coupling_of) moves as u = x + k s pelvis: its velocity is u's, and its new value is u's
     new value less k s times the pelvis's new value."""
     p = wp.tid()
     g = best_index(best_key)
+    row = mask_row(p, stage, split)
     base = k * 2 * NDOF
     coupled = trunk_coupling != 0.0 or hip_coupling != 0.0
     xq = wp.vec3(x[p, ROOT_YAW], x[p, ROOT_PITCH], x[p, ROOT_ROLL])   # the pelvis DOFs before the step
@@ -265,11 +282,11 @@ def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), w: float, c
             qc = coupling_of(d, trunk_coupling, hip_coupling)
             q = int(qc[0])
             if q >= 0:
-                kc = qc[1] * masks[stage, q] * masks[stage, d]
+                kc = qc[1] * masks[row, q] * masks[row, d]
                 dp = dp + kc * (pbest[p, q] - xq[q - ROOT_YAW])
                 dg = dg + kc * (pbest[g, q] - xq[q - ROOT_YAW])
         vd = w * v[p, d] + c1 * r[p, base + d] * dp + c2 * r[p, base + NDOF + d] * dg
-        vd = masks[stage, d] * wp.clamp(vd, -vmax[d], vmax[d])
+        vd = masks[row, d] * wp.clamp(vd, -vmax[d], vmax[d])
         xd = xd + vd
         if q >= 0:
             xd = xd - kc * (x[p, q] - xq[q - ROOT_YAW])
@@ -278,6 +295,9 @@ def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), w: float, c
             vd = 0.0
         if xd > hi[d]:
             xd = hi[d]
+            vd = 0.0
+        if split > 0 and masks[row, d] == 0.0:
+            xd = pbest[g, d]
             vd = 0.0
         x[p, d] = xd
         v[p, d] = vd
@@ -357,7 +377,7 @@ def limb_of(d: int) -> int:
 
 
 @wp.kernel
-def reset_limbs(stage: int, masks: wp.array2d(dtype=float), rest: wp.array(dtype=float),
+def reset_limbs(stage: int, masks: wp.array2d(dtype=float), split: int, rest: wp.array(dtype=float),
                 reset_every: int, reset_scale: float, reset_uniform: int, reset_fraction: float,
                 sigma: wp.array(dtype=float),
                 sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
@@ -376,13 +396,14 @@ def reset_limbs(stage: int, masks: wp.array2d(dtype=float), rest: wp.array(dtype
     four at once."""
     p = wp.tid()
     limb = reset_limb(p, reset_every)
+    row = mask_row(p, stage, split)
     if limb >= 0:
         state = rng[p]
         for d in range(NDOF):
             nx = wp.randn(state)
             nv = wp.randn(state)
             u = wp.randf(state)
-            m = masks[stage, d]
+            m = masks[row, d]
             redraw = limb_of(d) == limb and m > 0.0
             if reset_fraction < 1.0:
                 # one more draw only in this mode, so that reset_fraction 1 keeps the random stream
@@ -413,7 +434,7 @@ def forearm_arm(p: int, forearm_every: int) -> int:
 
 
 @wp.kernel
-def reset_forearms(stage: int, masks: wp.array2d(dtype=float), forearm_every: int, margin: float,
+def reset_forearms(stage: int, masks: wp.array2d(dtype=float), split: int, forearm_every: int, margin: float,
                    sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
                    rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float), v: wp.array2d(dtype=float),
                    handicap: wp.array(dtype=float)):
@@ -433,8 +454,9 @@ def reset_forearms(stage: int, masks: wp.array2d(dtype=float), forearm_every: in
     frame (docs/accuracy.md, Session 11); every other particle's handicap is 0."""
     p = wp.tid()
     arm = forearm_arm(p, forearm_every)
+    row = mask_row(p, stage, split)
     handicap[p] = 0.0
-    if arm >= 0 and masks[stage, LIMB_DOF0 + arm * LIMB_DOFS + LIMB_BEND] > 0.0:
+    if arm >= 0 and masks[row, LIMB_DOF0 + arm * LIMB_DOFS + LIMB_BEND] > 0.0:
         handicap[p] = margin
         state = rng[p]
         for d in range(NDOF):
@@ -447,7 +469,7 @@ def reset_forearms(stage: int, masks: wp.array2d(dtype=float), forearm_every: in
                 d = d0 + LIMB_BEND
             u = wp.randf(state)
             nv = wp.randn(state)
-            m = masks[stage, d]
+            m = masks[row, d]
             if m > 0.0:
                 x[p, d] = lo[d] + u * (hi[d] - lo[d])
                 v[p, d] = m * sigma_v[d] * nv
@@ -462,7 +484,7 @@ def swap_particle(p: int, swap_every: int) -> bool:
 
 
 @wp.kernel
-def swap_legs(stage: int, masks: wp.array2d(dtype=float), swap_every: int,
+def swap_legs(stage: int, masks: wp.array2d(dtype=float), split: int, swap_every: int,
               x: wp.array2d(dtype=float), v: wp.array2d(dtype=float)):
     """Launched after the limb resets of a stage that searches the legs: the chosen particles
     (:func:`swap_particle`) exchange the left and right legs' DOFs (flexion, abduction, twist, knee;
@@ -472,11 +494,12 @@ def swap_legs(stage: int, masks: wp.array2d(dtype=float), swap_every: int,
     discrete one does, and it is taken only where it fits better. Each swapped particle is a sample
     around the swapped centre, because the sampling is the same for both legs."""
     p = wp.tid()
+    row = mask_row(p, stage, split)
     if swap_particle(p, swap_every):
         l0 = LIMB_DOF0 + 2 * LIMB_DOFS
         r0 = LIMB_DOF0 + 3 * LIMB_DOFS
         for j in range(LIMB_DOFS):
-            if masks[stage, l0 + j] > 0.0 and masks[stage, r0 + j] > 0.0:
+            if masks[row, l0 + j] > 0.0 and masks[row, r0 + j] > 0.0:
                 xl = x[p, l0 + j]
                 vl = v[p, l0 + j]
                 x[p, l0 + j] = x[p, r0 + j]
