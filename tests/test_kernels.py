@@ -367,6 +367,68 @@ def test_update_swarm_matches_formula_and_limits():
     assert np.all(xw.numpy() >= lo) and np.all(xw.numpy() <= hi)
 
 
+def _group_masks():
+    """The cooperative schedule's default groups as (2, NDOF) float32: trunk and legs; arms and spine."""
+    from trackerd.tracker import cooperative_masks
+    return cooperative_masks([["position", "orientation", "spine", "legs"], ["arms", "spine"]]).astype(np.float32)
+
+
+def test_update_swarm_cooperative_groups_search_their_dofs_in_the_global_bests_context():
+    """split > 0: particles below it step their group's DOFs (row 0) by the PSO formula, the rest row
+    1's; the DOFs a group does not search take the global best's values, velocity 0."""
+    rng = np.random.default_rng(26)
+    P, K, split = 40, 3, 15
+    lo, hi, x, v, pbest, r, vmax = _random_swarm(rng, P, K, 0.3, 0.5, 0.4)
+    g = 31                                   # the global best in the second group
+    key = wp.array(np.array([(99 << 32) | g], dtype=np.uint64), dtype=wp.uint64, device=DEV)
+    xw, vw = wp.array(x, dtype=float, device=DEV), wp.array(v, dtype=float, device=DEV)
+    k, w, c1, c2 = 2, 0.5, 1.0, 2.0
+    arr = lambda a: wp.array(a, dtype=float, device=DEV)
+    rows = _group_masks()
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(rows), split, w, c1, c2, 0.0, 0.0, arr(vmax), arr(lo),
+                                                   arr(hi), arr(r), key, arr(pbest), xw, vw], device=DEV)
+    mask = np.where(np.arange(P)[:, None] < split, rows[0], rows[1])
+    r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
+    r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
+    ve = mask * np.clip(w * v + c1 * r1 * (pbest - x) + c2 * r2 * (pbest[g] - x), -vmax, vmax)
+    xe = x + ve
+    out = (xe < lo) | (xe > hi)
+    xe = np.clip(xe, lo, hi)
+    ve[out] = 0.0
+    held = mask == 0
+    xe[held] = np.broadcast_to(pbest[g], xe.shape)[held]
+    ve[held] = 0.0
+    assert held[:split].any() and held[split:].any() and (~held[:split]).any() and (~held[split:]).any()
+    assert np.abs(xw.numpy() - xe).max() < 1e-5
+    assert np.abs(vw.numpy() - ve).max() < 1e-5
+
+
+def test_rediversify_cooperative_groups_draw_only_their_dofs():
+    P, split = 400, 150
+    center = neutral_pose(BodyDims()).astype(np.float32)
+    center[DOF_INDEX["l_hip_flex"]] = center[DOF_INDEX["r_elbow_flex"]] = 0.5
+    sigma = np.full(NDOF, 0.02, np.float32)
+    arr = lambda a: wp.array(a, dtype=float, device=DEV)
+    rng_state = wp.zeros(P, dtype=wp.uint32, device=DEV)
+    wp.launch(kswarm.seed_rng, dim=P, inputs=[5, rng_state], device=DEV)
+    x = wp.zeros((P, NDOF), dtype=float, device=DEV)
+    v = wp.zeros((P, NDOF), dtype=float, device=DEV)
+    pf = wp.zeros(P, dtype=float, device=DEV)
+    rows = _group_masks()
+    wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0,
+                                                  arr(rows), split, rng_state, x, v, pf], device=DEV)
+    xs, vs = x.numpy().copy(), v.numpy().copy()
+    assert np.array_equal(xs[0], center)
+    for group, sl in ((0, slice(1, split)), (1, slice(split, P))):
+        searched = rows[group] > 0
+        assert np.array_equal(xs[sl][:, ~searched], np.broadcast_to(center[~searched], xs[sl][:, ~searched].shape))
+        assert np.all(vs[sl][:, ~searched] == 0.0)
+        free = searched & (center - DOF_LOWER > 0.1) & (DOF_UPPER - center > 0.1)
+        sd = xs[sl][:, free].std(axis=0)
+        assert free.sum() >= 4 and np.all(np.abs(sd / 0.02 - 1) < 0.25)
+
+
 def _coupled_pairs(kc):
     """(DOF, pelvis DOF, coefficient) of the couplings: the spine (kc[0]) and the hips (kc[1], with
     the sign of the thigh's rotation about the pelvis DOF's axis)."""

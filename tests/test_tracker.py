@@ -465,6 +465,48 @@ def test_adaptive_spread_widens_the_sampling_of_the_dofs_that_moved():
         TrackerConfig.from_dict({"adaptive_spread": -1}, source="x.yaml")
 
 
+def test_cooperative_schedule_searches_each_groups_dofs_all_iterations_long():
+    """schedule "cooperative": the first cooperative_share of the particles search the first group's
+    DOFs, the rest the second's, side by side in every iteration. A walk tracked from the true first
+    pose keeps legs and arms with the default groups (trunk and legs; arms and spine); groups that
+    leave the legs out lose them."""
+    from trackerd.body import JOINT_INDEX as J
+    body = get_body("medium")
+    cams = rig()
+    truths = [walking_pose(body, f / 25) for f in range(12)]
+    obs = [model_observations(t, body, cams) for t in truths]
+    arms = [J[k] for k in ("l_elbow", "l_wrist", "r_elbow", "r_wrist")]
+    legs = [J[k] for k in ("l_knee", "l_ankle", "r_knee", "r_ankle")]
+
+    def errors(seed, **extra):
+        trk = Tracker(cams, body, TrackerConfig(**{**FAST, "schedule": "cooperative", "seed": seed, **extra}))
+        assert trk.engine.split == round(trk.config.cooperative_share * FAST["particles"])
+        trk.start_at(truths[0], body)
+        ea, el = [], []
+        for f in range(1, 12):
+            est = trk.step(obs[f], f)
+            tj = forward_kinematics(truths[f], body).joints
+            ea.append(np.linalg.norm(est.joints[arms] - tj[arms], axis=1).mean() * 1000)
+            el.append(np.linalg.norm(est.joints[legs] - tj[legs], axis=1).mean() * 1000)
+        return float(np.mean(ea)), float(np.mean(el))
+
+    both = [errors(seed) for seed in (0, 1)]                # arms 37 / 64 mm, legs 32 / 21 (120 x 8)
+    assert np.mean([a for a, _ in both]) < 65.0 and max(l for _, l in both) < 50.0, both
+    _, no_legs = errors(0, cooperative_groups=[["position", "orientation", "spine"], ["arms"]])
+    assert no_legs > 120.0, no_legs                         # 158 mm
+    # validation names the key
+    with pytest.raises(ConfigError, match="tracker.cooperative_groups.*left_leg"):
+        TrackerConfig.from_dict({"schedule": "cooperative", "cooperative_groups": [["legs"], ["left_leg"]]},
+                                source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.cooperative_groups.*two non-empty lists"):
+        TrackerConfig.from_dict({"cooperative_groups": [["legs"]]}, source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.cooperative_share.*\\(0, 1\\)"):
+        TrackerConfig.from_dict({"cooperative_share": 1.0}, source="x.yaml")
+    from trackerd.pso import PSOParams
+    with pytest.raises(ValueError, match="cannot be combined"):
+        PSOParams(cooperative=np.ones((2, 26)), stages=[(8, np.ones(26))]).stage_plan(8)
+
+
 def test_leg_swaps_bring_back_a_track_with_the_legs_exchanged():
     """A track that holds the legs swapped (one thigh forward where the other is) finds the right
     legs within a few frames with leg swaps; without them the swarm's small steps keep it swapped."""
