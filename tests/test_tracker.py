@@ -502,9 +502,17 @@ def test_cooperative_schedule_searches_each_groups_dofs_all_iterations_long():
         TrackerConfig.from_dict({"cooperative_groups": [["legs"]]}, source="x.yaml")
     with pytest.raises(ConfigError, match="tracker.cooperative_share.*\\(0, 1\\)"):
         TrackerConfig.from_dict({"cooperative_share": 1.0}, source="x.yaml")
+    # a cooperative stage within a list of stages: [n, [[groups], [groups]]]
+    mixed = [[5, [["position", "orientation", "spine", "legs"], ["arms", "spine"]]], [3, ["arms", "spine"]]]
+    from trackerd.tracker import schedule_stages
+    assert [np.shape(m) for _, m in schedule_stages(mixed, 8)] == [(2, 26), (26,)]
+    trk = Tracker(cams, body, TrackerConfig(**{**FAST, "schedule": mixed}))
+    assert trk.engine.stage_rows == [(0, 60), (2, 0)] and trk.engine.masks.shape == (3, 26)
+    with pytest.raises(ConfigError, match="tracker.schedule.*two non-empty lists"):
+        TrackerConfig.from_dict({"schedule": [[4, [["legs"], ["arms"], ["spine"]]], [4, ["arms"]]]}, source="x.yaml")
     from trackerd.pso import PSOParams
-    with pytest.raises(ValueError, match="cannot be combined"):
-        PSOParams(cooperative=np.ones((2, 26)), stages=[(8, np.ones(26))]).stage_plan(8)
+    with pytest.raises(ValueError, match="shape"):
+        PSOParams(stages=[(8, np.ones((3, 26)))]).stage_plan(8)
 
 
 def test_leg_swaps_bring_back_a_track_with_the_legs_exchanged():

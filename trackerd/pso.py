@@ -80,13 +80,11 @@ class PSOParams:
     trunk_coupling: float = 0.0
     hip_coupling: float = 0.0
     # hierarchical schedule: (iterations, DOF mask) per stage; None = the paper's flat PSO, one stage
-    # of all iterations over all DOFs. Each later stage re-diversifies around the global best.
+    # of all iterations over all DOFs. Each later stage re-diversifies around the global best. A
+    # stage's mask of shape (2, 26) makes it cooperative (kernels/swarm.py mask_row): two particle
+    # groups search side by side, the first cooperative_share of the particles the first row's DOFs,
+    # the rest the second's, each group's other DOFs at the global best's
     stages: list | None = None
-    # cooperative stage (kernels/swarm.py mask_row): (2, 26) DOF masks of two particle groups that
-    # search side by side through all the iterations, each in the context of the other's best: the
-    # first cooperative_share of the particles the first mask, the rest the second (None: off; then
-    # ``stages`` applies, with which it cannot be combined)
-    cooperative: np.ndarray | None = None
     cooperative_share: float = 0.5
     # limb resets: every reset_every-th particle samples one limb around ``rest`` (26,) with
     # reset_scale x sigma or uniformly (kernels/swarm.py reset_limbs; 0: off)
@@ -114,16 +112,15 @@ class PSOParams:
     appearance_cones: int = ALL_CONES  # the cones sampled at all (bit s: SEGMENTS[s])
 
     def stage_plan(self, iterations: int) -> list[tuple[int, np.ndarray]]:
-        if self.cooperative is not None:
-            if self.stages:
-                raise ValueError("a cooperative stage cannot be combined with a hierarchical schedule (stages)")
-            groups = np.asarray(self.cooperative, dtype=np.float64)
-            if groups.shape != (2, NDOF):
-                raise ValueError(f"cooperative: two DOF masks of {NDOF} (got shape {groups.shape})")
-            return [(int(iterations), np.maximum(groups[0], groups[1]))]
+        """[(iterations, mask), ...]: mask (26,) for a stage, (2, 26) for a cooperative one."""
         if not self.stages:
             return [(int(iterations), np.ones(NDOF))]
-        plan = [(int(n), np.asarray(m, dtype=np.float64).reshape(NDOF)) for n, m in self.stages]
+        plan = []
+        for n, m in self.stages:
+            m = np.asarray(m, dtype=np.float64)
+            if m.shape not in ((NDOF,), (2, NDOF)):
+                raise ValueError(f"a stage's DOF mask has shape ({NDOF},) or (2, {NDOF}) (got {m.shape})")
+            plan.append((int(n), m))
         if sum(n for n, _ in plan) != iterations or any(n < 1 for n, _ in plan):
             raise ValueError(f"stage iterations {[n for n, _ in plan]} must be >= 1 and sum to {iterations}")
         return plan
@@ -192,14 +189,17 @@ class SwarmEngine:
         self.motion = arr(p.motion)
         self.rest = arr(np.zeros(NDOF) if p.rest is None else p.rest)
         self.plan = p.stage_plan(self.K)
-        # the DOF masks: one row per stage, or a cooperative stage's two group rows (the particles
-        # from ``split`` on search the second; 0: no cooperative stage)
-        if p.cooperative is not None:
-            self.split = int(min(max(round(float(p.cooperative_share) * P), 1), P - 1)) if P > 1 else 0
-            rows = np.asarray(p.cooperative, dtype=np.float64) if self.split > 0 else [self.plan[0][1]]
-        else:
-            self.split = 0
-            rows = [m for _, m in self.plan]
+        # the DOF masks: one row per stage, two for a cooperative stage (its particles from ``split``
+        # on search the second); stage_rows[i]: (stage i's first row, its split; 0: not cooperative)
+        self.split = int(min(max(round(float(p.cooperative_share) * P), 1), P - 1)) if P > 1 else 0
+        rows, self.stage_rows = [], []
+        for _, m in self.plan:
+            if m.ndim == 2 and self.split > 0:
+                self.stage_rows.append((len(rows), self.split))
+                rows += [m[0], m[1]]
+            else:
+                self.stage_rows.append((len(rows), 0))
+                rows.append(m if m.ndim == 1 else np.maximum(m[0], m[1]))
         self.masks = wp.array(np.stack(rows).astype(f32), dtype=float, device=d)
         self.cam_R = wp.array(np.stack([c.R for c in self.cameras]).astype(f32), dtype=wp.mat33, device=d)
         self.cam_t = wp.array(np.stack([c.t for c in self.cameras]).astype(f32), dtype=wp.vec3, device=d)
@@ -332,14 +332,15 @@ class SwarmEngine:
         self._launch(kswarm.rediversify, self.P, [self.center_prev, self.center_prev2, self.motion, self.sigma,
                                                   self.sigma_v, self.lo, self.hi, int(p.wide_every),
                                                   float(p.wide_scale), float(p.trunk_coupling), float(p.hip_coupling),
-                                                  self.masks, self.split, self.rng,
+                                                  self.masks, self.stage_rows[0][1], self.rng,
                                                   self.x, self.v, self.pbest_f])
         self._hypotheses(0)
         self._launch(kswarm.draw_uniforms, (self.P, self.K * 2 * NDOF), [self.rng, self.r])
         k = 0
         for stage, (n_it, _) in enumerate(self.plan):
+            row, split = self.stage_rows[stage]
             if stage > 0:
-                self._launch(kswarm.restage, self.P, [stage, self.masks, self.sigma, self.sigma_v, self.lo, self.hi,
+                self._launch(kswarm.restage, self.P, [row, self.masks, split, self.sigma, self.sigma_v, self.lo, self.hi,
                                                       int(p.wide_every), float(p.wide_scale), float(p.trunk_coupling),
                                                       float(p.hip_coupling), self.best_key,
                                                       self.pbest, self.rng, self.x, self.v, self.pbest_f])
@@ -347,7 +348,7 @@ class SwarmEngine:
             for i in range(n_it):
                 if i > 0:
                     self._launch(kswarm.update_swarm, self.P,
-                                 [k - 1, stage, self.masks, self.split, float(p.w), float(p.c1), float(p.c2),
+                                 [k - 1, row, self.masks, split, float(p.w), float(p.c1), float(p.c2),
                                   float(p.trunk_coupling), float(p.hip_coupling), self.vmax,
                                   self.lo, self.hi, self.r, self.best_key, self.pbest, self.x, self.v])
                 self._evaluate(stage)
@@ -364,22 +365,23 @@ class SwarmEngine:
         wp.copy(self.h_history, self.history, stream=s)
 
     def _hypotheses(self, stage: int) -> None:
-        """After a stage's (re-)diversification: the limb-reset particles (PSOParams.reset_every; none
+        """After stage ``stage``'s (re-)diversification: the limb-reset particles (PSOParams.reset_every; none
         if 0), the forearm resets (PSOParams.forearm_every; none if 0), then the leg-swap particles
         (PSOParams.swap_every; none if 0)."""
         p = self.params
+        row, split = self.stage_rows[stage]
         if p.reset_every > 0:
-            self._launch(kswarm.reset_limbs, self.P, [int(stage), self.masks, self.split, self.rest, int(p.reset_every),
+            self._launch(kswarm.reset_limbs, self.P, [row, self.masks, split, self.rest, int(p.reset_every),
                                                       float(p.reset_scale), int(p.reset_uniform),
                                                       float(p.reset_fraction), self.sigma,
                                                       self.sigma_v, self.lo,
                                                       self.hi, self.rng, self.x, self.v])
         if p.forearm_every > 0:
-            self._launch(kswarm.reset_forearms, self.P, [int(stage), self.masks, self.split, int(p.forearm_every),
+            self._launch(kswarm.reset_forearms, self.P, [row, self.masks, split, int(p.forearm_every),
                                                          float(p.forearm_margin), self.sigma_v, self.lo, self.hi,
                                                          self.rng, self.x, self.v, self.handicap])
         if p.swap_every > 0:
-            self._launch(kswarm.swap_legs, self.P, [int(stage), self.masks, self.split, int(p.swap_every), self.x, self.v])
+            self._launch(kswarm.swap_legs, self.P, [row, self.masks, split, int(p.swap_every), self.x, self.v])
 
     def _capture(self) -> None:
         try:

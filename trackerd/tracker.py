@@ -293,14 +293,17 @@ def cooperative_masks(groups) -> np.ndarray:
     return np.stack([group_mask(g) for g in groups])
 
 
-def schedule_stages(schedule, iterations: int):
+def schedule_stages(schedule, iterations: int, cooperative_groups=None):
     """PSO stages for a schedule: None (flat) or [(iterations, DOF mask), ...].
 
     hierarchical: the first half of the iterations searches the trunk (position, orientation, spine,
     head) and the legs with the arms held; the second half the arms and the spine with the rest held.
-    A list [[n1, [groups]], [n2, [groups]], ...]: stage i runs n_i iterations over the named groups
-    (STAGE_GROUPS) with the other DOFs held; the n_i must sum to ``iterations``, so the budget per
-    frame stays particles x iterations evaluations.
+    cooperative: one stage of all the iterations in which two particle groups search
+    ``cooperative_groups`` (TrackerConfig's by default) side by side: its mask is (2, 26).
+    A list [[n1, groups1], [n2, groups2], ...]: stage i runs n_i iterations over the named groups
+    (STAGE_GROUPS) with the other DOFs held, or, where groups_i is a list of two lists of groups, as
+    a cooperative stage of those two; the n_i must sum to ``iterations``, so the budget per frame
+    stays particles x iterations evaluations.
     """
     if not isinstance(schedule, str):
         stages = []
@@ -308,11 +311,20 @@ def schedule_stages(schedule, iterations: int):
             if (not isinstance(st, (list, tuple)) or len(st) != 2 or isinstance(st[0], bool)
                     or not isinstance(st[0], int) or st[0] < 1 or not isinstance(st[1], (list, tuple)) or not st[1]):
                 raise ValueError(f"stages [iterations >= 1, [groups]] (got {st!r})")
-            stages.append((st[0], group_mask(st[1])))
+            groups = st[1]
+            if all(isinstance(g, (list, tuple)) for g in groups):
+                if len(groups) != 2 or not all(groups):
+                    raise ValueError(f"a cooperative stage's groups: two non-empty lists (got {groups!r})")
+                stages.append((st[0], cooperative_masks(groups)))
+            else:
+                stages.append((st[0], group_mask(groups)))
         if not stages or sum(n for n, _ in stages) != iterations:
             raise ValueError(f"stages whose iterations sum to {iterations} (got {[n for n, _ in stages]})")
         return stages
-    if schedule in ("flat", "cooperative") or iterations < 2:
+    if schedule == "cooperative":
+        groups = TrackerConfig().cooperative_groups if cooperative_groups is None else cooperative_groups
+        return [(iterations, cooperative_masks(groups))]
+    if schedule == "flat" or iterations < 2:
         return None
     first = group_mask(["position", "orientation", "spine", "legs"])
     second = group_mask(["arms", "spine"])
@@ -328,7 +340,7 @@ def stage_cones(stages) -> list[int] | None:
     if stages is None:
         return None
     arms = group_mask(["arms"]) > 0
-    return [ALL_CONES if np.any(np.asarray(mask)[arms] > 0) else 0 for _, mask in stages]
+    return [ALL_CONES if np.any(np.asarray(mask).reshape(-1, NDOF)[:, arms] > 0) else 0 for _, mask in stages]
 
 
 def _init_sigma() -> np.ndarray:
@@ -438,7 +450,7 @@ class Tracker:
         motion = np.zeros(NDOF)
         motion[:] = cfg.joint_motion_gain
         motion[:3] = cfg.motion_gain
-        stages = schedule_stages(cfg.schedule, cfg.iterations)
+        stages = schedule_stages(cfg.schedule, cfg.iterations, cfg.cooperative_groups)
         self.params = PSOParams(w=cfg.w, c1=cfg.c1, c2=cfg.c2, w1=cfg.w1, w2=cfg.w2, coverage=cfg.coverage, sigma=sigma,
                                 sigma_v=cfg.velocity_init * sigma, vmax=cfg.velocity_clamp * sigma, motion=motion,
                                 adaptive_spread=cfg.adaptive_spread, adaptive_max=cfg.adaptive_max,
@@ -449,10 +461,7 @@ class Tracker:
                                 reset_fraction=cfg.limb_reset_fraction,
                                 swap_every=cfg.leg_swap_every,
                                 forearm_every=cfg.forearm_reset_every, forearm_margin=cfg.forearm_margin,
-                                stages=stages,
-                                cooperative=(cooperative_masks(cfg.cooperative_groups)
-                                             if cfg.schedule == "cooperative" else None),
-                                cooperative_share=cfg.cooperative_share, appearance=cfg.appearance,
+                                stages=stages, cooperative_share=cfg.cooperative_share, appearance=cfg.appearance,
                                 appearance_samples=cfg.appearance_samples, appearance_tau=cfg.appearance_tau,
                                 appearance_stage_cones=stage_cones(stages),
                                 appearance_cones=cone_mask(cfg.appearance_cones),

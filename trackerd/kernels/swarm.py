@@ -151,27 +151,29 @@ def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype
 
 
 @wp.kernel
-def restage(stage: int, masks: wp.array2d(dtype=float), sigma: wp.array(dtype=float),
+def restage(stage: int, masks: wp.array2d(dtype=float), split: int, sigma: wp.array(dtype=float),
             sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
             wide_every: int, wide_scale: float, trunk_coupling: float, hip_coupling: float,
             best_key: wp.array(dtype=wp.uint64),
             pbest: wp.array2d(dtype=float), rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float),
             v: wp.array2d(dtype=float), pbest_f: wp.array(dtype=float)):
     """Start a stage of a hierarchical schedule: the swarm re-diversifies around the global best on
-    the stage's DOFs (``masks[stage]``); the other DOFs take the global best's values."""
+    the stage's DOFs (``masks[stage]``, ``stage`` being the stage's first mask row; in a cooperative
+    stage the particle's group's row, mask_row); the other DOFs take the global best's values."""
     p = wp.tid()
     g = best_index(best_key)
+    row = mask_row(p, stage, split)
     state = rng[p]
     scale = spread_scale(p, wide_every, wide_scale)
     for d in range(NDOF):
         nx = wp.randn(state)
         nv = wp.randn(state)
-        xv = sample_dof(p, pbest[g, d], masks[stage, d], scale, sigma[d], sigma_v[d], nx, nv, lo[d], hi[d])
+        xv = sample_dof(p, pbest[g, d], masks[row, d], scale, sigma[d], sigma_v[d], nx, nv, lo[d], hi[d])
         x[p, d] = xv[0]
         v[p, d] = xv[1]
     if trunk_coupling != 0.0 or hip_coupling != 0.0:
         cq = wp.vec3(pbest[g, ROOT_YAW], pbest[g, ROOT_PITCH], pbest[g, ROOT_ROLL])
-        couple_to_pelvis(p, trunk_coupling, hip_coupling, masks, stage, cq, lo, hi, x)
+        couple_to_pelvis(p, trunk_coupling, hip_coupling, masks, row, cq, lo, hi, x)
     rng[p] = state
     pbest_f[p] = 1.0e30
 
