@@ -353,7 +353,7 @@ def test_update_swarm_matches_formula_and_limits():
     k, w, c1, c2 = 1, 0.7, 1.5, 1.5
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
     masks = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
-    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, masks, 0, w, c1, c2, 0.0, 0.0, arr(vmax), arr(lo), arr(hi), arr(r), key,
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, masks, 0, w, c1, c2, 0.0, 0.0, arr(vmax), arr(lo), arr(hi), arr(r), key, _no_groups(), 0,
                                                    arr(pbest), xw, vw], device=DEV)
     r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
     r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
@@ -373,34 +373,60 @@ def _group_masks():
     return cooperative_masks([["position", "orientation", "spine", "legs"], ["arms", "spine"]]).astype(np.float32)
 
 
-def test_update_swarm_cooperative_groups_search_their_dofs_in_the_global_bests_context():
+def _no_groups():
+    """update_swarm's group_key outside a cooperative stage (not read there)."""
+    return wp.array(np.full(2, np.iinfo(np.uint64).max, np.uint64), dtype=wp.uint64, device=DEV)
+
+
+@pytest.mark.parametrize("context", ["global", "groups"])
+def test_update_swarm_cooperative_groups_search_their_dofs_in_the_bests_context(context):
     """split > 0: particles below it step their group's DOFs (row 0) by the PSO formula, the rest row
-    1's; the DOFs a group does not search take the global best's values, velocity 0."""
+    1's; the DOFs a group does not search take the global best's values ("global"), or the other
+    group's best's with the social pull towards the group's own best ("groups"); velocity 0."""
     rng = np.random.default_rng(26)
     P, K, split = 40, 3, 15
     lo, hi, x, v, pbest, r, vmax = _random_swarm(rng, P, K, 0.3, 0.5, 0.4)
-    g = 31                                   # the global best in the second group
+    g, g0, g1 = 31, 4, 31                    # the global best in the second group; the groups' bests
     key = wp.array(np.array([(99 << 32) | g], dtype=np.uint64), dtype=wp.uint64, device=DEV)
+    gkey = wp.array(np.array([(120 << 32) | g0, (99 << 32) | g1], dtype=np.uint64), dtype=wp.uint64, device=DEV)
     xw, vw = wp.array(x, dtype=float, device=DEV), wp.array(v, dtype=float, device=DEV)
     k, w, c1, c2 = 2, 0.5, 1.0, 2.0
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
     rows = _group_masks()
     wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(rows), split, w, c1, c2, 0.0, 0.0, arr(vmax), arr(lo),
-                                                   arr(hi), arr(r), key, arr(pbest), xw, vw], device=DEV)
-    mask = np.where(np.arange(P)[:, None] < split, rows[0], rows[1])
+                                                   arr(hi), arr(r), key, gkey, int(context == "groups"),
+                                                   arr(pbest), xw, vw], device=DEV)
+    first = np.arange(P)[:, None] < split
+    mask = np.where(first, rows[0], rows[1])
+    if context == "global":
+        social, held_from = pbest[g], pbest[g]
+    else:
+        social = np.where(first, pbest[g0], pbest[g1])
+        held_from = np.where(first, pbest[g1], pbest[g0])
     r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
     r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
-    ve = mask * np.clip(w * v + c1 * r1 * (pbest - x) + c2 * r2 * (pbest[g] - x), -vmax, vmax)
+    ve = mask * np.clip(w * v + c1 * r1 * (pbest - x) + c2 * r2 * (social - x), -vmax, vmax)
     xe = x + ve
     out = (xe < lo) | (xe > hi)
     xe = np.clip(xe, lo, hi)
     ve[out] = 0.0
     held = mask == 0
-    xe[held] = np.broadcast_to(pbest[g], xe.shape)[held]
+    xe[held] = np.broadcast_to(held_from, xe.shape)[held]
     ve[held] = 0.0
     assert held[:split].any() and held[split:].any() and (~held[:split]).any() and (~held[split:]).any()
     assert np.abs(xw.numpy() - xe).max() < 1e-5
     assert np.abs(vw.numpy() - ve).max() < 1e-5
+
+
+def test_group_best_finds_each_groups_arg_min():
+    rng = np.random.default_rng(3)
+    for P, split in ((40, 15), (300, 150), (7, 1)):
+        f = rng.random(P).astype(np.float32)
+        keys = wp.zeros(2, dtype=wp.uint64, device=DEV)
+        wp.launch(kswarm.reset_keys, dim=2, inputs=[keys], device=DEV)
+        wp.launch(kswarm.group_best, dim=P, inputs=[wp.array(f, dtype=float, device=DEV), split, keys], device=DEV)
+        idx = keys.numpy() & 0xFFFFFFFF
+        assert idx[0] == np.argmin(f[:split]) and idx[1] == split + np.argmin(f[split:])
 
 
 def test_rediversify_cooperative_groups_draw_only_their_dofs():
@@ -470,7 +496,7 @@ def test_update_swarm_with_trunk_coupling_matches_reference(stage_mask):
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
     xw, vw = arr(x), arr(v)
     wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), 0, w, c1, c2, *kc, arr(vmax), arr(lo),
-                                                   arr(hi), arr(r), key, arr(pbest), xw, vw], device=DEV)
+                                                   arr(hi), arr(r), key, _no_groups(), 0, arr(pbest), xw, vw], device=DEV)
     r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
     r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
     xe, ve = _coupled_update_reference(x.astype(np.float64), v, pbest.astype(np.float64), g, r1, r2, w, c1, c2,
@@ -495,7 +521,7 @@ def test_update_swarm_with_trunk_coupling_matches_reference(stage_mask):
             pb2[:, d] -= c * (pb2[:, q] - x2[:, q])
         xw2, vw2 = arr(x2), arr(np.zeros_like(v))
         wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), 0, w, c1, c2, *full, arr(vmax),
-                                                       arr(lo), arr(hi), arr(r), key, arr(pb2), xw2, vw2], device=DEV)
+                                                       arr(lo), arr(hi), arr(r), key, _no_groups(), 0, arr(pb2), xw2, vw2], device=DEV)
         xn = xw2.numpy()
         moved = [3, 4, 5] + [d for d, _, _ in _coupled_pairs(full)]
         inside = np.all((xn[:, moved] > lo[moved] + 1e-4) & (xn[:, moved] < hi[moved] - 1e-4), axis=1)

@@ -86,6 +86,10 @@ class PSOParams:
     # the rest the second's, each group's other DOFs at the global best's
     stages: list | None = None
     cooperative_share: float = 0.5
+    # the DOFs a cooperative group does not search: "global", the global best's; "groups", the other
+    # group's best's, its own best as the social pull (cooperative coevolution: both groups' progress
+    # of an iteration meet in the next one)
+    cooperative_context: str = "groups"
     # limb resets: every reset_every-th particle samples one limb around ``rest`` (26,) with
     # reset_scale x sigma or uniformly (kernels/swarm.py reset_limbs; 0: off)
     rest: np.ndarray | None = None
@@ -252,6 +256,10 @@ class SwarmEngine:
         self.pbest_cam_fit = wp.zeros((P, C), dtype=float, device=d)
         self.pbest_cam_iou = wp.zeros((P, C), dtype=float, device=d)
         self.best_key = wp.zeros(1, dtype=wp.uint64, device=d)
+        self.group_key = wp.zeros(2, dtype=wp.uint64, device=d)   # the cooperative groups' bests
+        if p.cooperative_context not in ("global", "groups"):
+            raise ValueError(f"cooperative_context: global or groups (got {p.cooperative_context!r})")
+        self.context = 1 if p.cooperative_context == "groups" else 0
         self.history = wp.zeros(self.K, dtype=float, device=d)
         self.center_prev = wp.zeros(NDOF, dtype=float, device=d)
         self.center_prev2 = wp.zeros(NDOF, dtype=float, device=d)
@@ -318,7 +326,10 @@ class SwarmEngine:
                                               self.fit, self.pbest, self.pbest_f, self.pbest_cam_fit,
                                               self.pbest_cam_iou])
 
-    def _global_best(self, k: int):
+    def _global_best(self, k: int, split: int = 0):
+        if split > 0 and self.context == 1:
+            self._launch(kswarm.reset_keys, 2, [self.group_key])
+            self._launch(kswarm.group_best, self.P, [self.pbest_f, int(split), self.group_key])
         self._launch(kswarm.reset_best, 1, [self.best_key])
         nblocks = (self.P + self.gb_block - 1) // self.gb_block
         wp.launch_tiled(kswarm.global_best, dim=[nblocks], inputs=[self.pbest_f, self.best_key],
@@ -350,9 +361,10 @@ class SwarmEngine:
                     self._launch(kswarm.update_swarm, self.P,
                                  [k - 1, row, self.masks, split, float(p.w), float(p.c1), float(p.c2),
                                   float(p.trunk_coupling), float(p.hip_coupling), self.vmax,
-                                  self.lo, self.hi, self.r, self.best_key, self.pbest, self.x, self.v])
+                                  self.lo, self.hi, self.r, self.best_key, self.group_key, self.context,
+                                  self.pbest, self.x, self.v])
                 self._evaluate(stage)
-                self._global_best(k)
+                self._global_best(k, split)
                 k += 1
         self._launch(kswarm.finish_frame, 1, [self.best_key, self.pbest, self.pbest_f, self.handicap,
                                               self.pbest_cam_fit, self.pbest_cam_iou, self.center_prev,

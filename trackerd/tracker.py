@@ -85,6 +85,10 @@ class TrackerConfig:
     cooperative_groups: list = field(default_factory=lambda: [["position", "orientation", "spine", "legs"],
                                                               ["arms", "spine"]])
     cooperative_share: float = 0.5
+    # the DOFs a group does not search: "groups", the other group's best's, each group pulled towards
+    # its own best (cooperative coevolution: both groups' progress meets in the next iteration);
+    # "global": the global best's (only the better group's progress of an iteration is kept)
+    cooperative_context: str = "groups"
     # pelvis couplings (kernels/swarm.py coupling_of): where a stage searches the pelvis's orientation
     # and the spine (the hips), the swarm moves the torso's (the thighs') own orientation in place of
     # the spine's (the hips') angles, so that turning or tilting the pelvis alone leaves the torso (the
@@ -193,6 +197,8 @@ class TrackerConfig:
             cooperative_masks(g)
         except ValueError as e:
             raise ConfigError(source, f"{prefix}.cooperative_groups", str(e), g) from None
+        if self.cooperative_context not in ("groups", "global"):
+            raise ConfigError(source, f"{prefix}.cooperative_context", "groups or global", self.cooperative_context)
         v = self.cooperative_share
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 < v < 1.0:
             raise ConfigError(source, f"{prefix}.cooperative_share", "a share in (0, 1)", v)
@@ -461,7 +467,8 @@ class Tracker:
                                 reset_fraction=cfg.limb_reset_fraction,
                                 swap_every=cfg.leg_swap_every,
                                 forearm_every=cfg.forearm_reset_every, forearm_margin=cfg.forearm_margin,
-                                stages=stages, cooperative_share=cfg.cooperative_share, appearance=cfg.appearance,
+                                stages=stages, cooperative_share=cfg.cooperative_share,
+                                cooperative_context=cfg.cooperative_context, appearance=cfg.appearance,
                                 appearance_samples=cfg.appearance_samples, appearance_tau=cfg.appearance_tau,
                                 appearance_stage_cones=stage_cones(stages),
                                 appearance_cones=cone_mask(cfg.appearance_cones),

@@ -250,6 +250,22 @@ def best_index(best_key: wp.array(dtype=wp.uint64)) -> int:
 
 
 @wp.kernel
+def reset_keys(keys: wp.array(dtype=wp.uint64)):
+    keys[wp.tid()] = KEY_NONE
+
+
+@wp.kernel
+def group_best(pbest_f: wp.array(dtype=float), split: int, keys: wp.array(dtype=wp.uint64)):
+    """Arg-min of pbest_f within each group of a cooperative stage: keys[0] over the particles below
+    ``split``, keys[1] over the rest (one atomic per particle into two words: 2 x a few hundred)."""
+    p = wp.tid()
+    grp = int(0)
+    if p >= split:
+        grp = 1
+    wp.atomic_min(keys, grp, fitness_key(pbest_f[p], p))
+
+
+@wp.kernel
 def record_history(best_key: wp.array(dtype=wp.uint64), pbest_f: wp.array(dtype=float),
                    handicap: wp.array(dtype=float), k: int, history: wp.array(dtype=float)):
     g = best_index(best_key)
@@ -260,17 +276,24 @@ def record_history(best_key: wp.array(dtype=wp.uint64), pbest_f: wp.array(dtype=
 def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), split: int, w: float, c1: float, c2: float,
                  trunk_coupling: float, hip_coupling: float, vmax: wp.array(dtype=float),
                  lo: wp.array(dtype=float), hi: wp.array(dtype=float), r: wp.array2d(dtype=float),
-                 best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=float),
+                 best_key: wp.array(dtype=wp.uint64), group_key: wp.array(dtype=wp.uint64), context: int,
+                 pbest: wp.array2d(dtype=float),
                  x: wp.array2d(dtype=float), v: wp.array2d(dtype=float)):
     """v <- w v + c1 r1 (pbest - x) + c2 r2 (gbest - x), clamped per DOF; x <- x + v within limits.
     DOFs outside the stage's mask keep their values; in a cooperative stage (``split`` > 0, mask_row)
-    they take the global best's, so that each group searches its DOFs in the context of the best the
-    other group has found so far. A DOF coupled to a pelvis DOF that moves in this
+    they take the global best's (``context`` 0), or (``context`` 1, cooperative coevolution) the
+    other group's best's (``group_key``, group_best), the social term pulling towards the particle's
+    own group's best: each group searches its DOFs in the context of the best the other has found. A DOF coupled to a pelvis DOF that moves in this
     stage (coupling_of) moves as u = x + k s pelvis: its velocity is u's, and its new value is u's
     new value less k s times the pelvis's new value."""
     p = wp.tid()
     g = best_index(best_key)
     row = mask_row(p, stage, split)
+    gc = g                      # whose values the held DOFs take
+    if split > 0 and context == 1:
+        own = row - stage
+        g = int(group_key[own] & wp.uint64(0xFFFFFFFF))
+        gc = int(group_key[1 - own] & wp.uint64(0xFFFFFFFF))
     base = k * 2 * NDOF
     coupled = trunk_coupling != 0.0 or hip_coupling != 0.0
     xq = wp.vec3(x[p, ROOT_YAW], x[p, ROOT_PITCH], x[p, ROOT_ROLL])   # the pelvis DOFs before the step
@@ -299,7 +322,7 @@ def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), split: int,
             xd = hi[d]
             vd = 0.0
         if split > 0 and masks[row, d] == 0.0:
-            xd = pbest[g, d]
+            xd = pbest[gc, d]
             vd = 0.0
         x[p, d] = xd
         v[p, d] = vd
