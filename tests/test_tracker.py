@@ -507,7 +507,7 @@ def test_cooperative_schedule_searches_each_groups_dofs_all_iterations_long():
     from trackerd.tracker import schedule_stages
     assert [np.shape(m) for _, m in schedule_stages(mixed, 8)] == [(2, 26), (26,)]
     trk = Tracker(cams, body, TrackerConfig(**{**FAST, "schedule": mixed}))
-    assert trk.engine.stage_rows == [(0, 60), (2, 0)] and trk.engine.masks.shape == (3, 26)
+    assert trk.engine.stage_rows == [(0, round(0.4 * FAST["particles"])), (2, 0)] and trk.engine.masks.shape == (3, 26)
     with pytest.raises(ConfigError, match="tracker.schedule.*two non-empty lists"):
         TrackerConfig.from_dict({"schedule": [[4, [["legs"], ["arms"], ["spine"]]], [4, ["arms"]]]}, source="x.yaml")
     from trackerd.pso import PSOParams

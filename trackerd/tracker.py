@@ -73,18 +73,19 @@ class TrackerConfig:
     velocity_init: float = 0.25      # initial velocity sd = velocity_init * sigma
     motion_gain: float = 0.7         # constant-velocity prediction of the root position
     joint_motion_gain: float = 0.5   # the same for the angles (0.3 before session 10)
-    schedule: str | list = "hierarchical"  # "flat": the paper's single PSO over all DOFs;
+    schedule: str | list = "cooperative"  # "flat": the paper's single PSO over all DOFs;
                                      # "hierarchical": trunk and legs first, then arms (each stage
-                                     # re-diversified); or a list of [iterations, [groups]] stages
-                                     # (schedule_stages); "cooperative": two particle groups search
-                                     # side by side through all the iterations (cooperative_groups)
+                                     # re-diversified; the default of sessions 2-12); a list of
+                                     # [iterations, [groups]] stages (schedule_stages); "cooperative"
+                                     # (since session 13): two particle groups search side by side
+                                     # through all the iterations (cooperative_groups)
     # the cooperative schedule (kernels/swarm.py mask_row): the first cooperative_share of the
     # particles search the first list of groups, the others the second, all iterations long, each
-    # group in the context of the best pose found so far (the DOFs it does not search are the global
-    # best's), so both get every iteration where the hierarchical schedule gives each half of them
+    # group in the context of the other's best (cooperative_context), so both get every iteration
+    # where the hierarchical schedule gives each half of them (docs/accuracy.md, Session 13)
     cooperative_groups: list = field(default_factory=lambda: [["position", "orientation", "spine", "legs"],
                                                               ["arms", "spine"]])
-    cooperative_share: float = 0.5
+    cooperative_share: float = 0.4
     # the DOFs a group does not search: "groups", the other group's best's, each group pulled towards
     # its own best (cooperative coevolution: both groups' progress meets in the next iteration);
     # "global": the global best's (only the better group's progress of an iteration is kept)
