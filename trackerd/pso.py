@@ -83,7 +83,7 @@ class PSOParams:
     # of all iterations over all DOFs. Each later stage re-diversifies around the global best. A
     # stage's mask of shape (2, 26) makes it cooperative (kernels/swarm.py mask_row): two particle
     # groups search side by side, the first cooperative_share of the particles the first row's DOFs,
-    # the rest the second's, each group's other DOFs at the global best's
+    # the rest the second's, each group's other DOFs held (cooperative_context)
     stages: list | None = None
     cooperative_share: float = 0.5
     # the DOFs a cooperative group does not search: "global", the global best's; "groups", the other

@@ -283,9 +283,9 @@ def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), split: int,
     DOFs outside the stage's mask keep their values; in a cooperative stage (``split`` > 0, mask_row)
     they take the global best's (``context`` 0), or (``context`` 1, cooperative coevolution) the
     other group's best's (``group_key``, group_best), the social term pulling towards the particle's
-    own group's best: each group searches its DOFs in the context of the best the other has found. A DOF coupled to a pelvis DOF that moves in this
-    stage (coupling_of) moves as u = x + k s pelvis: its velocity is u's, and its new value is u's
-    new value less k s times the pelvis's new value."""
+    own group's best: each group searches its DOFs in the context of the best the other has found.
+    A DOF coupled to a pelvis DOF that moves in this stage (coupling_of) moves as u = x + k s pelvis:
+    its velocity is u's, and its new value is u's new value less k s times the pelvis's new value."""
     p = wp.tid()
     g = best_index(best_key)
     row = mask_row(p, stage, split)
