@@ -368,7 +368,7 @@ def test_update_swarm_matches_formula_and_limits():
 
 
 def _group_masks():
-    """The cooperative schedule's default groups as (2, NDOF) float32: trunk and legs; arms and spine."""
+    """Two cooperative groups as (2, NDOF) float32 that share the spine: trunk and legs; arms and spine."""
     from trackerd.tracker import cooperative_masks
     return cooperative_masks([["position", "orientation", "spine", "legs"], ["arms", "spine"]]).astype(np.float32)
 

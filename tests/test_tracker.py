@@ -468,7 +468,7 @@ def test_adaptive_spread_widens_the_sampling_of_the_dofs_that_moved():
 def test_cooperative_schedule_searches_each_groups_dofs_all_iterations_long():
     """schedule "cooperative": the first cooperative_share of the particles search the first group's
     DOFs, the rest the second's, side by side in every iteration. A walk tracked from the true first
-    pose keeps legs and arms with the default groups (trunk and legs; arms and spine); groups that
+    pose keeps legs and arms with the default groups (pelvis and legs; arms and spine); groups that
     leave the legs out lose them."""
     from trackerd.body import JOINT_INDEX as J
     body = get_body("medium")
@@ -490,7 +490,7 @@ def test_cooperative_schedule_searches_each_groups_dofs_all_iterations_long():
             el.append(np.linalg.norm(est.joints[legs] - tj[legs], axis=1).mean() * 1000)
         return float(np.mean(ea)), float(np.mean(el))
 
-    both = [errors(seed) for seed in (0, 1)]                # arms 37 / 64 mm, legs 32 / 21 (120 x 8)
+    both = [errors(seed) for seed in (0, 1)]                # arms 39 / 41 mm, legs 29 / 22 (120 x 8)
     assert np.mean([a for a, _ in both]) < 65.0 and max(l for _, l in both) < 50.0, both
     _, no_legs = errors(0, cooperative_groups=[["position", "orientation", "spine"], ["arms"]])
     assert no_legs > 120.0, no_legs                         # 158 mm

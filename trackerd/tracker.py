@@ -82,8 +82,9 @@ class TrackerConfig:
     # the cooperative schedule (kernels/swarm.py mask_row): the first cooperative_share of the
     # particles search the first list of groups, the others the second, all iterations long, each
     # group in the context of the other's best (cooperative_context), so both get every iteration
-    # where the hierarchical schedule gives each half of them (docs/accuracy.md, Session 13)
-    cooperative_groups: list = field(default_factory=lambda: [["position", "orientation", "spine", "legs"],
+    # where the hierarchical schedule gives each half of them (docs/accuracy.md, Session 13). The
+    # spine is the second group's alone: the first searches the pelvis and the legs
+    cooperative_groups: list = field(default_factory=lambda: [["position", "orientation", "legs"],
                                                               ["arms", "spine"]])
     cooperative_share: float = 0.4
     # the DOFs a group does not search: "groups", the other group's best's, each group pulled towards
