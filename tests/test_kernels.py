@@ -12,7 +12,9 @@ from trackerd.camera import Camera
 from trackerd.kernels import fitness as kfit
 from trackerd.kernels import project as kproj
 from trackerd.kernels import swarm as kswarm
-from trackerd.pso import PSOParams, SwarmEngine
+from trackerd.pso import PSOParams, SwarmEngine, cut_vector
+
+ONE_GROUP = cut_vector(())   # a stage that is not cooperative
 
 DEV = "cpu"
 
@@ -353,7 +355,7 @@ def test_update_swarm_matches_formula_and_limits():
     k, w, c1, c2 = 1, 0.7, 1.5, 1.5
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
     masks = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
-    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, masks, 0, w, c1, c2, 0.0, 0.0, arr(vmax), arr(lo), arr(hi), arr(r), key, _no_groups(), 0,
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, masks, ONE_GROUP, w, c1, c2, 0.0, 0.0, arr(vmax), arr(lo), arr(hi), arr(r), key, _no_groups(), 0,
                                                    arr(pbest), xw, vw], device=DEV)
     r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
     r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
@@ -365,6 +367,70 @@ def test_update_swarm_matches_formula_and_limits():
     assert np.abs(xw.numpy() - xe).max() < 1e-5
     assert np.abs(vw.numpy() - ve).max() < 1e-5
     assert np.all(xw.numpy() >= lo) and np.all(xw.numpy() <= hi)
+
+
+@pytest.mark.parametrize("with_prior", [False, True])
+def test_update_pbest_adds_handicap_and_pose_prior_but_fit_is_the_fitness(with_prior):
+    """pbest_f = F + handicap + sum w (x - rest)^2 where that improves on pbest_f (positions and
+    per-camera values copied), F the mean over the valid cameras; fit = F alone; record_history
+    and finish_frame report the global best's F without the handicap or the prior."""
+    rng = np.random.default_rng(14)
+    P, C = 30, 3
+    x = random_states(rng, P).astype(np.float32)
+    cam_fit = rng.random((P, C)).astype(np.float32)
+    cam_iou = rng.random((P, C)).astype(np.float32)
+    valid = np.array([1, 0, 1], np.int32)
+    handicap = np.where(np.arange(P) % 3 == 0, 0.01, 0.0).astype(np.float32)
+    rest = neutral_pose(BodyDims()).astype(np.float32)
+    prior = np.zeros(NDOF, np.float32)
+    if with_prior:
+        prior[[DOF_INDEX["torso_twist"], DOF_INDEX["l_hip_twist"], DOF_INDEX["r_elbow_flex"]]] = [0.2, 0.05, 0.1]
+    old_f = np.where(np.arange(P) % 2 == 0, 1.0e30, 0.5).astype(np.float32)   # half have a pbest to beat
+    old_pbest = random_states(rng, P).astype(np.float32)
+    arr = lambda a, t=float: wp.array(a, dtype=t, device=DEV)
+    pbest, pbest_f = arr(old_pbest), arr(old_f)
+    fit = wp.zeros(P, dtype=float, device=DEV)
+    pcf, pci = arr(np.zeros((P, C), np.float32)), arr(np.zeros((P, C), np.float32))
+    wp.launch(kswarm.update_pbest, dim=P, inputs=[arr(cam_fit), arr(cam_iou), arr(valid, wp.int32), arr(x),
+                                                  arr(handicap), arr(prior), arr(rest), fit, pbest, pbest_f,
+                                                  pcf, pci], device=DEV)
+    F = cam_fit[:, valid > 0].mean(axis=1)
+    pen = ((x - rest) ** 2 * prior).sum(axis=1)
+    total = F + handicap + pen
+    better = total < old_f
+    assert better.any() and (~better).any()
+    assert np.allclose(fit.numpy(), F, atol=1e-6)
+    assert np.allclose(pbest_f.numpy(), np.where(better, total, old_f), atol=1e-6)
+    assert np.array_equal(pbest.numpy(), np.where(better[:, None], x, old_pbest))
+    assert np.array_equal(pcf.numpy()[better], cam_fit[better]) and np.all(pcf.numpy()[~better] == 0)
+    if with_prior:
+        assert pen.max() > 1e-3
+    g = int(np.argmin(pbest_f.numpy()))
+    key = wp.array(np.array([g], dtype=np.uint64), dtype=wp.uint64, device=DEV)
+    history = wp.zeros(2, dtype=float, device=DEV)
+    wp.launch(kswarm.record_history, dim=1, inputs=[key, pbest, pbest_f, arr(handicap), arr(prior), arr(rest), 1,
+                                                    history], device=DEV)
+    out = wp.zeros(NDOF + 1 + 2 * C, dtype=float, device=DEV)
+    prev, prev2 = arr(np.zeros(NDOF, np.float32)), arr(np.zeros(NDOF, np.float32))
+    wp.launch(kswarm.finish_frame, dim=1, inputs=[key, pbest, pbest_f, arr(handicap), arr(prior), arr(rest), pcf, pci,
+                                                  prev, prev2, out], device=DEV)
+    f_g = pbest_f.numpy()[g] - handicap[g] - ((pbest.numpy()[g] - rest) ** 2 * prior).sum()
+    assert abs(history.numpy()[1] - f_g) < 1e-6 and abs(out.numpy()[NDOF] - f_g) < 1e-6
+    if better[g]:
+        assert abs(f_g - F[g]) < 1e-6
+    assert np.array_equal(out.numpy()[:NDOF], pbest.numpy()[g]) and np.array_equal(prev.numpy(), pbest.numpy()[g])
+
+
+def _masked_step(x, v, pbest, social, r, k, w, c1, c2, vmax, lo, hi, mask):
+    """numpy: iteration k's PSO step of the searched DOFs (mask), social pull towards ``social``
+    (per particle), clamped, within the limits (velocity 0 where a limit stops it)."""
+    r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
+    r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
+    ve = mask * np.clip(w * v + c1 * r1 * (pbest - x) + c2 * r2 * (social - x), -vmax, vmax)
+    xe = x + ve
+    out = (xe < lo) | (xe > hi)
+    ve[out] = 0.0
+    return np.clip(xe, lo, hi), ve
 
 
 def _group_masks():
@@ -393,7 +459,7 @@ def test_update_swarm_cooperative_groups_search_their_dofs_in_the_bests_context(
     k, w, c1, c2 = 2, 0.5, 1.0, 2.0
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
     rows = _group_masks()
-    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(rows), split, w, c1, c2, 0.0, 0.0, arr(vmax), arr(lo),
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(rows), cut_vector((split,)), w, c1, c2, 0.0, 0.0, arr(vmax), arr(lo),
                                                    arr(hi), arr(r), key, gkey, int(context == "groups"),
                                                    arr(pbest), xw, vw], device=DEV)
     first = np.arange(P)[:, None] < split
@@ -403,13 +469,7 @@ def test_update_swarm_cooperative_groups_search_their_dofs_in_the_bests_context(
     else:
         social = np.where(first, pbest[g0], pbest[g1])
         held_from = np.where(first, pbest[g1], pbest[g0])
-    r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
-    r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
-    ve = mask * np.clip(w * v + c1 * r1 * (pbest - x) + c2 * r2 * (social - x), -vmax, vmax)
-    xe = x + ve
-    out = (xe < lo) | (xe > hi)
-    xe = np.clip(xe, lo, hi)
-    ve[out] = 0.0
+    xe, ve = _masked_step(x, v, pbest, social, r, k, w, c1, c2, vmax, lo, hi, mask)
     held = mask == 0
     xe[held] = np.broadcast_to(held_from, xe.shape)[held]
     ve[held] = 0.0
@@ -418,15 +478,60 @@ def test_update_swarm_cooperative_groups_search_their_dofs_in_the_bests_context(
     assert np.abs(vw.numpy() - ve).max() < 1e-5
 
 
+def test_update_swarm_three_groups_hold_each_dof_at_the_best_of_the_group_that_searches_it():
+    """Three cooperative groups (cuts 12 and 25 of 40 particles; the right arm's group has no spine,
+    and nobody searches the head): each particle steps its group's DOFs by the PSO formula with its
+    group's best as the social pull; a held DOF takes the best of the first group after the
+    particle's own (in turn) that searches it, or the next group's where none does."""
+    from trackerd.tracker import cooperative_masks
+    rng = np.random.default_rng(27)
+    P, K, cuts = 40, 2, (12, 25)
+    lo, hi, x, v, pbest, r, vmax = _random_swarm(rng, P, K, 0.3, 0.5, 0.4)
+    rows = cooperative_masks([["position", "orientation", "legs"], ["spine", "l_arm"], ["r_arm"]]).astype(np.float32)
+    rows[1, DOF_INDEX["head_flex"]] = 0.0
+    bests = (7, 20, 33)
+    key = wp.array(np.array([(5 << 32) | 20], dtype=np.uint64), dtype=wp.uint64, device=DEV)
+    gkey = wp.array(np.array([(9 << 32) | bests[0], (5 << 32) | bests[1], (8 << 32) | bests[2],
+                              np.iinfo(np.uint64).max], dtype=np.uint64), dtype=wp.uint64, device=DEV)
+    xw, vw = wp.array(x, dtype=float, device=DEV), wp.array(v, dtype=float, device=DEV)
+    k, w, c1, c2 = 1, 0.5, 1.0, 2.0
+    arr = lambda a: wp.array(a, dtype=float, device=DEV)
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(rows), cut_vector(cuts), w, c1, c2, 0.0, 0.0, arr(vmax),
+                                                   arr(lo), arr(hi), arr(r), key, gkey, 1, arr(pbest), xw, vw], device=DEV)
+    group = np.searchsorted(np.array(cuts), np.arange(P), side="right")
+    mask = rows[group]
+    social = pbest[np.array(bests)[group]]
+    xe, ve = _masked_step(x, v, pbest, social, r, k, w, c1, c2, vmax, lo, hi, mask)
+    for p in range(P):
+        own = group[p]
+        for d in np.nonzero(mask[p] == 0)[0]:
+            src = next((j for j in ((own + 1) % 3, (own + 2) % 3) if rows[j, d] > 0), (own + 1) % 3)
+            xe[p, d] = pbest[bests[src], d]
+            ve[p, d] = 0.0
+    assert np.abs(xw.numpy() - xe).max() < 1e-5
+    assert np.abs(vw.numpy() - ve).max() < 1e-5
+    # the head, searched by no group: from the next group's best
+    hd = DOF_INDEX["head_flex"]
+    assert xw.numpy()[0, hd] == pbest[bests[1], hd] and xw.numpy()[30, hd] == pbest[bests[0], hd]
+
+
 def test_group_best_finds_each_groups_arg_min():
     rng = np.random.default_rng(3)
     for P, split in ((40, 15), (300, 150), (7, 1)):
         f = rng.random(P).astype(np.float32)
         keys = wp.zeros(2, dtype=wp.uint64, device=DEV)
         wp.launch(kswarm.reset_keys, dim=2, inputs=[keys], device=DEV)
-        wp.launch(kswarm.group_best, dim=P, inputs=[wp.array(f, dtype=float, device=DEV), split, keys], device=DEV)
+        wp.launch(kswarm.group_best, dim=P, inputs=[wp.array(f, dtype=float, device=DEV), cut_vector((split,)), keys], device=DEV)
         idx = keys.numpy() & 0xFFFFFFFF
         assert idx[0] == np.argmin(f[:split]) and idx[1] == split + np.argmin(f[split:])
+    # four groups: each its own arg-min
+    P, cuts = 300, (100, 180, 290)
+    f = rng.random(P).astype(np.float32)
+    keys = wp.zeros(4, dtype=wp.uint64, device=DEV)
+    wp.launch(kswarm.reset_keys, dim=4, inputs=[keys], device=DEV)
+    wp.launch(kswarm.group_best, dim=P, inputs=[wp.array(f, dtype=float, device=DEV), cut_vector(cuts), keys], device=DEV)
+    bounds = (0,) + cuts + (P,)
+    assert [int(i) for i in keys.numpy() & 0xFFFFFFFF] == [a + int(np.argmin(f[a:b])) for a, b in zip(bounds, bounds[1:])]
 
 
 def test_rediversify_cooperative_groups_draw_only_their_dofs():
@@ -443,7 +548,7 @@ def test_rediversify_cooperative_groups_draw_only_their_dofs():
     rows = _group_masks()
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
                                                   arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0,
-                                                  arr(rows), split, rng_state, x, v, pf], device=DEV)
+                                                  arr(rows), cut_vector((split,)), rng_state, x, v, pf], device=DEV)
     xs, vs = x.numpy().copy(), v.numpy().copy()
     assert np.array_equal(xs[0], center)
     for group, sl in ((0, slice(1, split)), (1, slice(split, P))):
@@ -495,7 +600,7 @@ def test_update_swarm_with_trunk_coupling_matches_reference(stage_mask):
     key = wp.array(np.array([(5 << 32) | g], dtype=np.uint64), dtype=wp.uint64, device=DEV)
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
     xw, vw = arr(x), arr(v)
-    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), 0, w, c1, c2, *kc, arr(vmax), arr(lo),
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), ONE_GROUP, w, c1, c2, *kc, arr(vmax), arr(lo),
                                                    arr(hi), arr(r), key, _no_groups(), 0, arr(pbest), xw, vw], device=DEV)
     r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
     r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
@@ -520,7 +625,7 @@ def test_update_swarm_with_trunk_coupling_matches_reference(stage_mask):
         for d, q, c in _coupled_pairs(full):
             pb2[:, d] -= c * (pb2[:, q] - x2[:, q])
         xw2, vw2 = arr(x2), arr(np.zeros_like(v))
-        wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), 0, w, c1, c2, *full, arr(vmax),
+        wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), ONE_GROUP, w, c1, c2, *full, arr(vmax),
                                                        arr(lo), arr(hi), arr(r), key, _no_groups(), 0, arr(pb2), xw2, vw2], device=DEV)
         xn = xw2.numpy()
         moved = [3, 4, 5] + [d for d, _, _ in _coupled_pairs(full)]
@@ -548,7 +653,7 @@ def test_rediversify_with_pelvis_coupling_draws_torso_and_thighs_with_their_own_
         pf = wp.zeros(P, dtype=float, device=DEV)
         wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
                                                       arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, *kc,
-                                                      ones, 0, rng_state, x, v, pf], device=DEV)
+                                                      ones, ONE_GROUP, rng_state, x, v, pf], device=DEV)
         draws[kc] = x.numpy().copy()
     a, b = draws[(0.0, 0.0)], draws[(1.0, 1.0)]
     assert np.array_equal(b[0], center)
@@ -576,7 +681,7 @@ def test_rediversify_statistics():
     pf = wp.zeros(P, dtype=float, device=DEV)
     ones = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, ones, 0, rng_state,
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, ones, ONE_GROUP, rng_state,
                                                   x, v, pf], device=DEV)
     xs = x.numpy().copy()   # on the CPU device .numpy() is a view
     assert np.array_equal(xs[0], center)                  # the previous best survives
@@ -588,7 +693,7 @@ def test_rediversify_statistics():
     assert np.all(pf.numpy() > 1e29)
     # a second draw is different (the state advanced)
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, ones, 0, rng_state,
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, ones, ONE_GROUP, rng_state,
                                                   x, v, pf], device=DEV)
     assert not np.allclose(x.numpy()[1:], xs[1:])
 

@@ -4,10 +4,13 @@ import pytest
 
 from trackerd.body import DOF_INDEX, forward_kinematics, get_body
 from trackerd.errors import ConfigError
+from trackerd.pso import cut_vector
 from trackerd.tracker import Tracker, TrackerConfig, extent_scale, silhouette_center
 from trackerd.types import Observation
 
 from synthrig import model_observations, rig, walking_pose
+
+ONE_GROUP = cut_vector(())   # a stage that is not cooperative
 
 # the model-rendered observations (synthrig) have the silhouette's boundary as their only edges: no
 # inner edges to sample (TrackerConfig.inner_edges 0, as edge_cue_warning asks)
@@ -185,7 +188,7 @@ def test_reset_limbs_resamples_one_limb_per_chosen_particle_around_the_rest_pose
         x = wp.array(np.tile(centre, (P, 1)), dtype=float, device="cpu")
         v = wp.zeros((P, NDOF), dtype=float, device="cpu")
         wp.launch(kswarm.reset_limbs, dim=P,
-                  inputs=[stage, wp.array(masks, dtype=float, device="cpu"), 0, arr(rest), every, scale, 0, 1.0, arr(sigma),
+                  inputs=[stage, wp.array(masks, dtype=float, device="cpu"), ONE_GROUP, arr(rest), every, scale, 0, 1.0, arr(sigma),
                           arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), rng, x, v], device="cpu")
         xs, vs = x.numpy().copy(), v.numpy().copy()
         chosen = np.arange(P) % every == 1
@@ -239,7 +242,7 @@ def test_swap_legs_kernel_matches_reference(every):
     for stage in range(3):
         x = wp.array(x0, dtype=float, device="cpu")
         v = wp.array(v0, dtype=float, device="cpu")
-        wp.launch(kswarm.swap_legs, dim=P, inputs=[stage, wp.array(masks, dtype=float, device="cpu"), 0, every, x, v],
+        wp.launch(kswarm.swap_legs, dim=P, inputs=[stage, wp.array(masks, dtype=float, device="cpu"), ONE_GROUP, every, x, v],
                   device="cpu")
         xr, vr = swap_legs_reference(x0, v0, masks, stage, every)
         assert np.array_equal(x.numpy(), xr) and np.array_equal(v.numpy(), vr)
@@ -276,7 +279,7 @@ def test_reset_limbs_uniform_mode_covers_the_joint_range():
     v = wp.zeros((P, NDOF), dtype=float, device="cpu")
     sigma = np.full(NDOF, 0.05, np.float32)
     wp.launch(kswarm.reset_limbs, dim=P,
-              inputs=[0, wp.array(np.ones((1, NDOF), np.float32), dtype=float, device="cpu"), 0, arr(rest), every, 3.0, 1, 1.0,
+              inputs=[0, wp.array(np.ones((1, NDOF), np.float32), dtype=float, device="cpu"), ONE_GROUP, arr(rest), every, 3.0, 1, 1.0,
                       arr(sigma), arr(sigma), arr(DOF_LOWER), arr(DOF_UPPER), rng, x, v], device="cpu")
     xs = x.numpy().copy()
     ps = np.nonzero((np.arange(P) % every == 1) & ((np.arange(P) // every) % 4 == 3))[0]   # right leg
@@ -307,7 +310,7 @@ def test_reset_limbs_fraction_redraws_only_some_of_the_limbs_dofs():
         x = wp.array(np.tile(rest, (P, 1)), dtype=float, device="cpu")
         v = wp.zeros((P, NDOF), dtype=float, device="cpu")
         wp.launch(kswarm.reset_limbs, dim=P,
-                  inputs=[0, wp.array(np.ones((1, NDOF), np.float32), dtype=float, device="cpu"), 0, arr(rest), every,
+                  inputs=[0, wp.array(np.ones((1, NDOF), np.float32), dtype=float, device="cpu"), ONE_GROUP, arr(rest), every,
                           3.0, 1, fraction, arr(sigma), arr(sigma), arr(DOF_LOWER), arr(DOF_UPPER), rng, x, v],
                   device="cpu")
         return x.numpy().copy()
@@ -498,7 +501,7 @@ def test_cooperative_schedule_searches_each_groups_dofs_all_iterations_long():
     with pytest.raises(ConfigError, match="tracker.cooperative_groups.*left_leg"):
         TrackerConfig.from_dict({"schedule": "cooperative", "cooperative_groups": [["legs"], ["left_leg"]]},
                                 source="x.yaml")
-    with pytest.raises(ConfigError, match="tracker.cooperative_groups.*two non-empty lists"):
+    with pytest.raises(ConfigError, match="tracker.cooperative_groups.*two to 4 non-empty lists"):
         TrackerConfig.from_dict({"cooperative_groups": [["legs"]]}, source="x.yaml")
     with pytest.raises(ConfigError, match="tracker.cooperative_share.*\\(0, 1\\)"):
         TrackerConfig.from_dict({"cooperative_share": 1.0}, source="x.yaml")
@@ -507,12 +510,86 @@ def test_cooperative_schedule_searches_each_groups_dofs_all_iterations_long():
     from trackerd.tracker import schedule_stages
     assert [np.shape(m) for _, m in schedule_stages(mixed, 8)] == [(2, 26), (26,)]
     trk = Tracker(cams, body, TrackerConfig(**{**FAST, "schedule": mixed}))
-    assert trk.engine.stage_rows == [(0, round(0.4 * FAST["particles"])), (2, 0)] and trk.engine.masks.shape == (3, 26)
-    with pytest.raises(ConfigError, match="tracker.schedule.*two non-empty lists"):
-        TrackerConfig.from_dict({"schedule": [[4, [["legs"], ["arms"], ["spine"]]], [4, ["arms"]]]}, source="x.yaml")
+    assert trk.engine.stage_rows == [(0, (round(0.4 * FAST["particles"]),)), (2, ())] and trk.engine.masks.shape == (3, 26)
+    with pytest.raises(ConfigError, match="tracker.schedule.*two to 4 non-empty lists"):
+        TrackerConfig.from_dict({"schedule": [[4, [["legs"], ["arms"], ["spine"], ["l_arm"], ["r_arm"]]],
+                                              [4, ["arms"]]]}, source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.cooperative_share.*2 share\\(s\\) for a cooperative stage of 3"):
+        TrackerConfig.from_dict({"schedule": [[6, [["legs"], ["arms"], ["spine"]]], [4, ["arms"]]]}, source="x.yaml")
     from trackerd.pso import PSOParams
     with pytest.raises(ValueError, match="shape"):
-        PSOParams(stages=[(8, np.ones((3, 26)))]).stage_plan(8)
+        PSOParams(stages=[(8, np.ones((5, 26)))]).stage_plan(8)
+
+
+def test_cooperative_schedule_of_three_groups_and_its_shares():
+    """Three cooperative groups (the legs with the pelvis; the spine with the left arm; the right
+    arm) split the swarm by cooperative_share's list, and track the walk from its true first pose
+    as two groups do; the shares' and groups' validation names the key."""
+    from trackerd.body import JOINT_INDEX as J
+    from trackerd.pso import group_cuts
+    assert group_cuts(0.4, 2, 300) == (120,) and group_cuts([0.4, 0.35], 3, 300) == (120, 225)
+    assert group_cuts([0.5, 0.5], 3, 10) == (5, 9) and group_cuts([0.1, 0.1, 0.1], 4, 4) == (1, 2, 3)
+    assert group_cuts(0.5, 2, 1) == ()
+    with pytest.raises(ValueError, match="3 cooperative groups take 2 shares"):
+        group_cuts(0.4, 3, 300)
+    body = get_body("medium")
+    cams = rig()
+    truths = [walking_pose(body, f / 25) for f in range(12)]
+    obs = [model_observations(t, body, cams) for t in truths]
+    joints = [J[k] for k in ("l_elbow", "l_wrist", "r_elbow", "r_wrist", "l_knee", "l_ankle", "r_knee", "r_ankle")]
+    groups = [["position", "orientation", "legs"], ["spine", "l_arm"], ["r_arm"]]
+    trk = Tracker(cams, body, TrackerConfig(**{**FAST, "schedule": "cooperative", "cooperative_groups": groups,
+                                                "cooperative_share": [0.4, 0.35]}))
+    P = FAST["particles"]
+    assert trk.engine.stage_rows == [(0, (round(0.4 * P), round(0.75 * P)))] and trk.engine.masks.shape == (3, 26)
+    trk.start_at(truths[0], body)
+    err = []
+    for f in range(1, 12):
+        est = trk.step(obs[f], f)
+        tj = forward_kinematics(truths[f], body).joints
+        err.append(np.linalg.norm(est.joints[joints] - tj[joints], axis=1).mean() * 1000)
+    assert np.mean(err) < 60.0, err
+    with pytest.raises(ConfigError, match="tracker.cooperative_share.*2 share\\(s\\) for a cooperative stage of 3"):
+        TrackerConfig.from_dict({"cooperative_groups": groups, "cooperative_share": 0.4}, source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.cooperative_share.*sum to less than 1"):
+        TrackerConfig.from_dict({"cooperative_groups": groups, "cooperative_share": [0.6, 0.4]}, source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.cooperative_groups.*two to 4 non-empty lists"):
+        TrackerConfig.from_dict({"cooperative_groups": [["legs"], ["arms"], ["spine"], ["l_arm"], ["r_arm"]]},
+                                source="x.yaml")
+
+
+def test_pose_prior_holds_the_twists_the_silhouettes_hardly_see():
+    """tracker.pose_prior: a walk without twist tracked from its true first pose; the twists of the
+    torso and the thighs (about the cones' own axes) wander without the prior (0.10 / 0.08 rad on
+    average over seeds 0 and 1) and stay near rest with it (0.04 / 0.02); its validation names the key."""
+    body = get_body("medium")
+    cams = rig()
+    truths = [walking_pose(body, f / 25) for f in range(12)]
+    obs = [model_observations(t, body, cams) for t in truths]
+    twists = [DOF_INDEX[n] for n in ("torso_twist", "l_hip_twist", "r_hip_twist")]
+
+    def mean_twist(prior):
+        out = []
+        for seed in (0, 1):
+            trk = Tracker(cams, body, TrackerConfig(**{**FAST, "seed": seed, "pose_prior": prior}))
+            trk.start_at(truths[0], body)
+            out += [np.abs(trk.step(obs[f], f).state[twists]).mean() for f in range(1, 12)]
+        return float(np.mean(out))
+
+    free, held = mean_twist({}), mean_twist({"torso_twist": 0.5, "l_hip_twist": 0.5, "r_hip_twist": 0.5})
+    # (the default's weight, 0.05, holds them less: 0.07 / 0.07)
+    assert held < 0.05 and held < 0.5 * free, (free, held)
+    p = Tracker(rig(), "medium", TrackerConfig(**{**FAST, "pose_prior": {"torso_twist": 0.2}})).params
+    assert p.prior[DOF_INDEX["torso_twist"]] == 0.2 and p.prior.sum() == 0.2
+    assert Tracker(rig(), "medium", TrackerConfig(**{**FAST, "pose_prior": {}})).params.prior is None
+    default = Tracker(rig(), "medium", TrackerConfig(**FAST)).params.prior      # the twists' (Session 14)
+    assert {i for i in np.nonzero(default)[0]} == set(twists) and np.allclose(default[twists], 0.05)
+    with pytest.raises(ConfigError, match="tracker.pose_prior.root_yaw.*other than root_x"):
+        TrackerConfig.from_dict({"pose_prior": {"root_yaw": 0.1}}, source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.pose_prior.torso_twist.*a weight >= 0"):
+        TrackerConfig.from_dict({"pose_prior": {"torso_twist": -1}}, source="x.yaml")
+    with pytest.raises(ConfigError, match="tracker.pose_prior.*a mapping"):
+        TrackerConfig.from_dict({"pose_prior": [0.1]}, source="x.yaml")
 
 
 def test_leg_swaps_bring_back_a_track_with_the_legs_exchanged():
@@ -581,7 +658,7 @@ def test_reset_forearms_redraws_twist_and_elbow_of_one_arm_per_chosen_particle()
         v = wp.array(v0, dtype=float, device="cpu")
         handicap = wp.array(np.full(P, 7.0, np.float32), dtype=float, device="cpu")
         wp.launch(kswarm.reset_forearms, dim=P,
-                  inputs=[stage, wp.array(masks, dtype=float, device="cpu"), 0, every, 0.01, arr(sigma_v), arr(DOF_LOWER),
+                  inputs=[stage, wp.array(masks, dtype=float, device="cpu"), ONE_GROUP, every, 0.01, arr(sigma_v), arr(DOF_LOWER),
                           arr(DOF_UPPER), rng, x, v, handicap], device="cpu")
         xs, vs = x.numpy(), v.numpy()
         chosen = (np.arange(P) % every == 3)

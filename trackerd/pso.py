@@ -53,6 +53,34 @@ def load_kernels(device) -> None:
         _LOADED.add(key)
 
 
+MAX_GROUPS = 4   # particle groups of a cooperative stage (kernels/swarm.py mask_row takes three cuts)
+
+
+def group_cuts(share, groups: int, particles: int) -> tuple:
+    """The first particle of each cooperative group after the first: ``share`` is the first group's
+    share of the swarm (two groups) or the shares of all groups but the last (a sequence of
+    ``groups`` - 1 numbers); every group keeps at least one particle. () where the swarm has too few
+    particles to split."""
+    if groups < 2 or particles < groups:
+        return ()
+    if groups > MAX_GROUPS:
+        raise ValueError(f"a cooperative stage has at most {MAX_GROUPS} particle groups (got {groups})")
+    shares = [float(share)] if np.isscalar(share) else [float(v) for v in share]
+    if len(shares) != groups - 1:
+        raise ValueError(f"{groups} cooperative groups take {groups - 1} shares (got {len(shares)})")
+    cuts, start = [], 0
+    for k, c in enumerate(np.cumsum(shares)):
+        start = int(min(max(round(c * particles), start + 1), particles - (groups - 1 - k)))
+        cuts.append(start)
+    return tuple(cuts)
+
+
+def cut_vector(cuts: tuple):
+    """A stage's group cuts as the kernels' wp.vec3i, absent groups at NOCUT."""
+    c = list(cuts) + [1 << 30] * (3 - len(cuts))
+    return wp.vec3i(*c)
+
+
 @dataclass
 class PSOParams:
     """Global-best PSO coefficients and the per-DOF sampling scales (all arrays are (26,))."""
@@ -81,18 +109,23 @@ class PSOParams:
     hip_coupling: float = 0.0
     # hierarchical schedule: (iterations, DOF mask) per stage; None = the paper's flat PSO, one stage
     # of all iterations over all DOFs. Each later stage re-diversifies around the global best. A
-    # stage's mask of shape (2, 26) makes it cooperative (kernels/swarm.py mask_row): two particle
-    # groups search side by side, the first cooperative_share of the particles the first row's DOFs,
-    # the rest the second's, each group's other DOFs held (cooperative_context)
+    # stage's mask of shape (G, 26), G = 2..4, makes it cooperative (kernels/swarm.py mask_row): G
+    # particle groups search side by side, the first cooperative_share of the particles the first
+    # row's DOFs, the rest the second's (with more groups: cooperative_share lists the shares of all
+    # but the last group; group_cuts), each group's other DOFs held (cooperative_context)
     stages: list | None = None
-    cooperative_share: float = 0.5
-    # the DOFs a cooperative group does not search: "global", the global best's; "groups", the other
-    # group's best's, its own best as the social pull (cooperative coevolution: both groups' progress
-    # of an iteration meet in the next one)
+    cooperative_share: float | tuple = 0.5
+    # the DOFs a cooperative group does not search: "global", the global best's; "groups", the best's
+    # of the group that searches them, its own best as the social pull (cooperative coevolution: the
+    # groups' progress of an iteration meets in the next one)
     cooperative_context: str = "groups"
     # limb resets: every reset_every-th particle samples one limb around ``rest`` (26,) with
     # reset_scale x sigma or uniformly (kernels/swarm.py reset_limbs; 0: off)
     rest: np.ndarray | None = None
+    # pose prior (kernels/swarm.py prior_penalty): per DOF, a weight of the squared offset from
+    # ``rest`` that the swarm adds to a pose's fitness when it compares poses (the reported fitness
+    # is without it); None: none
+    prior: np.ndarray | None = None
     reset_every: int = 0
     reset_scale: float = 3.0
     reset_uniform: bool = False  # True: uniformly within the DOF limits instead
@@ -116,14 +149,15 @@ class PSOParams:
     appearance_cones: int = ALL_CONES  # the cones sampled at all (bit s: SEGMENTS[s])
 
     def stage_plan(self, iterations: int) -> list[tuple[int, np.ndarray]]:
-        """[(iterations, mask), ...]: mask (26,) for a stage, (2, 26) for a cooperative one."""
+        """[(iterations, mask), ...]: mask (26,) for a stage, (G, 26) for a cooperative one of G groups."""
         if not self.stages:
             return [(int(iterations), np.ones(NDOF))]
         plan = []
         for n, m in self.stages:
             m = np.asarray(m, dtype=np.float64)
-            if m.shape not in ((NDOF,), (2, NDOF)):
-                raise ValueError(f"a stage's DOF mask has shape ({NDOF},) or (2, {NDOF}) (got {m.shape})")
+            if not (m.shape == (NDOF,) or (m.ndim == 2 and 2 <= m.shape[0] <= MAX_GROUPS and m.shape[1] == NDOF)):
+                raise ValueError(f"a stage's DOF mask has shape ({NDOF},) or (G, {NDOF}), G from 2 to {MAX_GROUPS} "
+                                 f"(got {m.shape})")
             plan.append((int(n), m))
         if sum(n for n, _ in plan) != iterations or any(n < 1 for n, _ in plan):
             raise ValueError(f"stage iterations {[n for n, _ in plan]} must be >= 1 and sum to {iterations}")
@@ -192,18 +226,20 @@ class SwarmEngine:
         self.vmax0 = arr(p.vmax)
         self.motion = arr(p.motion)
         self.rest = arr(np.zeros(NDOF) if p.rest is None else p.rest)
+        self.prior_w = arr(np.zeros(NDOF) if p.prior is None else p.prior)
         self.plan = p.stage_plan(self.K)
-        # the DOF masks: one row per stage, two for a cooperative stage (its particles from ``split``
-        # on search the second); stage_rows[i]: (stage i's first row, its split; 0: not cooperative)
-        self.split = int(min(max(round(float(p.cooperative_share) * P), 1), P - 1)) if P > 1 else 0
+        # the DOF masks: one row per stage, one per particle group for a cooperative stage (its
+        # groups start at ``cuts``); stage_rows[i]: (stage i's first row, its cuts; (): not cooperative)
         rows, self.stage_rows = [], []
         for _, m in self.plan:
-            if m.ndim == 2 and self.split > 0:
-                self.stage_rows.append((len(rows), self.split))
-                rows += [m[0], m[1]]
+            cuts = group_cuts(p.cooperative_share, m.shape[0], P) if m.ndim == 2 else ()
+            if cuts:
+                self.stage_rows.append((len(rows), cuts))
+                rows += list(m)
             else:
-                self.stage_rows.append((len(rows), 0))
-                rows.append(m if m.ndim == 1 else np.maximum(m[0], m[1]))
+                self.stage_rows.append((len(rows), ()))
+                rows.append(m if m.ndim == 1 else m.max(axis=0))
+        self.split = next((c[0] for _, c in self.stage_rows if c), 0)   # the first cooperative cut (0: none)
         self.masks = wp.array(np.stack(rows).astype(f32), dtype=float, device=d)
         self.cam_R = wp.array(np.stack([c.R for c in self.cameras]).astype(f32), dtype=wp.mat33, device=d)
         self.cam_t = wp.array(np.stack([c.t for c in self.cameras]).astype(f32), dtype=wp.vec3, device=d)
@@ -256,7 +292,7 @@ class SwarmEngine:
         self.pbest_cam_fit = wp.zeros((P, C), dtype=float, device=d)
         self.pbest_cam_iou = wp.zeros((P, C), dtype=float, device=d)
         self.best_key = wp.zeros(1, dtype=wp.uint64, device=d)
-        self.group_key = wp.zeros(2, dtype=wp.uint64, device=d)   # the cooperative groups' bests
+        self.group_key = wp.zeros(MAX_GROUPS, dtype=wp.uint64, device=d)   # the cooperative groups' bests
         if p.cooperative_context not in ("global", "groups"):
             raise ValueError(f"cooperative_context: global or groups (got {p.cooperative_context!r})")
         self.context = 1 if p.cooperative_context == "groups" else 0
@@ -323,18 +359,19 @@ class SwarmEngine:
                                     float(self.params.appearance), self.cam_fit],
                             block_dim=self.block_dim, device=self.device, stream=self.stream)
         self._launch(kswarm.update_pbest, P, [self.cam_fit, self.cam_iou, self.cam_valid, self.x, self.handicap,
-                                              self.fit, self.pbest, self.pbest_f, self.pbest_cam_fit,
+                                              self.prior_w, self.rest, self.fit, self.pbest, self.pbest_f, self.pbest_cam_fit,
                                               self.pbest_cam_iou])
 
-    def _global_best(self, k: int, split: int = 0):
-        if split > 0 and self.context == 1:
-            self._launch(kswarm.reset_keys, 2, [self.group_key])
-            self._launch(kswarm.group_best, self.P, [self.pbest_f, int(split), self.group_key])
+    def _global_best(self, k: int, cuts: tuple = ()):
+        if cuts and self.context == 1:
+            self._launch(kswarm.reset_keys, MAX_GROUPS, [self.group_key])
+            self._launch(kswarm.group_best, self.P, [self.pbest_f, cut_vector(cuts), self.group_key])
         self._launch(kswarm.reset_best, 1, [self.best_key])
         nblocks = (self.P + self.gb_block - 1) // self.gb_block
         wp.launch_tiled(kswarm.global_best, dim=[nblocks], inputs=[self.pbest_f, self.best_key],
                         block_dim=self.gb_block, device=self.device, stream=self.stream)
-        self._launch(kswarm.record_history, 1, [self.best_key, self.pbest_f, self.handicap, int(k), self.history])
+        self._launch(kswarm.record_history, 1, [self.best_key, self.pbest, self.pbest_f, self.handicap, self.prior_w,
+                                                self.rest, int(k), self.history])
 
     def _frame_sequence(self):
         """Everything one frame does, in order; recorded once into the graph."""
@@ -343,15 +380,16 @@ class SwarmEngine:
         self._launch(kswarm.rediversify, self.P, [self.center_prev, self.center_prev2, self.motion, self.sigma,
                                                   self.sigma_v, self.lo, self.hi, int(p.wide_every),
                                                   float(p.wide_scale), float(p.trunk_coupling), float(p.hip_coupling),
-                                                  self.masks, self.stage_rows[0][1], self.rng,
+                                                  self.masks, cut_vector(self.stage_rows[0][1]), self.rng,
                                                   self.x, self.v, self.pbest_f])
         self._hypotheses(0)
         self._launch(kswarm.draw_uniforms, (self.P, self.K * 2 * NDOF), [self.rng, self.r])
         k = 0
         for stage, (n_it, _) in enumerate(self.plan):
-            row, split = self.stage_rows[stage]
+            row, cuts = self.stage_rows[stage]
+            cut = cut_vector(cuts)
             if stage > 0:
-                self._launch(kswarm.restage, self.P, [row, self.masks, split, self.sigma, self.sigma_v, self.lo, self.hi,
+                self._launch(kswarm.restage, self.P, [row, self.masks, cut, self.sigma, self.sigma_v, self.lo, self.hi,
                                                       int(p.wide_every), float(p.wide_scale), float(p.trunk_coupling),
                                                       float(p.hip_coupling), self.best_key,
                                                       self.pbest, self.rng, self.x, self.v, self.pbest_f])
@@ -359,15 +397,15 @@ class SwarmEngine:
             for i in range(n_it):
                 if i > 0:
                     self._launch(kswarm.update_swarm, self.P,
-                                 [k - 1, row, self.masks, split, float(p.w), float(p.c1), float(p.c2),
+                                 [k - 1, row, self.masks, cut, float(p.w), float(p.c1), float(p.c2),
                                   float(p.trunk_coupling), float(p.hip_coupling), self.vmax,
                                   self.lo, self.hi, self.r, self.best_key, self.group_key, self.context,
                                   self.pbest, self.x, self.v])
                 self._evaluate(stage)
-                self._global_best(k, split)
+                self._global_best(k, cuts)
                 k += 1
         self._launch(kswarm.finish_frame, 1, [self.best_key, self.pbest, self.pbest_f, self.handicap,
-                                              self.pbest_cam_fit, self.pbest_cam_iou, self.center_prev,
+                                              self.prior_w, self.rest, self.pbest_cam_fit, self.pbest_cam_iou, self.center_prev,
                                               self.center_prev2, self.out])
         if p.adaptive_spread > 0:
             self._launch(kswarm.adapt_spread, NDOF, [self.center_prev, self.center_prev2, self.sigma0, self.sigma_v0,
@@ -381,19 +419,20 @@ class SwarmEngine:
         if 0), the forearm resets (PSOParams.forearm_every; none if 0), then the leg-swap particles
         (PSOParams.swap_every; none if 0)."""
         p = self.params
-        row, split = self.stage_rows[stage]
+        row, cuts = self.stage_rows[stage]
+        cut = cut_vector(cuts)
         if p.reset_every > 0:
-            self._launch(kswarm.reset_limbs, self.P, [row, self.masks, split, self.rest, int(p.reset_every),
+            self._launch(kswarm.reset_limbs, self.P, [row, self.masks, cut, self.rest, int(p.reset_every),
                                                       float(p.reset_scale), int(p.reset_uniform),
                                                       float(p.reset_fraction), self.sigma,
                                                       self.sigma_v, self.lo,
                                                       self.hi, self.rng, self.x, self.v])
         if p.forearm_every > 0:
-            self._launch(kswarm.reset_forearms, self.P, [row, self.masks, split, int(p.forearm_every),
+            self._launch(kswarm.reset_forearms, self.P, [row, self.masks, cut, int(p.forearm_every),
                                                          float(p.forearm_margin), self.sigma_v, self.lo, self.hi,
                                                          self.rng, self.x, self.v, self.handicap])
         if p.swap_every > 0:
-            self._launch(kswarm.swap_legs, self.P, [row, self.masks, split, int(p.swap_every), self.x, self.v])
+            self._launch(kswarm.swap_legs, self.P, [row, self.masks, cut, int(p.swap_every), self.x, self.v])
 
     def _capture(self) -> None:
         try:

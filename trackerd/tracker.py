@@ -30,7 +30,7 @@ from . import appearance as appear
 from .appearance import AppearanceModel
 from .errors import ConfigError
 from .fitness_ref import project_trapezoids
-from .pso import PSOParams, SwarmEngine
+from .pso import MAX_GROUPS, PSOParams, SwarmEngine
 from .types import Observation, PoseEstimate
 
 log = logging.getLogger(__name__)
@@ -91,6 +91,15 @@ class TrackerConfig:
     # its own best (cooperative coevolution: both groups' progress meets in the next iteration);
     # "global": the global best's (only the better group's progress of an iteration is kept)
     cooperative_context: str = "groups"
+    # pose prior (kernels/swarm.py prior_penalty): {DOF name: weight}; the swarm compares poses by
+    # their fitness plus the weight times the DOF's squared offset (rad^2) from the rest pose (no twist,
+    # no bend: body.neutral_pose), so that a DOF the silhouettes hardly hold (a twist about a cone's
+    # own axis) stays near rest where nothing else decides it; the reported fitness is without it.
+    # Not for the root's position and heading. {}: none. The twists of the torso and the thighs since
+    # session 14: the pelvis, a cone in the thighs' colour, turns with them and the torso
+    # (docs/accuracy.md, Session 14)
+    pose_prior: dict = field(default_factory=lambda: {"torso_twist": 0.05, "l_hip_twist": 0.05,
+                                                      "r_hip_twist": 0.05})
     # pelvis couplings (kernels/swarm.py coupling_of): where a stage searches the pelvis's orientation
     # and the spine (the hips), the swarm moves the torso's (the thighs') own orientation in place of
     # the spine's (the hips') angles, so that turning or tilting the pelvis alone leaves the torso (the
@@ -192,18 +201,35 @@ class TrackerConfig:
             except ValueError as e:
                 raise ConfigError(source, f"{prefix}.schedule", str(e), self.schedule) from None
         g = self.cooperative_groups
-        if (isinstance(g, str) or not isinstance(g, (list, tuple)) or len(g) != 2
+        if (isinstance(g, str) or not isinstance(g, (list, tuple)) or not 2 <= len(g) <= MAX_GROUPS
                 or any(isinstance(x, str) or not isinstance(x, (list, tuple)) or not x for x in g)):
-            raise ConfigError(source, f"{prefix}.cooperative_groups", "two non-empty lists of stage groups", g)
+            raise ConfigError(source, f"{prefix}.cooperative_groups",
+                              f"two to {MAX_GROUPS} non-empty lists of stage groups", g)
         try:
             cooperative_masks(g)
         except ValueError as e:
             raise ConfigError(source, f"{prefix}.cooperative_groups", str(e), g) from None
+        pp = self.pose_prior
+        if not isinstance(pp, dict):
+            raise ConfigError(source, f"{prefix}.pose_prior", "a mapping of DOF names to weights", pp)
+        for n, v in pp.items():
+            if n not in DOF_INDEX or n in ("root_x", "root_y", "root_z", "root_yaw"):
+                raise ConfigError(source, f"{prefix}.pose_prior.{n}",
+                                  "a DOF name of the body model other than root_x, root_y, root_z, root_yaw", n)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0.0 <= v < float("inf")):
+                raise ConfigError(source, f"{prefix}.pose_prior.{n}", "a weight >= 0 (fitness per rad^2)", v)
         if self.cooperative_context not in ("groups", "global"):
             raise ConfigError(source, f"{prefix}.cooperative_context", "groups or global", self.cooperative_context)
         v = self.cooperative_share
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 < v < 1.0:
-            raise ConfigError(source, f"{prefix}.cooperative_share", "a share in (0, 1)", v)
+        shares = [v] if not isinstance(v, (list, tuple)) else list(v)
+        if (not shares or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not 0.0 < x < 1.0 for x in shares)
+                or sum(shares) >= 1.0):
+            raise ConfigError(source, f"{prefix}.cooperative_share",
+                              "a share in (0, 1), or a list of shares in (0, 1) that sum to less than 1", v)
+        for _, m in schedule_stages(self.schedule, self.iterations, g) or []:
+            if np.ndim(m) == 2 and np.shape(m)[0] != len(shares) + 1:
+                raise ConfigError(source, f"{prefix}.cooperative_share",
+                                  f"{np.shape(m)[0] - 1} share(s) for a cooperative stage of {np.shape(m)[0]} groups", v)
         for n in ("wide_every", "limb_reset_every", "leg_swap_every", "forearm_reset_every", "inner_edges",
                   "init_slice"):
             v = getattr(self, n)
@@ -297,7 +323,7 @@ def edge_cue_warning(cfg: TrackerConfig, edge_method: str) -> str | None:
 
 
 def cooperative_masks(groups) -> np.ndarray:
-    """The (2, 26) DOF masks of the cooperative schedule's two particle groups (group_mask each)."""
+    """The (G, 26) DOF masks of a cooperative stage's G particle groups (group_mask each)."""
     return np.stack([group_mask(g) for g in groups])
 
 
@@ -306,11 +332,11 @@ def schedule_stages(schedule, iterations: int, cooperative_groups=None):
 
     hierarchical: the first half of the iterations searches the trunk (position, orientation, spine,
     head) and the legs with the arms held; the second half the arms and the spine with the rest held.
-    cooperative: one stage of all the iterations in which two particle groups search
-    ``cooperative_groups`` (TrackerConfig's by default) side by side: its mask is (2, 26).
+    cooperative: one stage of all the iterations in which particle groups search
+    ``cooperative_groups`` (TrackerConfig's by default: two) side by side: its mask is (G, 26).
     A list [[n1, groups1], [n2, groups2], ...]: stage i runs n_i iterations over the named groups
-    (STAGE_GROUPS) with the other DOFs held, or, where groups_i is a list of two lists of groups, as
-    a cooperative stage of those two; the n_i must sum to ``iterations``, so the budget per frame
+    (STAGE_GROUPS) with the other DOFs held, or, where groups_i is a list of 2 to MAX_GROUPS lists of
+    groups, as a cooperative stage of those; the n_i must sum to ``iterations``, so the budget per frame
     stays particles x iterations evaluations.
     """
     if not isinstance(schedule, str):
@@ -321,8 +347,9 @@ def schedule_stages(schedule, iterations: int, cooperative_groups=None):
                 raise ValueError(f"stages [iterations >= 1, [groups]] (got {st!r})")
             groups = st[1]
             if all(isinstance(g, (list, tuple)) for g in groups):
-                if len(groups) != 2 or not all(groups):
-                    raise ValueError(f"a cooperative stage's groups: two non-empty lists (got {groups!r})")
+                if not 2 <= len(groups) <= MAX_GROUPS or not all(groups):
+                    raise ValueError(f"a cooperative stage's groups: two to {MAX_GROUPS} non-empty lists "
+                                     f"(got {groups!r})")
                 stages.append((st[0], cooperative_masks(groups)))
             else:
                 stages.append((st[0], group_mask(groups)))
@@ -338,6 +365,16 @@ def schedule_stages(schedule, iterations: int, cooperative_groups=None):
     second = group_mask(["arms", "spine"])
     n1 = (iterations + 1) // 2
     return [(n1, first), (iterations - n1, second)]
+
+
+def prior_weights(pose_prior: dict) -> np.ndarray | None:
+    """TrackerConfig.pose_prior as PSOParams.prior: the (26,) weights, or None where there are none."""
+    if not any(float(v) > 0.0 for v in pose_prior.values()):
+        return None
+    w = np.zeros(NDOF)
+    for n, v in pose_prior.items():
+        w[DOF_INDEX[n]] = float(v)
+    return w
 
 
 def stage_cones(stages) -> list[int] | None:
@@ -464,7 +501,8 @@ class Tracker:
                                 adaptive_spread=cfg.adaptive_spread, adaptive_max=cfg.adaptive_max,
                                 wide_every=cfg.wide_every, wide_scale=cfg.wide_scale, trunk_coupling=cfg.trunk_coupling,
                                 hip_coupling=cfg.hip_coupling,
-                                rest=neutral_pose(self.body), reset_every=cfg.limb_reset_every,
+                                rest=neutral_pose(self.body), prior=prior_weights(cfg.pose_prior),
+                                reset_every=cfg.limb_reset_every,
                                 reset_scale=cfg.limb_reset_scale, reset_uniform=cfg.limb_reset_uniform,
                                 reset_fraction=cfg.limb_reset_fraction,
                                 swap_every=cfg.leg_swap_every,

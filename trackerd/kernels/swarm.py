@@ -103,16 +103,35 @@ def sample_dof(p: int, c: float, m: float, scale: float, sd: float, sd_v: float,
     return wp.vec2(xd, m * scale * sd_v * nv)
 
 
+NOCUT = wp.constant(1 << 30)   # a cut no particle reaches: the group after it is empty
+
+
 @wp.func
-def mask_row(p: int, stage: int, split: int) -> int:
-    """The row of ``masks`` that particle ``p`` searches: the stage's, or, in a cooperative stage
-    (``split`` > 0: the masks hold one row per particle group), row 0 for the particles below
-    ``split`` and row 1 for the rest."""
+def mask_row(p: int, stage: int, cut: wp.vec3i) -> int:
+    """The row of ``masks`` that particle ``p`` searches: the stage's first, plus, in a cooperative
+    stage (the masks hold one row per particle group), the number of the stage's group cuts at or
+    below ``p``: the groups are the particles below cut[0], from cut[0] below cut[1], and so on (an
+    absent group's cut is NOCUT; all three NOCUT: not cooperative, one group)."""
     row = stage
-    if split > 0:
-        if p >= split:
-            row = stage + 1
+    for i in range(3):
+        if p >= cut[i]:
+            row += 1
     return row
+
+
+@wp.func
+def cooperative(cut: wp.vec3i) -> bool:
+    """The stage has more than one particle group."""
+    return cut[0] < NOCUT
+
+
+@wp.func
+def group_count(cut: wp.vec3i) -> int:
+    n = int(1)
+    for i in range(3):
+        if cut[i] < NOCUT:
+            n += 1
+    return n
 
 
 @wp.kernel
@@ -120,7 +139,7 @@ def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype
                 motion: wp.array(dtype=float), sigma: wp.array(dtype=float),
                 sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
                 wide_every: int, wide_scale: float, trunk_coupling: float, hip_coupling: float,
-                masks: wp.array2d(dtype=float), split: int,
+                masks: wp.array2d(dtype=float), cut: wp.vec3i,
                 rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float), v: wp.array2d(dtype=float),
                 pbest_f: wp.array(dtype=float)):
     """x ~ N(c, diag(sigma^2)) around the motion-predicted last best c; particle 0 keeps c exactly.
@@ -132,7 +151,7 @@ def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype
     p = wp.tid()
     state = rng[p]
     scale = spread_scale(p, wide_every, wide_scale)
-    row = mask_row(p, 0, split)
+    row = mask_row(p, 0, cut)
     for d in range(NDOF):
         c = predicted(d, center_prev, center_prev2, motion, lo, hi)
         # draw unconditionally: a random call inside a branch would not advance the stored state
@@ -151,7 +170,7 @@ def rediversify(center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype
 
 
 @wp.kernel
-def restage(stage: int, masks: wp.array2d(dtype=float), split: int, sigma: wp.array(dtype=float),
+def restage(stage: int, masks: wp.array2d(dtype=float), cut: wp.vec3i, sigma: wp.array(dtype=float),
             sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
             wide_every: int, wide_scale: float, trunk_coupling: float, hip_coupling: float,
             best_key: wp.array(dtype=wp.uint64),
@@ -162,7 +181,7 @@ def restage(stage: int, masks: wp.array2d(dtype=float), split: int, sigma: wp.ar
     stage the particle's group's row, mask_row); the other DOFs take the global best's values."""
     p = wp.tid()
     g = best_index(best_key)
-    row = mask_row(p, stage, split)
+    row = mask_row(p, stage, cut)
     state = rng[p]
     scale = spread_scale(p, wide_every, wide_scale)
     for d in range(NDOF):
@@ -188,14 +207,27 @@ def draw_uniforms(rng: wp.array(dtype=wp.uint32), r: wp.array2d(dtype=float)):
     r[p, i] = wp.randf(state)
 
 
+@wp.func
+def prior_penalty(x: wp.array2d(dtype=float), p: int, prior_w: wp.array(dtype=float),
+                  rest: wp.array(dtype=float)) -> float:
+    """The pose prior of row p of x: sum over the DOFs of prior_w (x - rest)^2 (0 where every weight is 0)."""
+    pen = float(0.0)
+    for d in range(NDOF):
+        e = x[p, d] - rest[d]
+        pen += prior_w[d] * e * e
+    return pen
+
+
 @wp.kernel
 def update_pbest(cam_fit: wp.array2d(dtype=float), cam_iou: wp.array2d(dtype=float),
                  cam_valid: wp.array(dtype=wp.int32), x: wp.array2d(dtype=float),
-                 handicap: wp.array(dtype=float), fit: wp.array(dtype=float), pbest: wp.array2d(dtype=float),
+                 handicap: wp.array(dtype=float), prior_w: wp.array(dtype=float), rest: wp.array(dtype=float),
+                 fit: wp.array(dtype=float), pbest: wp.array2d(dtype=float),
                  pbest_f: wp.array(dtype=float), pbest_cam_fit: wp.array2d(dtype=float),
                  pbest_cam_iou: wp.array2d(dtype=float)):
     """F = mean fitness over the valid cameras; keep the particle's best position. pbest_f holds F
-    plus the particle's handicap (:func:`reset_forearms`), so that the global best is chosen with it."""
+    plus the particle's handicap (:func:`reset_forearms`) and its pose prior (:func:`prior_penalty`),
+    so that the global best is chosen with them; ``fit`` holds F alone."""
     p = wp.tid()
     ncam = cam_fit.shape[1]
     acc = float(0.0)
@@ -210,7 +242,7 @@ def update_pbest(cam_fit: wp.array2d(dtype=float), cam_iou: wp.array2d(dtype=flo
     if not wp.isfinite(f):
         f = FIT_MAX
     fit[p] = f
-    f += handicap[p]
+    f += handicap[p] + prior_penalty(x, p, prior_w, rest)
     if f < pbest_f[p]:
         pbest_f[p] = f
         for d in range(NDOF):
@@ -255,45 +287,47 @@ def reset_keys(keys: wp.array(dtype=wp.uint64)):
 
 
 @wp.kernel
-def group_best(pbest_f: wp.array(dtype=float), split: int, keys: wp.array(dtype=wp.uint64)):
-    """Arg-min of pbest_f within each group of a cooperative stage: keys[0] over the particles below
-    ``split``, keys[1] over the rest (one atomic per particle into two words: 2 x a few hundred)."""
+def group_best(pbest_f: wp.array(dtype=float), cut: wp.vec3i, keys: wp.array(dtype=wp.uint64)):
+    """Arg-min of pbest_f within each particle group of a cooperative stage (mask_row): keys[i] over
+    group i (one atomic per particle into at most four words: 4 x a few hundred)."""
     p = wp.tid()
-    grp = int(0)
-    if p >= split:
-        grp = 1
-    wp.atomic_min(keys, grp, fitness_key(pbest_f[p], p))
+    wp.atomic_min(keys, mask_row(p, 0, cut), fitness_key(pbest_f[p], p))
 
 
 @wp.kernel
-def record_history(best_key: wp.array(dtype=wp.uint64), pbest_f: wp.array(dtype=float),
-                   handicap: wp.array(dtype=float), k: int, history: wp.array(dtype=float)):
+def record_history(best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=float),
+                   pbest_f: wp.array(dtype=float), handicap: wp.array(dtype=float),
+                   prior_w: wp.array(dtype=float), rest: wp.array(dtype=float), k: int,
+                   history: wp.array(dtype=float)):
     g = best_index(best_key)
-    history[k] = pbest_f[g] - handicap[g]
+    history[k] = pbest_f[g] - handicap[g] - prior_penalty(pbest, g, prior_w, rest)
 
 
 @wp.kernel
-def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), split: int, w: float, c1: float, c2: float,
+def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), cut: wp.vec3i, w: float, c1: float, c2: float,
                  trunk_coupling: float, hip_coupling: float, vmax: wp.array(dtype=float),
                  lo: wp.array(dtype=float), hi: wp.array(dtype=float), r: wp.array2d(dtype=float),
                  best_key: wp.array(dtype=wp.uint64), group_key: wp.array(dtype=wp.uint64), context: int,
                  pbest: wp.array2d(dtype=float),
                  x: wp.array2d(dtype=float), v: wp.array2d(dtype=float)):
     """v <- w v + c1 r1 (pbest - x) + c2 r2 (gbest - x), clamped per DOF; x <- x + v within limits.
-    DOFs outside the stage's mask keep their values; in a cooperative stage (``split`` > 0, mask_row)
+    DOFs outside the stage's mask keep their values; in a cooperative stage (``cut``, mask_row)
     they take the global best's (``context`` 0), or (``context`` 1, cooperative coevolution) the
-    other group's best's (``group_key``, group_best), the social term pulling towards the particle's
-    own group's best: each group searches its DOFs in the context of the best the other has found.
+    best's of the group that searches them (``group_key``, group_best: the first group after the
+    particle's own, in turn, whose mask has the DOF; the next group where none has it), the social
+    term pulling towards the particle's own group's best: each group searches its DOFs in the
+    context of the best the others have found.
     A DOF coupled to a pelvis DOF that moves in this stage (coupling_of) moves as u = x + k s pelvis:
     its velocity is u's, and its new value is u's new value less k s times the pelvis's new value."""
     p = wp.tid()
     g = best_index(best_key)
-    row = mask_row(p, stage, split)
-    gc = g                      # whose values the held DOFs take
-    if split > 0 and context == 1:
-        own = row - stage
+    row = mask_row(p, stage, cut)
+    coop = cooperative(cut)
+    own = row - stage
+    ng = group_count(cut)
+    gc = g                      # whose values the held DOFs take (context 0)
+    if coop and context == 1:
         g = int(group_key[own] & wp.uint64(0xFFFFFFFF))
-        gc = int(group_key[1 - own] & wp.uint64(0xFFFFFFFF))
     base = k * 2 * NDOF
     coupled = trunk_coupling != 0.0 or hip_coupling != 0.0
     xq = wp.vec3(x[p, ROOT_YAW], x[p, ROOT_PITCH], x[p, ROOT_ROLL])   # the pelvis DOFs before the step
@@ -321,8 +355,18 @@ def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), split: int,
         if xd > hi[d]:
             xd = hi[d]
             vd = 0.0
-        if split > 0 and masks[row, d] == 0.0:
-            xd = pbest[gc, d]
+        if coop and masks[row, d] == 0.0:
+            src = gc
+            if context == 1:
+                j = (own + 1) % ng
+                found = int(0)
+                for jj in range(1, ng):
+                    jg = (own + jj) % ng
+                    if found == 0 and masks[stage + jg, d] > 0.0:
+                        j = jg
+                        found = 1
+                src = int(group_key[j] & wp.uint64(0xFFFFFFFF))
+            xd = pbest[src, d]
             vd = 0.0
         x[p, d] = xd
         v[p, d] = vd
@@ -331,6 +375,7 @@ def update_swarm(k: int, stage: int, masks: wp.array2d(dtype=float), split: int,
 @wp.kernel
 def finish_frame(best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=float),
                  pbest_f: wp.array(dtype=float), handicap: wp.array(dtype=float),
+                 prior_w: wp.array(dtype=float), rest: wp.array(dtype=float),
                  pbest_cam_fit: wp.array2d(dtype=float), pbest_cam_iou: wp.array2d(dtype=float),
                  center_prev: wp.array(dtype=float), center_prev2: wp.array(dtype=float),
                  out: wp.array(dtype=float)):
@@ -341,7 +386,7 @@ def finish_frame(best_key: wp.array(dtype=wp.uint64), pbest: wp.array2d(dtype=fl
         center_prev2[d] = center_prev[d]
         center_prev[d] = pbest[g, d]
         out[d] = pbest[g, d]
-    out[NDOF] = pbest_f[g] - handicap[g]
+    out[NDOF] = pbest_f[g] - handicap[g] - prior_penalty(pbest, g, prior_w, rest)
     for c in range(ncam):
         out[NDOF + 1 + c] = pbest_cam_fit[g, c]
         out[NDOF + 1 + ncam + c] = pbest_cam_iou[g, c]
@@ -402,7 +447,7 @@ def limb_of(d: int) -> int:
 
 
 @wp.kernel
-def reset_limbs(stage: int, masks: wp.array2d(dtype=float), split: int, rest: wp.array(dtype=float),
+def reset_limbs(stage: int, masks: wp.array2d(dtype=float), cut: wp.vec3i, rest: wp.array(dtype=float),
                 reset_every: int, reset_scale: float, reset_uniform: int, reset_fraction: float,
                 sigma: wp.array(dtype=float),
                 sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
@@ -421,7 +466,7 @@ def reset_limbs(stage: int, masks: wp.array2d(dtype=float), split: int, rest: wp
     four at once."""
     p = wp.tid()
     limb = reset_limb(p, reset_every)
-    row = mask_row(p, stage, split)
+    row = mask_row(p, stage, cut)
     if limb >= 0:
         state = rng[p]
         for d in range(NDOF):
@@ -459,7 +504,7 @@ def forearm_arm(p: int, forearm_every: int) -> int:
 
 
 @wp.kernel
-def reset_forearms(stage: int, masks: wp.array2d(dtype=float), split: int, forearm_every: int, margin: float,
+def reset_forearms(stage: int, masks: wp.array2d(dtype=float), cut: wp.vec3i, forearm_every: int, margin: float,
                    sigma_v: wp.array(dtype=float), lo: wp.array(dtype=float), hi: wp.array(dtype=float),
                    rng: wp.array(dtype=wp.uint32), x: wp.array2d(dtype=float), v: wp.array2d(dtype=float),
                    handicap: wp.array(dtype=float)):
@@ -479,7 +524,7 @@ def reset_forearms(stage: int, masks: wp.array2d(dtype=float), split: int, forea
     frame (docs/accuracy.md, Session 11); every other particle's handicap is 0."""
     p = wp.tid()
     arm = forearm_arm(p, forearm_every)
-    row = mask_row(p, stage, split)
+    row = mask_row(p, stage, cut)
     handicap[p] = 0.0
     if arm >= 0 and masks[row, LIMB_DOF0 + arm * LIMB_DOFS + LIMB_BEND] > 0.0:
         handicap[p] = margin
@@ -509,7 +554,7 @@ def swap_particle(p: int, swap_every: int) -> bool:
 
 
 @wp.kernel
-def swap_legs(stage: int, masks: wp.array2d(dtype=float), split: int, swap_every: int,
+def swap_legs(stage: int, masks: wp.array2d(dtype=float), cut: wp.vec3i, swap_every: int,
               x: wp.array2d(dtype=float), v: wp.array2d(dtype=float)):
     """Launched after the limb resets of a stage that searches the legs: the chosen particles
     (:func:`swap_particle`) exchange the left and right legs' DOFs (flexion, abduction, twist, knee;
@@ -519,7 +564,7 @@ def swap_legs(stage: int, masks: wp.array2d(dtype=float), split: int, swap_every
     discrete one does, and it is taken only where it fits better. Each swapped particle is a sample
     around the swapped centre, because the sampling is the same for both legs."""
     p = wp.tid()
-    row = mask_row(p, stage, split)
+    row = mask_row(p, stage, cut)
     if swap_particle(p, swap_every):
         l0 = LIMB_DOF0 + 2 * LIMB_DOFS
         r0 = LIMB_DOF0 + 3 * LIMB_DOFS
