@@ -77,7 +77,7 @@ def group_cuts(share, groups: int, particles: int) -> tuple:
 
 def cut_vector(cuts: tuple):
     """A stage's group cuts as the kernels' wp.vec3i, absent groups at NOCUT."""
-    c = list(cuts) + [1 << 30] * (3 - len(cuts))
+    c = list(cuts) + [int(kswarm.NOCUT)] * (3 - len(cuts))
     return wp.vec3i(*c)
 
 
