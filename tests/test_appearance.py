@@ -153,7 +153,8 @@ def test_colours_follow_the_frames_at_the_update_rate(scene):
     trk.step(obs[0], 0)
     first = trk.appearance
     est = trk.step(obs[1], 1)
-    seen = appear.learn(est.state, trk.body, cams, [o.image for o in obs[1]], [o.silhouette for o in obs[1]])
+    seen = appear.learn(est.state, trk.body, cams, [o.image for o in obs[1]], [o.silhouette for o in obs[1]],
+                        along=trk.config.appearance_samples)
     both = first.enabled & seen.enabled
     assert both.sum() >= 6 and trk.appearance is not first
     np.testing.assert_allclose(trk.appearance.colours[both], 0.5 * (first.colours[both] + seen.colours[both]),

@@ -62,9 +62,9 @@ def test_merge_takes_the_lower_fitness_of_each_frame(rec_dir):
 
 
 def test_a_backward_pass_with_hints_adopts_the_better_forward_estimates(rec_dir):
-    # seed 2: the passes of these tiny swarms disagree on a frame there (with seed 1 and the
-    # cooperative schedule they do not, and nothing would be adopted)
-    rec, seq, fwd, back, _, _ = _passes(rec_dir, seed=2)
+    # seed 4: the passes of these tiny swarms disagree on a frame there (with seeds 2 and 3 and the
+    # session-14 defaults they do not, and nothing would be adopted)
+    rec, seq, fwd, back, _, _ = _passes(rec_dir, seed=4)
     cams = tracking_cameras(rec, SIZE)
     cfg = TrackerConfig.from_dict({**tiny_tracker(2), "fps": 25.0})
     hinted = track_observations(Tracker(cams, "auto", cfg), seq[::-1], fwd[::-1])[::-1]

@@ -139,7 +139,7 @@ class TrackerConfig:
     # each cone (times 3 across), appearance_tau the chromaticity tolerance, appearance_update the
     # rate at which the colours follow later frames (0: learned once per track)
     appearance: float = 0.3          # on by default since session 10 (0 before)
-    appearance_samples: int = 4
+    appearance_samples: int = 8      # 4 before session 14: the thin forearms get twice the samples
     appearance_tau: float = 0.08
     appearance_cones: tuple = tuple(SEGMENTS)
     appearance_min_samples: int = 8
