@@ -240,6 +240,7 @@ class SwarmEngine:
                 self.stage_rows.append((len(rows), ()))
                 rows.append(m if m.ndim == 1 else m.max(axis=0))
         self.split = next((c[0] for _, c in self.stage_rows if c), 0)   # the first cooperative cut (0: none)
+        self.stage_cut = [cut_vector(c) for _, c in self.stage_rows]       # the kernels' form of each stage's cuts
         self.masks = wp.array(np.stack(rows).astype(f32), dtype=float, device=d)
         self.cam_R = wp.array(np.stack([c.R for c in self.cameras]).astype(f32), dtype=wp.mat33, device=d)
         self.cam_t = wp.array(np.stack([c.t for c in self.cameras]).astype(f32), dtype=wp.vec3, device=d)
@@ -362,10 +363,10 @@ class SwarmEngine:
                                               self.prior_w, self.rest, self.fit, self.pbest, self.pbest_f, self.pbest_cam_fit,
                                               self.pbest_cam_iou])
 
-    def _global_best(self, k: int, cuts: tuple = ()):
-        if cuts and self.context == 1:
+    def _global_best(self, k: int, stage: int):
+        if self.stage_rows[stage][1] and self.context == 1:
             self._launch(kswarm.reset_keys, MAX_GROUPS, [self.group_key])
-            self._launch(kswarm.group_best, self.P, [self.pbest_f, cut_vector(cuts), self.group_key])
+            self._launch(kswarm.group_best, self.P, [self.pbest_f, self.stage_cut[stage], self.group_key])
         self._launch(kswarm.reset_best, 1, [self.best_key])
         nblocks = (self.P + self.gb_block - 1) // self.gb_block
         wp.launch_tiled(kswarm.global_best, dim=[nblocks], inputs=[self.pbest_f, self.best_key],
@@ -380,14 +381,13 @@ class SwarmEngine:
         self._launch(kswarm.rediversify, self.P, [self.center_prev, self.center_prev2, self.motion, self.sigma,
                                                   self.sigma_v, self.lo, self.hi, int(p.wide_every),
                                                   float(p.wide_scale), float(p.trunk_coupling), float(p.hip_coupling),
-                                                  self.masks, cut_vector(self.stage_rows[0][1]), self.rng,
+                                                  self.masks, self.stage_cut[0], self.rng,
                                                   self.x, self.v, self.pbest_f])
         self._hypotheses(0)
         self._launch(kswarm.draw_uniforms, (self.P, self.K * 2 * NDOF), [self.rng, self.r])
         k = 0
         for stage, (n_it, _) in enumerate(self.plan):
-            row, cuts = self.stage_rows[stage]
-            cut = cut_vector(cuts)
+            row, cut = self.stage_rows[stage][0], self.stage_cut[stage]
             if stage > 0:
                 self._launch(kswarm.restage, self.P, [row, self.masks, cut, self.sigma, self.sigma_v, self.lo, self.hi,
                                                       int(p.wide_every), float(p.wide_scale), float(p.trunk_coupling),
@@ -402,7 +402,7 @@ class SwarmEngine:
                                   self.lo, self.hi, self.r, self.best_key, self.group_key, self.context,
                                   self.pbest, self.x, self.v])
                 self._evaluate(stage)
-                self._global_best(k, cuts)
+                self._global_best(k, stage)
                 k += 1
         self._launch(kswarm.finish_frame, 1, [self.best_key, self.pbest, self.pbest_f, self.handicap,
                                               self.prior_w, self.rest, self.pbest_cam_fit, self.pbest_cam_iou, self.center_prev,
@@ -419,8 +419,7 @@ class SwarmEngine:
         if 0), the forearm resets (PSOParams.forearm_every; none if 0), then the leg-swap particles
         (PSOParams.swap_every; none if 0)."""
         p = self.params
-        row, cuts = self.stage_rows[stage]
-        cut = cut_vector(cuts)
+        row, cut = self.stage_rows[stage][0], self.stage_cut[stage]
         if p.reset_every > 0:
             self._launch(kswarm.reset_limbs, self.P, [row, self.masks, cut, self.rest, int(p.reset_every),
                                                       float(p.reset_scale), int(p.reset_uniform),
