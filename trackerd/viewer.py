@@ -382,7 +382,9 @@ class RerunViewer:
                 raise ConfigError(None, "rerun serve address",
                                   "a loopback address (127.0.0.1, ::1) unless remote viewing is allowed", host)
             _check_port_free(host, port)
-            server = rr.GrpcServerSink(bind_ip=host, port=port, server_memory_limit=memory_limit)
+            # rerun-sdk 0.47 renamed GrpcServerSink to RelayServerSink (the old name is a deprecated alias)
+            sink_type = rr.RelayServerSink if hasattr(rr, "RelayServerSink") else rr.GrpcServerSink
+            server = sink_type(bind_ip=host, port=port, server_memory_limit=memory_limit)
             self.rec.set_sinks(server)
             self.rec.send_blueprint(bp)
             self.uri = server.uri
