@@ -74,6 +74,52 @@ def test_follow_moves_towards_later_colours():
     assert f.enabled.all()
 
 
+def test_vectorised_cone_samples_match_the_point_by_point_reference(scene):
+    """appearance.cone_samples (all of a camera's samples at once, run in every frame by a track
+    that follows the colours) gives exactly the samples of the reference's point-by-point visibility
+    test, on the true poses and on poses off the truth (other occlusions, cones partly off the image)."""
+    rec, cams, obs = scene
+    truth = rec.ground_truth_states()
+    rng = np.random.default_rng(3)
+    from trackerd.body import clamp_to_limits
+    total = 0
+    for f in range(3):
+        for trial in range(3):
+            state = truth[f].copy()
+            if trial:
+                state = clamp_to_limits(state + rng.normal(0.0, 0.4, state.shape))
+                state[:3] = truth[f][:3] + rng.normal(0.0, 0.15 * trial, 3)
+            images = [o.image for o in obs[f]]
+            sils = [o.silhouette for o in obs[f]]
+            if trial == 2:
+                images[1] = None                       # a camera without a colour image
+            got = appear.cone_samples(state, rec.body_dims, cams, images, sils, 5)
+            want = appear.cone_samples_reference(state, rec.body_dims, cams, images, sils, 5)
+            for s in range(NSEG):
+                assert len(got[s]) == len(want[s]), (f, trial, SEGMENTS[s])
+                if want[s]:
+                    np.testing.assert_array_equal(np.asarray(got[s]), np.asarray(want[s]))
+                total += len(want[s])
+    assert total > 500
+
+
+def test_colours_learned_after_a_delay(scene):
+    """appearance_delay: no colours with the start's pose; learned from the track's pose that many
+    frames later (and, without updates, kept from then on)."""
+    rec, cams, obs = scene
+    trk = Tracker(cams, rec.body_dims, TrackerConfig(**{**tiny_tracker(3), "appearance": 0.5,
+                                                        "appearance_update": 0.0, "appearance_delay": 2}))
+    trk.step(obs[0], 0)
+    assert trk.initialized and trk.appearance is None
+    trk.step(obs[1], 1)
+    assert trk.appearance is None
+    est = trk.step(obs[2], 2)
+    seen = appear.learn(est.state, trk.body, cams, [o.image for o in obs[2]], [o.silhouette for o in obs[2]],
+                        along=trk.config.appearance_samples)
+    assert trk.appearance is not None and np.array_equal(trk.appearance.enabled, seen.enabled)
+    np.testing.assert_allclose(trk.appearance.colours, seen.colours, atol=1e-7)
+
+
 def test_tracker_learns_the_colours_at_the_start_and_forgets_them_on_reset(scene):
     rec, cams, obs = scene
     cfg = TrackerConfig(**{**tiny_tracker(3), "appearance": 1.0})
@@ -116,16 +162,29 @@ def test_only_the_stages_that_search_an_arm_sample_colours():
     assert stage_cones(custom) == [0, ALL_CONES, 0]
 
 
-def test_two_passes_keep_the_forward_colours(scene, tmp_path):
+def test_two_passes_keep_the_forward_colours(scene, tmp_path, monkeypatch):
     from trackerd.offline import backward_pass, track_observations, track_recording
     rec, cams, obs = scene
-    cfg = TrackerConfig(**{**tiny_tracker(2), "appearance": 0.5, "fps": 25.0})
+    # colours learned once per track: the backward pass scores the forward track's very colours
+    cfg = TrackerConfig(**{**tiny_tracker(2), "appearance": 0.5, "appearance_update": 0.0, "fps": 25.0})
     seq = list(enumerate(obs))
     fwd_tracker = Tracker(cams, rec.body_dims, cfg)
     fwd = track_observations(fwd_tracker, seq)
     back_tracker = Tracker(cams, rec.body_dims, cfg)
     back, _ = backward_pass(back_tracker, fwd, seq[::-1], body=fwd_tracker.body, appearance=fwd_tracker.appearance)
     assert back_tracker.appearance is fwd_tracker.appearance and back[-1].tracking_state == "tracking"
+    # followed (the default): the backward pass goes on from the forward's colours (its first
+    # update moves them), it does not learn a fresh model from its own first frame
+    cfg = TrackerConfig(**{**tiny_tracker(2), "appearance": 0.5, "appearance_update": 0.5, "fps": 25.0})
+    fwd_tracker = Tracker(cams, rec.body_dims, cfg)
+    fwd = track_observations(fwd_tracker, seq)
+    start = fwd_tracker.appearance
+    followed = []
+    real_follow = appear.follow
+    monkeypatch.setattr(appear, "follow", lambda m, seen, rate: followed.append(m) or real_follow(m, seen, rate))
+    back_tracker = Tracker(cams, rec.body_dims, cfg)
+    back, _ = backward_pass(back_tracker, fwd, seq[::-1], body=fwd_tracker.body, appearance=start)
+    assert len(followed) == len(seq) and followed[0] is start and back_tracker.appearance is not start
     # the same through trackerd track --passes 2 (the colour images kept for the backward pass)
     cfg = TrackerConfig(**{**tiny_tracker(2), "appearance": 0.5, "fps": 25.0})
     out = tmp_path / "poses.jsonl"

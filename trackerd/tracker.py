@@ -143,7 +143,11 @@ class TrackerConfig:
     appearance_tau: float = 0.08
     appearance_cones: tuple = tuple(SEGMENTS)
     appearance_min_samples: int = 8
-    appearance_update: float = 0.0
+    # 0.05 since session 15 (0 before): the colours learned with the start's pose, whose forearms are
+    # often wrong, would hold them wrong for the whole track; followed, they come right with the track
+    appearance_update: float = 0.05
+    # > 0: the colours are learned only after this many tracked frames, not with the start's pose
+    appearance_delay: int = 0
     seed: int = 0
     # automatic start
     init_particles: int = 300
@@ -231,7 +235,7 @@ class TrackerConfig:
                 raise ConfigError(source, f"{prefix}.cooperative_share",
                                   f"{np.shape(m)[0] - 1} share(s) for a cooperative stage of {np.shape(m)[0]} groups", v)
         for n in ("wide_every", "limb_reset_every", "leg_swap_every", "forearm_reset_every", "inner_edges",
-                  "init_slice"):
+                  "init_slice", "appearance_delay"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ConfigError(source, f"{prefix}.{n}", "an integer >= 0 (0: off)", v)
@@ -522,6 +526,7 @@ class Tracker:
         self.lost_count = 0
         self.last_state: np.ndarray | None = None
         self.appearance: AppearanceModel | None = None   # the cones' colours of the current track
+        self._tracked = 0
 
     # ------------------------------------------------------------------ helpers
     def _obs_arrays(self, observations: list[Observation]):
@@ -675,6 +680,7 @@ class Tracker:
         self._set_appearance(appearance)
         self.initialized = True
         self.lost_count = 0
+        self._tracked = 0           # frames tracked since (TrackerConfig.appearance_delay)
         self._start = None
         self.adopt(state)
 
@@ -724,7 +730,7 @@ class Tracker:
             if not finished:        # a sliced start still going on: its best pose so far
                 return self._masked(frame, res, valid, "initializing", t0, body=body)
             self.start_at(res.state, body)
-            model = self.learn_appearance(res.state, observations)
+            model = self.learn_appearance(res.state, observations) if self.config.appearance_delay == 0 else None
             log.info("frame %d: initialised (body %s, fitness %.3f%s)", frame, body.name, res.fitness,
                      f", colours of {model.describe()}" if model is not None else "")
             return self._masked(frame, res, valid, "initializing", t0)
@@ -755,7 +761,10 @@ class Tracker:
                 res.state = np.nan_to_num(state)
         else:
             self.last_state = state
-            if self.config.appearance_update > 0:
+            cfg = self.config
+            self._tracked += 1
+            if self._tracked >= cfg.appearance_delay and (cfg.appearance_update > 0
+                                                         or self._tracked == cfg.appearance_delay):
                 self.learn_appearance(state, observations)
         return self._masked(frame, res, valid, status, t0)
 
