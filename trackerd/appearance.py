@@ -41,6 +41,16 @@ class AppearanceModel:
         return f"{len(on)} of {NSEG} cones ({', '.join(on) or 'none'})"
 
 
+def _imaged_views(state, body: BodyDims, cameras: list[Camera], images):
+    """(camera index, its trapezoids (11, 4, 2), in front (11,), axis-end depths (11, 2)) of the pose
+    ``state``, for each camera with an image."""
+    quads, oks, depth = project_trapezoids(np.asarray(state, np.float64)[None], body, cameras,
+                                           return_depth=True)
+    for c in range(len(cameras)):
+        if images[c] is not None:
+            yield c, quads[0, c], oks[0, c], depth[0, c]
+
+
 def cone_samples(state, body: BodyDims, cameras: list[Camera], images, silhouettes,
                  along: int) -> list[list[np.ndarray]]:
     """Per cone, the chromaticities of its visible samples that lie on the silhouette, over all
@@ -48,18 +58,14 @@ def cone_samples(state, body: BodyDims, cameras: list[Camera], images, silhouett
     one or not valid in this frame). The same samples, in the same order, as
     :func:`cone_samples_reference`, all of a camera's at once (numpy): a track that follows the
     colours (``tracker.appearance_update``) learns them in every frame."""
-    quads, oks, depth = project_trapezoids(np.asarray(state, np.float64)[None], body, cameras,
-                                           return_depth=True)
     t = side_t(along)
     out: list[list[np.ndarray]] = [[] for _ in range(NSEG)]
-    for c in range(len(cameras)):
-        if images[c] is None:
-            continue
+    for c, quads, oks, depth in _imaged_views(state, body, cameras, images):
         sil = silhouettes[c]
         h, w = sil.shape
-        q = np.asarray(quads[0, c], dtype=f32)                 # (11, 4, 2)
-        ok = np.asarray(oks[0, c], dtype=bool)
-        z = np.asarray(depth[0, c], dtype=f32)                 # (11, 2)
+        q = np.asarray(quads, dtype=f32)                       # (11, 4, 2)
+        ok = np.asarray(oks, dtype=bool)
+        z = np.asarray(depth, dtype=f32)                       # (11, 2)
         pts = appearance_points(q, along)                      # (11, along, 3, 2)
         finite = np.isfinite(pts).all(axis=-1)
         u = np.floor(np.where(finite, pts[..., 0], f32(-1.0)) + f32(0.5)).astype(np.int64)
@@ -107,21 +113,17 @@ def cone_samples_reference(state, body: BodyDims, cameras: list[Camera], images,
                            along: int) -> list[list[np.ndarray]]:
     """:func:`cone_samples` point by point, through the fitness reference's own visibility test
     (trackerd.fitness_ref.appearance_visible): the oracle the vectorised version is tested against."""
-    quads, oks, depth = project_trapezoids(np.asarray(state, np.float64)[None], body, cameras,
-                                           return_depth=True)
     t = side_t(along)
     out: list[list[np.ndarray]] = [[] for _ in range(NSEG)]
-    for c in range(len(cameras)):
-        if images[c] is None:
-            continue
+    for c, quads, oks, depth in _imaged_views(state, body, cameras, images):
         chroma = chromaticity(images[c])
         sil = silhouettes[c]
         h, w = sil.shape
-        pts = appearance_points(quads[0, c], along)
+        pts = appearance_points(quads, along)
         for s in range(NSEG):
             for k in range(along):
                 for j in range(len(APPEAR_ACROSS)):
-                    px = appearance_visible(quads[0, c], oks[0, c], depth[0, c], s, t[k], pts[s, k, j], w, h)
+                    px = appearance_visible(quads, oks, depth, s, t[k], pts[s, k, j], w, h)
                     if px is not None and sil[px[1], px[0]]:
                         out[s].append(chroma[px[1], px[0]])
     return out

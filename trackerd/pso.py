@@ -239,7 +239,6 @@ class SwarmEngine:
             else:
                 self.stage_rows.append((len(rows), ()))
                 rows.append(m if m.ndim == 1 else m.max(axis=0))
-        self.split = next((c[0] for _, c in self.stage_rows if c), 0)   # the first cooperative cut (0: none)
         self.stage_cut = [cut_vector(c) for _, c in self.stage_rows]       # the kernels' form of each stage's cuts
         self.masks = wp.array(np.stack(rows).astype(f32), dtype=float, device=d)
         self.cam_R = wp.array(np.stack([c.R for c in self.cameras]).astype(f32), dtype=wp.mat33, device=d)
@@ -362,6 +361,11 @@ class SwarmEngine:
         self._launch(kswarm.update_pbest, P, [self.cam_fit, self.cam_iou, self.cam_valid, self.x, self.handicap,
                                               self.prior_w, self.rest, self.fit, self.pbest, self.pbest_f, self.pbest_cam_fit,
                                               self.pbest_cam_iou])
+
+    @property
+    def split(self) -> int:
+        """The first particle of the second group of the first cooperative stage (0: none)."""
+        return next((c[0] for _, c in self.stage_rows if c), 0)
 
     def _global_best(self, k: int, stage: int):
         if self.stage_rows[stage][1] and self.context == 1:
