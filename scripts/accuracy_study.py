@@ -2,9 +2,9 @@
 """Accuracy study: joint position error of the tracker on a recording with ground truth, over a grid of
 particle counts x PSO iterations (the paper's Fig. 10), plus named extra configurations.
 
-Each cell runs ``trackerd.offline.track_recording`` in its own spawned process (Warp's CPU kernels are
+Each cell runs ``trackerd.track.offline.track_recording`` in its own spawned process (Warp's CPU kernels are
 single-threaded per launch, so one process per cell, ``--workers`` at a time, is how the cores get used),
-then ``trackerd.offline.evaluate`` against the recording's ground truth. Every finished cell is cached as
+then ``trackerd.track.offline.evaluate`` against the recording's ground truth. Every finished cell is cached as
 JSON in ``--out`` (its poses file beside it), so an interrupted study resumes where it stopped; ``--force``
 recomputes. At the end the script writes one JSON of all results, markdown tables and the plots.
 
@@ -70,9 +70,9 @@ def run_cell(spec: dict) -> dict:
 
     wp.config.quiet = True
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    from trackerd.offline import evaluate, track_recording
-    from trackerd.recording import Recording
-    from trackerd.tracker import TrackerConfig
+    from trackerd.track.offline import evaluate, track_recording
+    from trackerd.formats.recording import Recording
+    from trackerd.track.tracker import TrackerConfig
 
     out = Path(spec["out"])
     poses = out / f"{cell_key(spec)}.jsonl"
@@ -112,10 +112,10 @@ def start_check(spec: dict) -> dict:
     import warp as wp
 
     wp.config.quiet = True
-    from trackerd.offline import default_tracking_size, tracking_cameras
-    from trackerd.processing import ProcessingConfig, build_observation, make_background
-    from trackerd.recording import Recording
-    from trackerd.tracker import Tracker, TrackerConfig
+    from trackerd.track.offline import default_tracking_size, tracking_cameras
+    from trackerd.imaging.processing import ProcessingConfig, build_observation, make_background
+    from trackerd.formats.recording import Recording
+    from trackerd.track.tracker import Tracker, TrackerConfig
 
     rec = Recording.open(spec["recording"])
     proc = ProcessingConfig(tracking_size=default_tracking_size(rec))

@@ -11,7 +11,7 @@ in time and every finished run is already in ``--out`` (one JSON line each; a re
 A ``--run LABEL=JSON`` holds ``tracker`` (TrackerConfig fields, as ``trackerd track --tracker``),
 ``processing`` (image-processing fields, as ``--processing``), ``body`` (as ``--body``, default
 auto), ``passes`` (1; 2 adds a backward pass over the same frames and per frame the estimate of
-lower fitness, ``trackerd.offline.backward_pass``; 3: that backward pass adopting, then a second
+lower fitness, ``trackerd.track.offline.backward_pass``; 3: that backward pass adopting, then a second
 forward pass adopting the merge, "merged3") and ``adopt`` (with passes 2: the backward pass starts
 where the forward one ended and goes on from the forward estimate wherever that fits better, as
 ``trackerd track --passes 2``; without it, the backward pass is independent, from its own
@@ -72,9 +72,9 @@ def parse_run(text: str) -> tuple[str, dict]:
 
 def _observations(recording: str, processing: dict, frames: int | None):
     """(rec, cameras, [(frame, observations)]) for one processing configuration, cached per process."""
-    from trackerd.offline import default_tracking_size, recording_observations, tracking_cameras
-    from trackerd.processing import ProcessingConfig
-    from trackerd.recording import Recording
+    from trackerd.track.offline import default_tracking_size, recording_observations, tracking_cameras
+    from trackerd.imaging.processing import ProcessingConfig
+    from trackerd.formats.recording import Recording
     key = (recording, json.dumps(processing, sort_keys=True), frames)
     if key not in _CACHE:
         rec = Recording.open(recording)
@@ -93,8 +93,8 @@ def run_one(task: dict) -> dict:
         return {**_ident(task), "skipped": True}
     import warp as wp
     wp.config.quiet = True
-    from trackerd.offline import accuracy_of, backward_pass, merge_by_fitness, track_observations
-    from trackerd.tracker import Tracker, TrackerConfig
+    from trackerd.track.offline import accuracy_of, backward_pass, merge_by_fitness, track_observations
+    from trackerd.track.tracker import Tracker, TrackerConfig
     spec = task["spec"]
     rec, cams, seq = _observations(task["recording"], spec.get("processing", {}), task["frames"])
     cfg = TrackerConfig.from_dict({**spec.get("tracker", {}), "seed": task["seed"], "fps": float(rec.fps)},

@@ -24,8 +24,8 @@ import time
 import cv2
 import numpy as np
 
-from trackerd.processing import ProcessingConfig, ProcessingPool
-from trackerd.types import FrameSet
+from trackerd.imaging.processing import ProcessingConfig, ProcessingPool
+from trackerd.records import FrameSet
 
 
 def size(s: str) -> tuple[int, int]:
@@ -53,7 +53,7 @@ def scene(w: int, h: int, cam: int, n_frames: int, rng) -> tuple[np.ndarray, lis
 
 def recording_scene(folder: str, n_frames: int):
     """Plates and the first frames (at most 60 per camera, cycled) of a recording's cameras."""
-    from trackerd.recording import Recording
+    from trackerd.formats.recording import Recording
     rec = Recording.open(folder)
     plates = rec.backgrounds()
     frames = []

@@ -38,12 +38,12 @@ import json
 import cv2
 import numpy as np
 
-from trackerd.body import DOF_INDEX, DOF_LOWER, DOF_UPPER, SEGMENTS, forward_kinematics, get_body
-from trackerd.fitness_ref import project_trapezoids
-from trackerd.offline import default_tracking_size, recording_observations, tracking_cameras
-from trackerd.processing import ProcessingConfig
-from trackerd.recording import Recording
-from trackerd.tracker import Tracker, TrackerConfig, group_mask
+from trackerd.model.body import DOF_INDEX, DOF_LOWER, DOF_UPPER, SEGMENTS, forward_kinematics, get_body
+from trackerd.track.reference import project_trapezoids
+from trackerd.track.offline import default_tracking_size, recording_observations, tracking_cameras
+from trackerd.imaging.processing import ProcessingConfig
+from trackerd.formats.recording import Recording
+from trackerd.track.tracker import Tracker, TrackerConfig, group_mask
 
 ARMS = {"left arm": DOF_INDEX["l_shoulder_flex"], "right arm": DOF_INDEX["r_shoulder_flex"]}
 
@@ -66,7 +66,7 @@ def joint_error_mm(state, body, truth_joints) -> float:
 
 
 # the parts of the body whose DOFs drift puts to the truth one at a time
-# (the tracker's stage groups, trackerd.tracker.group_mask)
+# (the tracker's stage groups, trackerd.track.tracker.group_mask)
 PARTS = {name: np.flatnonzero(group_mask(groups)) for name, groups in (
     ("trunk", ["position", "orientation", "spine"]), ("left arm", ["l_arm"]), ("right arm", ["r_arm"]),
     ("left leg", ["l_leg"]), ("right leg", ["r_leg"]))}

@@ -10,9 +10,9 @@ import time
 import numpy as np
 import warp as wp
 
-from trackerd.bench import bench_observations, bench_pose, bench_rig
-from trackerd.body import DOF_LOWER, DOF_UPPER, NDOF, BodyDims
-from trackerd.pso import PSOParams, SwarmEngine
+from trackerd.bench.pso import bench_observations, bench_pose, bench_rig
+from trackerd.model.body import DOF_LOWER, DOF_UPPER, NDOF, BodyDims
+from trackerd.track.engine import PSOParams, SwarmEngine
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--out", default=".")

@@ -2,9 +2,9 @@
 """Same seed, same inputs: are graph replays reproducible, direct launches reproducible, and equal?"""
 import numpy as np
 import warp as wp
-from trackerd.bench import bench_observations, bench_pose, bench_rig
-from trackerd.body import BodyDims
-from trackerd.pso import SwarmEngine
+from trackerd.bench.pso import bench_observations, bench_pose, bench_rig
+from trackerd.model.body import BodyDims
+from trackerd.track.engine import SwarmEngine
 
 wp.init()
 body = BodyDims(); cams = bench_rig(4, 480, 270); pose = bench_pose(body)

@@ -10,9 +10,9 @@ import json
 import cv2
 import numpy as np
 
-from trackerd import fitness_ref as ref
-from trackerd.body import BONES, JOINTS, get_body
-from trackerd.recording import Recording
+from trackerd.track import reference as ref
+from trackerd.model.body import BONES, JOINTS, get_body
+from trackerd.formats.recording import Recording
 
 
 def draw(img, cam, body, state, joints, gt=None, color=(0, 220, 255)):

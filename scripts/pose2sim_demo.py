@@ -7,7 +7,7 @@ Steps: fetch the ``pose2sim==0.10.49`` wheel from PyPI (``pip download --no-deps
 ``~/.cache/trackerd/pose2sim`` or ``$TRACKERD_CACHE/pose2sim``), unpack the demo's videos, Qualisys
 calibration and calibration stills, write a recording folder for it (``OUT/recording/manifest.yaml``,
 docs/recordings.md), build a background model per camera without any clean plate
-(:mod:`trackerd.realscene`), track every frame with the automatic start (``body="auto"``) and write into
+(:mod:`trackerd.imaging.realscene`), track every frame with the automatic start (``body="auto"``) and write into
 OUT:
 
 * ``poses.jsonl``     -- one PoseEstimate record per frame (the tracker's format, docs/outputs.md)
@@ -40,15 +40,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from trackerd.body import BONES, JOINTS, forward_kinematics
+from trackerd.model.body import BONES, JOINTS, forward_kinematics
 from trackerd.errors import InputError, RecordingError
-from trackerd.processing import (ProcessingConfig, StaticPlate, build_observation,
+from trackerd.imaging.processing import (ProcessingConfig, StaticPlate, build_observation,
                                  resize_to_tracking)
-from trackerd.realscene import CaptureVolume, MaskedBackground, RealScenePlate, TrainedAdaptive
-from trackerd.recording import Recording, write_manifest
+from trackerd.imaging.realscene import CaptureVolume, MaskedBackground, RealScenePlate, TrainedAdaptive
+from trackerd.formats.recording import Recording, write_manifest
 from trackerd.commands import json_option
-from trackerd.tracker import Tracker, TrackerConfig
-from trackerd.viewer import RerunViewer, cone_outlines, fitness_color
+from trackerd.track.tracker import Tracker, TrackerConfig
+from trackerd.outputs.viewer import RerunViewer, cone_outlines, fitness_color
 
 log = logging.getLogger("pose2sim_demo")
 
@@ -381,7 +381,7 @@ def main(argv=None) -> int:
     ap.add_argument("--verbose", "-v", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
-    for name in ("trackerd.calibration", "trackerd.recording"):
+    for name in ("trackerd.formats.calibration", "trackerd.formats.recording"):
         logging.getLogger(name).setLevel(logging.ERROR)   # the known 1080 vs 1088 px note, once per open
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -5,14 +5,14 @@
         --section SpeedOfLight --section Occupancy --section LaunchStats --section WarpStateStats \\
         python3 scripts/profile_raster.py --particles 10000
 
-4 cameras at 480x270, the benchmark's observations (trackerd.bench), 10 iterations per frame."""
+4 cameras at 480x270, the benchmark's observations (trackerd.bench.pso), 10 iterations per frame."""
 import argparse
 
 import warp as wp
 
-from trackerd.bench import bench_observations, bench_pose, bench_rig
-from trackerd.body import BodyDims
-from trackerd.pso import SwarmEngine
+from trackerd.bench.pso import bench_observations, bench_pose, bench_rig
+from trackerd.model.body import BodyDims
+from trackerd.track.engine import SwarmEngine
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--particles", type=int, default=10000)

@@ -1,12 +1,12 @@
 #!/usr/bin/env python
 """Render a still of what the rerun viewer shows, as a PNG (for docs/viewer.md).
 
-Left: the 3D view -- the body's 11 truncated cones (the same triangle mesh :func:`trackerd.viewer.cone_mesh`
+Left: the 3D view -- the body's 11 truncated cones (the same triangle mesh :func:`trackerd.outputs.viewer.cone_mesh`
 logs), the skeleton and the camera frusta. Right: one camera view -- a synthetic image with the model's
 silhouette tinted (each cone's image is the convex hull of its two projected end circles, which is
 exact for a truncated cone in front of the camera), the projected cone outlines
-(:func:`trackerd.viewer.cone_outlines`) and the projected skeleton, coloured by fitness as the viewer
-does. Everything goes through :meth:`trackerd.camera.Camera.project`.
+(:func:`trackerd.outputs.viewer.cone_outlines`) and the projected skeleton, coloured by fitness as the viewer
+does. Everything goes through :meth:`trackerd.model.camera.Camera.project`.
 
     python scripts/render_overlay.py --out docs/img/viewer_overlay.png
 """
@@ -23,9 +23,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection  # noqa: E402
 
-from trackerd.body import BONES, DOF_INDEX, forward_kinematics, get_body, neutral_pose  # noqa: E402
-from trackerd.camera import Camera  # noqa: E402
-from trackerd.viewer import ESTIMATE_BONE_COLOR, SILHOUETTE_COLOR, cone_mesh, cone_outlines, fitness_color  # noqa: E402
+from trackerd.model.body import BONES, DOF_INDEX, forward_kinematics, get_body, neutral_pose  # noqa: E402
+from trackerd.model.camera import Camera  # noqa: E402
+from trackerd.outputs.viewer import ESTIMATE_BONE_COLOR, SILHOUETTE_COLOR, cone_mesh, cone_outlines, fitness_color  # noqa: E402
 
 
 def sample_pose(body):

@@ -29,11 +29,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import warp as wp
     wp.config.quiet = True
-    from trackerd.offline import (accuracy_of, default_tracking_size, recording_observations,
+    from trackerd.track.offline import (accuracy_of, default_tracking_size, recording_observations,
                                   tracking_cameras, track_observations)
-    from trackerd.processing import ProcessingConfig
-    from trackerd.recording import Recording
-    from trackerd.tracker import Tracker, TrackerConfig
+    from trackerd.imaging.processing import ProcessingConfig
+    from trackerd.formats.recording import Recording
+    from trackerd.track.tracker import Tracker, TrackerConfig
     rec = Recording.open(args.recording)
     proc = ProcessingConfig.from_dict({"tracking_size": default_tracking_size(rec)}, source="reuse_check")
     seq = [(i, o) for i, _, o, _ in recording_observations(rec, proc, 0, args.frames)]

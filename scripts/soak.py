@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Soak test: a long looped replay through the whole daemon pipeline, sampling memory and latency.
 
-Renders a tiny synthetic recording (trackerd.synth; default 3 cameras at 80x45, 50 frames), then
-replays it in a loop through :func:`trackerd.service.run_pipeline` -- acquisition threads, ring
+Renders a tiny synthetic recording (trackerd.sim.synth; default 3 cameras at 80x45, 50 frames), then
+replays it in a loop through :func:`trackerd.daemon.service.run_pipeline` -- acquisition threads, ring
 buffer, processing pool, PSO on the CPU (default 16 particles x 2 iterations), ZeroMQ publisher,
 poses.jsonl and the timing log, exactly what ``trackerd replay --loop --speed max`` runs -- for
 ``--frames`` frame sets (default 20,000). Every ``--every`` frame sets it records:
@@ -73,8 +73,8 @@ def main(argv=None) -> int:
     import logging
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from trackerd.config import config_from_dict
-    from trackerd.service import run_pipeline
-    from trackerd.synth import synthesize
+    from trackerd.daemon.service import run_pipeline
+    from trackerd.sim.synth import synthesize
 
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="trackerd-soak-"))
     work.mkdir(parents=True, exist_ok=True)

@@ -2,10 +2,10 @@
 import cv2
 import numpy as np
 
-from trackerd import fitness_ref as ref
-from trackerd.bench import bench_rig
-from trackerd.body import neutral_pose
-from trackerd.types import Observation
+from trackerd.track import reference as ref
+from trackerd.bench.pso import bench_rig
+from trackerd.model.body import neutral_pose
+from trackerd.records import Observation
 
 
 def model_observations(state, body, cams, dmax=15.0):

@@ -10,10 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
-from trackerd.acquisition import AcquisitionManager
+from trackerd.capture.acquisition import AcquisitionManager
 from trackerd.errors import ConfigError
-from trackerd.ringbuffer import RingBuffer
-from trackerd.sources import SyntheticSource, VideoFileSource
+from trackerd.capture.ringbuffer import RingBuffer
+from trackerd.capture.sources import SyntheticSource, VideoFileSource
 
 W, H = 64, 48
 

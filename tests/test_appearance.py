@@ -4,15 +4,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from trackerd import appearance as appear
-from trackerd.body import NSEG, SEGMENTS
+from trackerd.track import appearance as appear
+from trackerd.model.body import NSEG, SEGMENTS
 from trackerd.errors import ConfigError
-from trackerd.fitness_ref import chromaticity
-from trackerd.offline import recording_observations, tracking_cameras
-from trackerd.processing import ProcessingConfig
-from trackerd.recording import Recording
-from trackerd.synth import Palette
-from trackerd.tracker import Tracker, TrackerConfig
+from trackerd.track.reference import chromaticity
+from trackerd.track.offline import recording_observations, tracking_cameras
+from trackerd.imaging.processing import ProcessingConfig
+from trackerd.formats.recording import Recording
+from trackerd.sim.synth import Palette
+from trackerd.track.tracker import Tracker, TrackerConfig
 
 from tiny import tiny_recording, tiny_tracker
 
@@ -81,7 +81,7 @@ def test_vectorised_cone_samples_match_the_point_by_point_reference(scene):
     rec, cams, obs = scene
     truth = rec.ground_truth_states()
     rng = np.random.default_rng(3)
-    from trackerd.body import clamp_to_limits
+    from trackerd.model.body import clamp_to_limits
     total = 0
     for f in range(3):
         for trial in range(3):
@@ -154,8 +154,8 @@ def test_appearance_config_errors_name_the_key(key, value, expected):
 
 
 def test_only_the_stages_that_search_an_arm_sample_colours():
-    from trackerd.body import ALL_CONES
-    from trackerd.tracker import schedule_stages, stage_cones
+    from trackerd.model.body import ALL_CONES
+    from trackerd.track.tracker import schedule_stages, stage_cones
     assert stage_cones(schedule_stages("hierarchical", 10)) == [0, ALL_CONES]
     assert stage_cones(schedule_stages("flat", 10)) is None
     custom = schedule_stages([[3, ["legs"]], [3, ["r_arm", "position"]], [4, ["spine"]]], 10)
@@ -163,7 +163,7 @@ def test_only_the_stages_that_search_an_arm_sample_colours():
 
 
 def test_two_passes_keep_the_forward_colours(scene, tmp_path, monkeypatch):
-    from trackerd.offline import backward_pass, track_observations, track_recording
+    from trackerd.track.offline import backward_pass, track_observations, track_recording
     rec, cams, obs = scene
     # colours learned once per track: the backward pass scores the forward track's very colours
     cfg = TrackerConfig(**{**tiny_tracker(2), "appearance": 0.5, "appearance_update": 0.0, "fps": 25.0})

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from trackerd.body import (BONES, DOF_INDEX, DOF_LOWER, DOF_NAMES, DOF_UPPER, JOINT_INDEX, JOINT_PARENTS, JOINTS,
+from trackerd.model.body import (BONES, DOF_INDEX, DOF_LOWER, DOF_NAMES, DOF_UPPER, JOINT_INDEX, JOINT_PARENTS, JOINTS,
                            NDOF, NSEG, SEGMENTS, BodyDims, forward_kinematics, get_body, joints_dict,
                            list_presets, load_body, neutral_pose)
 from trackerd.errors import ConfigError
@@ -191,7 +191,7 @@ def _with(s, values):
 def test_shoulder_and_hip_agree_for_small_angles():
     """Near rest the swing-twist shoulder and the Euler hip are the same rotation to first order,
     so the DOFs keep their meaning (flex forward, abd sideways, twist about the bone)."""
-    from trackerd.body import hip_rotation, shoulder_rotation
+    from trackerd.model.body import hip_rotation, shoulder_rotation
     rng = np.random.default_rng(3)
     for side in (1.0, -1.0):
         for _ in range(20):

@@ -8,9 +8,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from trackerd.bvh import BVH, load_bvh, parse_bvh, rotation_matrix
+from trackerd.sim.bvh import BVH, load_bvh, parse_bvh, rotation_matrix
 from trackerd.errors import BVHError
-from trackerd.retarget import CMU_UNIT
+from trackerd.sim.retarget import CMU_UNIT
 
 DATA = Path(__file__).resolve().parent.parent / "trackerd" / "data"
 SHARED = Path("/work/shared/data/mocap")

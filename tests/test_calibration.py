@@ -16,9 +16,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from trackerd import cli
-from trackerd.calibration import (FORMATS, check_image_size, detect_format, load_calibration, natural_key,
+from trackerd.formats.calibration import (FORMATS, check_image_size, detect_format, load_calibration, natural_key,
                                   save_calibration)
-from trackerd.camera import Camera, rodrigues
+from trackerd.model.camera import Camera, rodrigues
 from trackerd.errors import CalibrationError
 
 SUFFIX = {"toml": "toml", "yaml": "yaml", "json": "json", "xml": "xml", "qca": "qca.txt"}
@@ -246,7 +246,7 @@ def test_anipose_toml_natural_order_and_names(tmp_path):
 def test_anipose_millimetres_heuristic_and_metadata_units(tmp_path, caplog):
     p = tmp_path / "calibration.toml"
     p.write_text(ANIPOSE.format(t0="100.0, 200.0, 3000.0", t1="-50.0, 0.0, 2500.0", extra="", meta=""))
-    with caplog.at_level(logging.WARNING, logger="trackerd.calibration"):
+    with caplog.at_level(logging.WARNING, logger="trackerd.formats.calibration"):
         cams = load_calibration(p)
     assert "millimetres" in caplog.text
     np.testing.assert_allclose(cams[0].t, [0.1, 0.2, 3.0])
@@ -439,7 +439,7 @@ def test_pose2sim_demo_qca_converts_and_round_trips(pose2sim_qca, tmp_path):
 @pytest.mark.network
 def test_pose2sim_demo_video_size_check(pose2sim_qca, caplog):
     cam = load_calibration(pose2sim_qca)[0]
-    with caplog.at_level(logging.WARNING, logger="trackerd.calibration"):
+    with caplog.at_level(logging.WARNING, logger="trackerd.formats.calibration"):
         fixed = check_image_size(cam, 1080, 1920, "cam01.mp4")
     assert fixed.size == (1080, 1920) and fixed.width == 1080
     np.testing.assert_array_equal(fixed.K, cam.K)  # principal point measured from the top-left
@@ -742,20 +742,20 @@ def test_fuzz_opencv_loader_raises_only_calibration_error(tmp_path, data):
 def test_check_image_size_rules(caplog):
     cam = Camera.looking_at("c0", [3, 0, 1.5], [0, 0, 1], 1920, 1080, dist=[0.1, 0, 0, 0, 0])
     assert check_image_size(cam, 1920, 1080, "v.mp4") is cam
-    with caplog.at_level(logging.INFO, logger="trackerd.calibration"):
+    with caplog.at_level(logging.INFO, logger="trackerd.formats.calibration"):
         half = check_image_size(cam, 960, 540, "v.mp4")
     assert half.size == (960, 540)
     np.testing.assert_allclose(half.K, cam.scaled(960, 540).K)
     assert any(r.levelno == logging.INFO and "rescaling" in r.getMessage() for r in caplog.records)
     # padding to 16-pixel macroblocks: 1920x1088
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="trackerd.calibration"):
+    with caplog.at_level(logging.WARNING, logger="trackerd.formats.calibration"):
         padded = check_image_size(cam, 1920, 1088, "v.mp4")
     assert padded.size == (1920, 1088) and np.array_equal(padded.K, cam.K)
     assert "padding" in caplog.text and "c0" in caplog.text
     # downscaled and padded: 960x544
     caplog.clear()
-    with caplog.at_level(logging.INFO, logger="trackerd.calibration"):
+    with caplog.at_level(logging.INFO, logger="trackerd.formats.calibration"):
         both = check_image_size(cam, 960, 544, "v.mp4")
     assert both.size == (960, 544)
     np.testing.assert_allclose(both.K, cam.scaled(960, 540).K)

@@ -1,11 +1,11 @@
-"""trackerd.camera against OpenCV: projection, undistortion, rescaling, Rodrigues, validation."""
+"""trackerd.model.camera against OpenCV: projection, undistortion, rescaling, Rodrigues, validation."""
 from __future__ import annotations
 
 import cv2
 import numpy as np
 import pytest
 
-from trackerd.camera import Camera, rodrigues, rodrigues_inverse
+from trackerd.model.camera import Camera, rodrigues, rodrigues_inverse
 from trackerd.errors import CalibrationError
 
 

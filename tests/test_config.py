@@ -216,7 +216,7 @@ def test_config_from_dict_without_file():
 
 
 def test_processing_workers_auto(tmp_path):
-    from trackerd.service import processing_workers
+    from trackerd.daemon.service import processing_workers
     assert load_config(write(tmp_path, MINIMAL + "processing: {workers: auto}\n")).processing.workers is None
     assert load_config(write(tmp_path, MINIMAL)).processing.workers is None
     assert load_config(write(tmp_path, MINIMAL + "processing: {workers: 3}\n")).processing.workers == 3
@@ -230,7 +230,7 @@ def test_every_tracker_field_is_documented():
     """docs/configuration.md's tracker table names every TrackerConfig field (and no removed one)."""
     import dataclasses
     import re
-    from trackerd.tracker import TrackerConfig
+    from trackerd.track.tracker import TrackerConfig
     text = (ROOT / "docs" / "configuration.md").read_text()
     section = text.split("## tracker", 1)[1].split("\n## ", 1)[0]
     documented = set()

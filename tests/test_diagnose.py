@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trackerd.body import DOF_INDEX
-from trackerd.recording import Recording
-from trackerd.synth import synthesize
+from trackerd.model.body import DOF_INDEX
+from trackerd.formats.recording import Recording
+from trackerd.sim.synth import synthesize
 
 ROOT = Path(__file__).resolve().parent.parent
 CLIP = ROOT / "trackerd" / "data" / "cmu_131_01.bvh"

@@ -9,14 +9,14 @@ import math
 import numpy as np
 import pytest
 
-from trackerd.body import DOF_INDEX, DOF_LOWER, DOF_UPPER, JOINTS, NDOF, forward_kinematics, get_body, neutral_pose
-from trackerd.bvh import load_bvh
+from trackerd.model.body import DOF_INDEX, DOF_LOWER, DOF_UPPER, JOINTS, NDOF, forward_kinematics, get_body, neutral_pose
+from trackerd.sim.bvh import load_bvh
 from trackerd.cli import EXIT_INPUT, main
 from trackerd.errors import InputError
-from trackerd.export import (ZUP_TO_YUP, bvh_frame_channels, bvh_skeleton, euler_from_matrix, export_poses,
+from trackerd.outputs.export import (ZUP_TO_YUP, bvh_frame_channels, bvh_skeleton, euler_from_matrix, export_poses,
                              matrix_from_euler, read_csv, read_poses, read_trc, write_bvh, yup_to_zup,
                              zup_to_yup)
-from trackerd.types import PoseEstimate
+from trackerd.records import PoseEstimate
 
 
 def random_states(rng, n: int) -> np.ndarray:
@@ -66,7 +66,7 @@ def test_truncated_last_line_is_skipped_with_warning(tmp_path, rng, caplog):
     p = write_poses(tmp_path / "poses.jsonl", random_states(rng, 4))
     data = p.read_bytes()
     p.write_bytes(data[: len(data) - 40])      # cut inside the last record, as a killed writer leaves it
-    with caplog.at_level(logging.WARNING, logger="trackerd.export"):
+    with caplog.at_level(logging.WARNING, logger="trackerd.outputs.export"):
         pf = read_poses(p)
     assert len(pf) == 3 and pf.truncated_last_line
     assert any("line 4 is truncated" in r.getMessage() for r in caplog.records)
@@ -244,7 +244,7 @@ def test_euler_decomposition_all_orders(order, rng):
 # ----------------------------------------------------------------------------- BVH
 @pytest.mark.parametrize("body_name", ["medium", "slim", "large"])
 def test_bvh_fk_equals_model_fk(tmp_path, rng, body_name):
-    """BVH written, parsed by trackerd.bvh, its FK (Y up) equals trackerd's FK of the states (< 1 mm)."""
+    """BVH written, parsed by trackerd.sim.bvh, its FK (Y up) equals trackerd's FK of the states (< 1 mm)."""
     body = get_body(body_name)
     states = random_states(rng, 40)
     p = write_poses(tmp_path / "poses.jsonl", states, body_name=body_name)
@@ -308,7 +308,7 @@ def test_bvh_gaps_hold_the_previous_pose(tmp_path, rng):
 def test_bvh_body_override_and_mismatch_warning(tmp_path, rng, caplog):
     states = random_states(rng, 3)
     p = write_poses(tmp_path / "poses.jsonl", states, body_name="medium")
-    with caplog.at_level(logging.WARNING, logger="trackerd.export"):
+    with caplog.at_level(logging.WARNING, logger="trackerd.outputs.export"):
         s = export_poses(p, "bvh", tmp_path / "o.bvh", body="large")
     assert s.body == "large" and s.max_joint_error_m > 5e-3
     assert any("does not reproduce the recorded joints" in r.getMessage() for r in caplog.records)

@@ -216,9 +216,9 @@ def make_rec_dir(d: Path) -> Path:
     import cv2
     import numpy as np
 
-    from trackerd.calibration import save_calibration
-    from trackerd.camera import Camera
-    from trackerd.recording import write_manifest
+    from trackerd.formats.calibration import save_calibration
+    from trackerd.model.camera import Camera
+    from trackerd.formats.recording import write_manifest
 
     d.mkdir(parents=True)
     cams = [Camera.looking_at(f"cam{i}", [3 * (-1) ** i, 1, 1.6], [0, 0, 1], 32, 24) for i in range(2)]
@@ -238,7 +238,7 @@ def make_rec_dir(d: Path) -> Path:
 
 
 def test_manifest_base_is_valid(rec_dir):
-    from trackerd.recording import Recording
+    from trackerd.formats.recording import Recording
 
     rec = Recording.open(rec_dir)
     assert rec.camera_names == ["cam0", "cam1"] and len(list(rec.iter_frames())) == 3
@@ -247,7 +247,7 @@ def test_manifest_base_is_valid(rec_dir):
 @FUZZ
 @given(data=st.data())
 def test_manifest_structure_fuzz_only_recording_error(rec_dir, data):
-    from trackerd.recording import MANIFEST_NAME, validate_manifest
+    from trackerd.formats.recording import MANIFEST_NAME, validate_manifest
 
     base = yaml.safe_load((rec_dir / MANIFEST_NAME).read_text())
     doc = data.draw(st.one_of(mutated_doc(base), yaml_values()))
@@ -270,7 +270,7 @@ def test_manifest_structure_fuzz_only_recording_error(rec_dir, data):
 def test_recording_open_fuzz_only_input_errors(rec_dir, tmp_path, data):
     """Recording.open on a damaged manifest in a real folder (files present): RecordingError, or a
     CalibrationError naming the calibration file when the manifest points at another file."""
-    from trackerd.recording import MANIFEST_NAME, Recording
+    from trackerd.formats.recording import MANIFEST_NAME, Recording
 
     work = tmp_path / "rec"
     if work.exists():
@@ -318,7 +318,7 @@ def test_bad_typed_scalars_are_config_errors(tmp_path, text):
 
 def test_manifest_with_too_long_file_name_is_a_recording_error(rec_dir, tmp_path):
     """A 300-character file name made is_file() raise OSError(ENAMETOOLONG) out of Recording.open."""
-    from trackerd.recording import MANIFEST_NAME, Recording
+    from trackerd.formats.recording import MANIFEST_NAME, Recording
 
     work = tmp_path / "rec"
     shutil.copytree(rec_dir, work)

@@ -1,4 +1,4 @@
-"""Every PSO kernel on Warp's CPU device against the numpy reference (trackerd.fitness_ref, trackerd.body)."""
+"""Every PSO kernel on Warp's CPU device against the numpy reference (trackerd.track.reference, trackerd.model.body)."""
 from __future__ import annotations
 
 import cv2
@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import warp as wp
 
-from trackerd import fitness_ref as ref
-from trackerd.body import (DOF_INDEX, DOF_LOWER, DOF_UPPER, NDOF, BodyDims, forward_kinematics, neutral_pose)
-from trackerd.camera import Camera
-from trackerd.kernels import fitness as kfit
-from trackerd.kernels import project as kproj
-from trackerd.kernels import swarm as kswarm
-from trackerd.pso import PSOParams, SwarmEngine, cut_vector
+from trackerd.track import reference as ref
+from trackerd.model.body import (DOF_INDEX, DOF_LOWER, DOF_UPPER, NDOF, BodyDims, forward_kinematics, neutral_pose)
+from trackerd.model.camera import Camera
+from trackerd.track.kernels import fitness as kfit
+from trackerd.track.kernels import project as kproj
+from trackerd.track.kernels import swarm as kswarm
+from trackerd.track.engine import PSOParams, SwarmEngine, cut_vector
 
 ONE_GROUP = cut_vector(())   # a stage that is not cooperative
 
@@ -435,7 +435,7 @@ def _masked_step(x, v, pbest, social, r, k, w, c1, c2, vmax, lo, hi, mask):
 
 def _group_masks():
     """Two cooperative groups as (2, NDOF) float32 that share the spine: trunk and legs; arms and spine."""
-    from trackerd.tracker import cooperative_masks
+    from trackerd.track.tracker import cooperative_masks
     return cooperative_masks([["position", "orientation", "spine", "legs"], ["arms", "spine"]]).astype(np.float32)
 
 
@@ -483,7 +483,7 @@ def test_update_swarm_three_groups_hold_each_dof_at_the_best_of_the_group_that_s
     and nobody searches the head): each particle steps its group's DOFs by the PSO formula with its
     group's best as the social pull; a held DOF takes the best of the first group after the
     particle's own (in turn) that searches it, or the next group's where none does."""
-    from trackerd.tracker import cooperative_masks
+    from trackerd.track.tracker import cooperative_masks
     rng = np.random.default_rng(27)
     P, K, cuts = 40, 2, (12, 25)
     lo, hi, x, v, pbest, r, vmax = _random_swarm(rng, P, K, 0.3, 0.5, 0.4)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from trackerd.notify import Watchdog, sd_notify, watchdog_interval
+from trackerd.daemon.notify import Watchdog, sd_notify, watchdog_interval
 
 
 @pytest.fixture

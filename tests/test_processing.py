@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from trackerd.errors import ConfigError, InputError
-from trackerd.processing import (AdaptiveBackground, MedianBackground, ProcessingConfig, ProcessingPool,
+from trackerd.imaging.processing import (AdaptiveBackground, MedianBackground, ProcessingConfig, ProcessingPool,
                                  StaticPlate, build_observation, clean_mask, distance_map,
                                  silhouette_edges)
-from trackerd.types import FrameSet, Observation
+from trackerd.records import FrameSet, Observation
 
 W, H = 320, 180            # input frames; tracking at 160x90 keeps the tests fast
 TRACK = (160, 90)
@@ -267,7 +267,7 @@ def test_pool_requires_plates_for_plate_method():
 
 def _clean_full_frame(mask, cfg):
     """The straightforward whole-frame version of clean_mask (the reference for the ROI version)."""
-    from trackerd.processing import _ellipse, _fill_holes
+    from trackerd.imaging.processing import _ellipse, _fill_holes
     k = _ellipse(cfg.open_size)
     if k is not None:
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, k)

@@ -1,4 +1,4 @@
-"""Pose stream wire format v1: round trip, strict validation, fuzzing (trackerd.protocol)."""
+"""Pose stream wire format v1: round trip, strict validation, fuzzing (trackerd.outputs.protocol)."""
 from __future__ import annotations
 
 import json
@@ -11,11 +11,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from trackerd.body import DOF_NAMES, JOINTS, forward_kinematics, neutral_pose
+from trackerd.model.body import DOF_NAMES, JOINTS, forward_kinematics, neutral_pose
 from trackerd.errors import DecodeError
-from trackerd.protocol import (SCHEMA_VERSION, TOPIC_META, TOPIC_POSE, TOPIC_STATS, FrameInfo, decode,
+from trackerd.outputs.protocol import (SCHEMA_VERSION, TOPIC_META, TOPIC_POSE, TOPIC_STATS, FrameInfo, decode,
                                encode_meta, encode_pose, encode_stats, meta_message, pose_record)
-from trackerd.types import FrameSet, PoseEstimate
+from trackerd.records import FrameSet, PoseEstimate
 
 
 def make_estimate(frame=7, ncam=3, seed=0, f32_exact=False) -> PoseEstimate:

@@ -22,12 +22,12 @@ from trackerd.cli import main
 from trackerd.commands.keygen import keygen
 from trackerd.commands.listen import listen
 from trackerd.errors import ConfigError, InputError
-from trackerd.protocol import TOPIC_POSE, FrameInfo, decode, encode_meta, encode_pose, meta_message, pose_record
-from trackerd.publisher import BindError, CurveConfig, JsonlWriter, Publisher, check_endpoint, endpoint_is_local
-from trackerd.timing import TimingLog, read_log
+from trackerd.outputs.protocol import TOPIC_POSE, FrameInfo, decode, encode_meta, encode_pose, meta_message, pose_record
+from trackerd.outputs.publisher import BindError, CurveConfig, JsonlWriter, Publisher, check_endpoint, endpoint_is_local
+from trackerd.outputs.timing import TimingLog, read_log
 
-from trackerd.body import forward_kinematics, neutral_pose
-from trackerd.types import PoseEstimate
+from trackerd.model.body import forward_kinematics, neutral_pose
+from trackerd.records import PoseEstimate
 
 EP = "tcp://127.0.0.1:*"
 
@@ -317,7 +317,7 @@ def test_jsonl_and_timing_log(tmp_path):
 def test_jsonl_survives_sigkill(tmp_path):
     p = tmp_path / "poses.jsonl"
     code = textwrap.dedent(f"""
-        from trackerd.publisher import JsonlWriter
+        from trackerd.outputs.publisher import JsonlWriter
         w = JsonlWriter({str(p)!r})
         i = 0
         while True:

@@ -1,4 +1,4 @@
-"""Foreground extraction without a clean plate (trackerd.realscene) and the Pose2Sim demo script.
+"""Foreground extraction without a clean plate (trackerd.imaging.realscene) and the Pose2Sim demo script.
 
 The unit tests build small synthetic scenes: a textured background, a "subject" that moves only a
 little (so it sits on some pixels in most frames), "another person" in a still, and a rig of cameras
@@ -17,10 +17,10 @@ import cv2
 import numpy as np
 import pytest
 
-from trackerd.camera import Camera
+from trackerd.model.camera import Camera
 from trackerd.errors import ConfigError, InputError
-from trackerd.processing import ProcessingConfig, StaticPlate, build_observation
-from trackerd.realscene import (CaptureVolume, MaskedBackground, RealScenePlate, TrainedAdaptive, compose_plate,
+from trackerd.imaging.processing import ProcessingConfig, StaticPlate, build_observation
+from trackerd.imaging.realscene import (CaptureVolume, MaskedBackground, RealScenePlate, TrainedAdaptive, compose_plate,
                                 frame_support, match_colors)
 
 H, W = 48, 64

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 import yaml
 
-from trackerd.body import JOINTS, NDOF, BodyDims, forward_kinematics, joints_dict, neutral_pose
-from trackerd.calibration import save_calibration
-from trackerd.camera import Camera
+from trackerd.model.body import JOINTS, NDOF, BodyDims, forward_kinematics, joints_dict, neutral_pose
+from trackerd.formats.calibration import save_calibration
+from trackerd.model.camera import Camera
 from trackerd.errors import CalibrationError, InputError, RecordingError
-from trackerd.recording import MANIFEST_NAME, Recording, load_ground_truth, validate_manifest, write_manifest
+from trackerd.formats.recording import MANIFEST_NAME, Recording, load_ground_truth, validate_manifest, write_manifest
 
 W, H = 64, 48
 N = 5
@@ -105,7 +105,7 @@ def test_iter_frames_yields_every_camera_until_the_end(rec_dir):
 def test_end_of_stream_is_the_shortest_camera(tmp_path, caplog):
     root = make_recording(tmp_path / "r", n1=5, n2=3)
     rec = Recording.open(root)
-    with caplog.at_level(logging.WARNING, logger="trackerd.recording"):
+    with caplog.at_level(logging.WARNING, logger="trackerd.formats.recording"):
         assert len(list(rec.iter_frames())) == 3
     assert "cam2" in caplog.text and "frame 3" in caplog.text
 
@@ -114,7 +114,7 @@ def test_frames_key_limits_and_warns_when_a_camera_is_short(tmp_path, caplog):
     root = make_recording(tmp_path / "r", manifest_extra={"frames": 4})
     assert len(list(Recording.open(root).iter_frames())) == 4
     root2 = make_recording(tmp_path / "r2", n2=2, manifest_extra={"frames": 4})
-    with caplog.at_level(logging.WARNING, logger="trackerd.recording"):
+    with caplog.at_level(logging.WARNING, logger="trackerd.formats.recording"):
         assert len(list(Recording.open(root2).iter_frames())) == 2
     assert "before the manifest's 4 frames" in caplog.text
 
@@ -277,7 +277,7 @@ def test_paths_escaping_the_folder(tmp_path, caplog):
     assert Recording.open(root).calibration_path == root / "calibration.toml"
     # absolute paths are accepted and logged
     edit_manifest(root, lambda m: m.update(calibration=str(outside)))
-    with caplog.at_level(logging.INFO, logger="trackerd.recording"):
+    with caplog.at_level(logging.INFO, logger="trackerd.formats.recording"):
         assert Recording.open(root).calibration_path == outside
     assert "absolute" in caplog.text
 

@@ -1,6 +1,6 @@
 """Reliability: faults injected into a running daemon, each asserting the behaviour and the counters.
 
-Everything here is real: recordings rendered by trackerd.synth (3 cameras, 120x68, 16 frames),
+Everything here is real: recordings rendered by trackerd.sim.synth (3 cameras, 120x68, 16 frames),
 videos re-encoded with cv2.VideoWriter and then cut or overwritten, live cameras through
 OpenCVCameraSource with only the VideoCapture replaced by a fake device that can be unplugged, a real
 ZeroMQ SUB, real rerun sinks, real subprocesses and signals. CPU only, tiny swarms (16 particles x 2
@@ -25,13 +25,13 @@ import pytest
 import yaml
 import zmq
 
-from trackerd import protocol
-from trackerd.acquisition import AcquisitionManager
+from trackerd.outputs import protocol
+from trackerd.capture.acquisition import AcquisitionManager
 from trackerd.config import config_from_dict
-from trackerd.ringbuffer import RingBuffer
-from trackerd.service import Pipeline, run_pipeline
-from trackerd.sources import OpenCVCameraSource, SyntheticSource
-from trackerd.timing import read_log, summarize
+from trackerd.capture.ringbuffer import RingBuffer
+from trackerd.daemon.service import Pipeline, run_pipeline
+from trackerd.capture.sources import OpenCVCameraSource, SyntheticSource
+from trackerd.outputs.timing import read_log, summarize
 
 from tiny import env_for_subprocess, pipeline_doc, read_jsonl, tiny_recording, tiny_tracker
 
@@ -80,7 +80,7 @@ def avi_recording(recording, tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def camera_frames(recording) -> dict[str, list[np.ndarray]]:
     """Every decoded frame of every camera of the recording (what the fake devices deliver)."""
-    from trackerd.recording import Recording
+    from trackerd.formats.recording import Recording
 
     rec = Recording.open(recording)
     per = {n: [] for n in rec.camera_names}
@@ -221,7 +221,7 @@ def test_corrupt_bytes_mid_stream(avi_recording, tmp_path):
     the demuxer loses sync, that camera ends with 'truncated or corrupt' and is flagged; the other
     cameras carry on. Flipped bits inside one frame's JPEG data (camera 1) decode with concealment
     and keep the camera valid. (A flip that makes a frame undecodable -- e.g. its Huffman table --
-    ends that camera like a cut, as trackerd.sources documents.) Nothing crashes either way."""
+    ends that camera like a cut, as trackerd.capture.sources documents.) Nothing crashes either way."""
     rec = copy_recording(avi_recording, tmp_path / "rec")
     d = bytearray((rec / "cam3.avi").read_bytes())
     a = len(d) // 2
@@ -505,7 +505,7 @@ def test_slow_stalled_and_vanished_subscribers_do_not_change_tracking_latency(re
     runs["none"] = _latency_run(recording, tmp_path / "none", sub_kw=None)
     # Linux autotunes TCP send buffers up to megabytes (hundreds of poses): bound the daemon's kernel
     # buffer to 4 kB (Publisher(sndbuf=...)) so the stall reaches libzmq's HWM within the run
-    import trackerd.publisher as publisher_mod
+    import trackerd.outputs.publisher as publisher_mod
     orig_init = publisher_mod.Publisher.__init__
     monkeypatch.setattr(publisher_mod.Publisher, "__init__",
                         lambda self, *a, **kw: orig_init(self, *a, **{**kw, "sndbuf": 4096}))
@@ -542,9 +542,9 @@ def test_rerun_viewer_dead_address_or_paused_does_not_block_tracking(recording, 
     """rerun sinks that go nowhere: a gRPC 'connect' to a port nobody listens on, and a viewer whose
     logging thread is paused (queue full). Tracking still publishes every frame set, the viewer
     drops (counted) instead of blocking, and estimation p99 stays put."""
-    from trackerd.body import get_body
-    from trackerd.recording import Recording
-    from trackerd.viewer import RerunViewer
+    from trackerd.model.body import get_body
+    from trackerd.formats.recording import Recording
+    from trackerd.outputs.viewer import RerunViewer
 
     import socket
     s = socket.socket()
@@ -579,7 +579,7 @@ def test_rerun_viewer_dead_address_or_paused_does_not_block_tracking(recording, 
 # ============================================================================================ D: devices
 def _engine_patch(monkeypatch, fn):
     """Wrap SwarmEngine.run_frame of the *tracking* swarm (16 particles, not the init swarm)."""
-    from trackerd.pso import SwarmEngine
+    from trackerd.track.engine import SwarmEngine
 
     orig = SwarmEngine.run_frame
     calls = {"n": 0}
@@ -605,7 +605,7 @@ def test_kernel_launch_failure_drops_the_frame_and_continues(recording, tmp_path
 
     calls = _engine_patch(monkeypatch, flaky)
     cfg = config_from_dict(base_doc(recording, tmp_path), source="<test>")
-    with caplog.at_level("ERROR", logger="trackerd.service"):
+    with caplog.at_level("ERROR", logger="trackerd.daemon.service"):
         res = run_pipeline(cfg, notify=False)
     st = res.stats
     failed = calls["n"] // 4
@@ -618,7 +618,7 @@ def test_kernel_launch_failure_drops_the_frame_and_continues(recording, tmp_path
 
 _FAILING_RUN = r"""
 import sys
-from trackerd import pso
+from trackerd.track import engine as pso
 def run_frame(self):
     raise RuntimeError("Warp CUDA error 999: unknown error (injected: GPU fell off the bus)")
 pso.SwarmEngine.run_frame = run_frame

@@ -7,7 +7,7 @@ import time
 import pytest
 
 from trackerd.errors import ConfigError
-from trackerd.ringbuffer import RingBuffer
+from trackerd.capture.ringbuffer import RingBuffer
 
 
 def test_rejects_bad_arguments():

@@ -19,11 +19,11 @@ import pytest
 import yaml
 import zmq
 
-from trackerd import protocol
+from trackerd.outputs import protocol
 from trackerd.config import config_from_dict, load_config
 from trackerd.errors import ConfigError, InputError
-from trackerd.publisher import Publisher
-from trackerd.service import Pipeline, build_rig
+from trackerd.outputs.publisher import Publisher
+from trackerd.daemon.service import Pipeline, build_rig
 
 from tiny import env_for_subprocess, tiny_recording, tiny_tracker
 
@@ -153,7 +153,7 @@ def test_binding_elsewhere_needs_allow_remote(endpoint, tmp_path):
 
 
 def test_explicit_remote_bind_is_logged_as_a_warning(caplog):
-    with caplog.at_level(logging.WARNING, logger="trackerd.publisher"):
+    with caplog.at_level(logging.WARNING, logger="trackerd.outputs.publisher"):
         pub = Publisher("tcp://0.0.0.0:*", allow_remote=True).start()
         try:
             ep = pub.endpoint
@@ -283,13 +283,13 @@ def test_hostile_yaml_tags_refused_without_side_effect(tmp_path, loader):
         with pytest.raises(ConfigError) as ei:
             load_config(f)
     elif loader == "manifest":
-        from trackerd.recording import Recording
+        from trackerd.formats.recording import Recording
         (tmp_path / "manifest.yaml").write_text(f"fps: 25\ncalibration: {payload}\ncameras: []\n")
         with pytest.raises(InputError) as ei:
             Recording.open(tmp_path)
         f = tmp_path / "manifest.yaml"
     else:
-        from trackerd.calibration import load_calibration
+        from trackerd.formats.calibration import load_calibration
         f = tmp_path / "calib.yaml"
         f.write_text(f"%YAML:1.0\n---\ncam1: {payload}\n")
         with pytest.raises(InputError) as ei:
@@ -300,7 +300,7 @@ def test_hostile_yaml_tags_refused_without_side_effect(tmp_path, loader):
 
 # ============================================================================ paths
 def test_manifest_paths_cannot_escape_the_recording_without_saying_so(recording, tmp_path, caplog):
-    from trackerd.recording import Recording
+    from trackerd.formats.recording import Recording
 
     rec = tmp_path / "rec"
     shutil.copytree(recording, rec)
@@ -313,7 +313,7 @@ def test_manifest_paths_cannot_escape_the_recording_without_saying_so(recording,
     assert ei.value.field == "cameras[0].video" and "allow_outside" in ei.value.expected
     man["allow_outside"] = True
     (rec / "manifest.yaml").write_text(yaml.safe_dump(man))
-    with caplog.at_level(logging.INFO, logger="trackerd.recording"):
+    with caplog.at_level(logging.INFO, logger="trackerd.formats.recording"):
         Recording.open(rec)
     assert any("outside the recording folder" in r.getMessage() for r in caplog.records)
 
@@ -322,7 +322,7 @@ def test_manifest_paths_cannot_escape_the_recording_without_saying_so(recording,
 def test_camera_names_cannot_write_outside_the_output_folder(recording, tmp_path, evil):
     """Camera names become file names (record_input, plates): a calibration or manifest with a name
     like '../../evil' is refused before anything is opened or written."""
-    from trackerd.calibration import load_calibration, save_calibration
+    from trackerd.formats.calibration import load_calibration, save_calibration
 
     rec = tmp_path / "rec"
     shutil.copytree(recording, rec)

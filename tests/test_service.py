@@ -1,5 +1,5 @@
 """The daemon's pipeline end to end, on the CPU with tiny sizes: real recordings (rendered by
-trackerd.synth), real threads, a real ZeroMQ SUB, a real AF_UNIX notify socket, real signals."""
+trackerd.sim.synth), real threads, a real ZeroMQ SUB, a real AF_UNIX notify socket, real signals."""
 from __future__ import annotations
 
 import json
@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 import zmq
 
-from trackerd import protocol
+from trackerd.outputs import protocol
 from trackerd.config import config_from_dict
 from trackerd.errors import ConfigError, DeviceError
-from trackerd.recording import Recording
-from trackerd.service import Pipeline, run_pipeline
-from trackerd.timing import read_log
+from trackerd.formats.recording import Recording
+from trackerd.daemon.service import Pipeline, run_pipeline
+from trackerd.outputs.timing import read_log
 
 from tiny import env_for_subprocess, pipeline_doc, read_jsonl, tiny_recording, tiny_tracker
 
@@ -97,7 +97,7 @@ def test_max_speed_lossless_replay_reads_on_demand(recording, tmp_path):
     thread returns, so at most ON_DEMAND_CREDITS frame sets are between reading and estimation, however
     slow the tracker (a queue filling up behind the tracker would be capture-to-publish latency), and
     nothing is lost."""
-    from trackerd.service import ON_DEMAND_CREDITS
+    from trackerd.daemon.service import ON_DEMAND_CREDITS
     cfg = config_from_dict(base_doc(recording, tmp_path, ring_buffer={"policy": "lossless", "capacity": 8}),
                            source="<test>")
     ahead = []
@@ -236,13 +236,13 @@ def test_missing_cuda_falls_back_to_cpu_and_says_so(recording, tmp_path, caplog)
     doc = base_doc(recording, tmp_path, devices={"use": ["cuda:0"], "fallback_to_cpu": True},
                    sources={"max_frames": 3})
     cfg = config_from_dict(doc, source="<test>")
-    from trackerd.pso import resolve_device
+    from trackerd.track.engine import resolve_device
     try:
         resolve_device("cuda:0")
         pytest.skip("this machine has a CUDA device")
     except DeviceError:
         pass
-    with caplog.at_level("WARNING", logger="trackerd.service"):
+    with caplog.at_level("WARNING", logger="trackerd.daemon.service"):
         res = run_pipeline(cfg, notify=False)
     assert res.reason == "eos" and res.stats.devices == ["cpu"] and res.stats.tracked == 3
     assert any("GPU MISSING" in r.message and "cuda:0" in r.message and "CPU" in r.message
@@ -379,10 +379,10 @@ def test_stop_in_process_within_budget_and_idempotent(recording, tmp_path):
 def test_two_device_lock_step_takes_the_best_and_recenters(recording):
     """Two trackers (both on the CPU here; cuda:0 + cuda:1 on a rig) search in lock step; the estimate
     is the better of the two, and the other swarm is re-centred on it before the next frame."""
-    from trackerd.processing import ProcessingConfig, ProcessingPool
-    from trackerd.service import _Evaluator, _preallocate
-    from trackerd.tracker import Tracker, TrackerConfig
-    from trackerd.types import FrameSet
+    from trackerd.imaging.processing import ProcessingConfig, ProcessingPool
+    from trackerd.daemon.service import _Evaluator, _preallocate
+    from trackerd.track.tracker import Tracker, TrackerConfig
+    from trackerd.records import FrameSet
 
     src = Recording.open(recording)
     cams = src.cameras

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from trackerd.errors import ConfigError, RecordingError
-from trackerd.sources import ImageFolderSource, OpenCVCameraSource, SyntheticSource, VideoFileSource
+from trackerd.capture.sources import ImageFolderSource, OpenCVCameraSource, SyntheticSource, VideoFileSource
 
 W, H = 64, 48
 

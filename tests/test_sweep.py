@@ -1,4 +1,4 @@
-"""scripts/accuracy_sweep.py and the two-pass merge (trackerd.offline.merge_by_fitness) on a small
+"""scripts/accuracy_sweep.py and the two-pass merge (trackerd.track.offline.merge_by_fitness) on a small
 synthetic recording, on Warp's CPU device."""
 import importlib.util
 import json
@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trackerd.offline import accuracy_of, backward_pass, merge_by_fitness, recording_observations, track_observations, tracking_cameras
-from trackerd.processing import ProcessingConfig
-from trackerd.recording import Recording
-from trackerd.synth import synthesize
-from trackerd.tracker import Tracker, TrackerConfig
+from trackerd.track.offline import accuracy_of, backward_pass, merge_by_fitness, recording_observations, track_observations, tracking_cameras
+from trackerd.imaging.processing import ProcessingConfig
+from trackerd.formats.recording import Recording
+from trackerd.sim.synth import synthesize
+from trackerd.track.tracker import Tracker, TrackerConfig
 
 from tiny import tiny_tracker
 
@@ -123,7 +123,7 @@ def test_sweep_deadline_and_bad_runs(rec_dir, tmp_path, capsys):
 
 @pytest.mark.parametrize("images", [False, True])
 def test_observation_store_gives_back_the_observations_exactly(rec_dir, tmp_path, images):
-    from trackerd.offline import ObservationStore
+    from trackerd.track.offline import ObservationStore
     rec = Recording.open(rec_dir)
     proc = ProcessingConfig(tracking_size=SIZE, edge_method="silhouette+canny")   # edges of 0, 1 and 255
     seq = [(i, obs) for i, _, obs, _ in recording_observations(rec, proc)]
@@ -147,7 +147,7 @@ def test_observation_store_gives_back_the_observations_exactly(rec_dir, tmp_path
 
 
 def test_two_pass_tracking_writes_the_merged_estimates(rec_dir, tmp_path):
-    from trackerd.offline import track_recording
+    from trackerd.track.offline import track_recording
     rec, seq, fwd, _, body, colours = _passes(rec_dir)
     cams = tracking_cameras(rec, SIZE)
     cfg = TrackerConfig.from_dict({**tiny_tracker(1), "fps": 25.0})

@@ -8,14 +8,14 @@ import cv2
 import numpy as np
 import pytest
 
-from trackerd.body import DOF_LOWER, DOF_UPPER, JOINT_INDEX, JOINTS, forward_kinematics, get_body
-from trackerd.bvh import load_bvh
-from trackerd.calibration import load_calibration
+from trackerd.model.body import DOF_LOWER, DOF_UPPER, JOINT_INDEX, JOINTS, forward_kinematics, get_body
+from trackerd.sim.bvh import load_bvh
+from trackerd.formats.calibration import load_calibration
 from trackerd.cli import EXIT_INPUT, main
 from trackerd.errors import BVHError, ConfigError
-from trackerd.recording import Recording
-from trackerd.retarget import bvh_joint_positions, fit_body, resample_positions, retarget
-from trackerd.synth import BodyRenderer, Palette, _ray_cone, make_rig, synthesize
+from trackerd.formats.recording import Recording
+from trackerd.sim.retarget import bvh_joint_positions, fit_body, resample_positions, retarget
+from trackerd.sim.synth import BodyRenderer, Palette, _ray_cone, make_rig, synthesize
 
 CLIP = Path(__file__).resolve().parent.parent / "trackerd" / "data" / "cmu_131_01.bvh"
 SIZE = (256, 144)

@@ -14,7 +14,7 @@ import pytest
 
 from trackerd.cli import main
 from trackerd.errors import InputError
-from trackerd.timing import TimingLog, draw_timing_diagram, format_summary, read_log, summarize
+from trackerd.outputs.timing import TimingLog, draw_timing_diagram, format_summary, read_log, summarize
 
 PERIOD = 1000.0 / 60.0
 
@@ -127,7 +127,7 @@ def test_sigkill_leaves_only_complete_lines(tmp_path):
     p = tmp_path / "t.jsonl"
     code = textwrap.dedent(f"""
         import time, sys
-        from trackerd.timing import TimingLog
+        from trackerd.outputs.timing import TimingLog
         tl = TimingLog({str(p)!r}, 16.0)
         i = 0
         while True:

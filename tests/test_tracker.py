@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
-from trackerd.body import DOF_INDEX, forward_kinematics, get_body
+from trackerd.model.body import DOF_INDEX, forward_kinematics, get_body
 from trackerd.errors import ConfigError
-from trackerd.pso import cut_vector
-from trackerd.tracker import Tracker, TrackerConfig, extent_scale, silhouette_center
-from trackerd.types import Observation
+from trackerd.track.engine import cut_vector
+from trackerd.track.tracker import Tracker, TrackerConfig, extent_scale, silhouette_center
+from trackerd.records import Observation
 
 from synthrig import model_observations, rig, walking_pose
 
@@ -135,8 +135,8 @@ def test_config_rejects_bad_values_naming_the_key():
 
 
 def test_custom_schedule_stages_and_their_validation():
-    from trackerd.body import DOF_NAMES
-    from trackerd.tracker import schedule_stages
+    from trackerd.model.body import DOF_NAMES
+    from trackerd.track.tracker import schedule_stages
     st = schedule_stages([[3, ["position", "orientation", "spine"]], [4, ["legs"]], [2, ["l_arm", "spine"]],
                           [1, ["r_arm"]]], 10)
     assert [n for n, _ in st] == [3, 4, 2, 1]
@@ -171,9 +171,9 @@ def test_custom_schedule_stages_and_their_validation():
 def test_reset_limbs_resamples_one_limb_per_chosen_particle_around_the_rest_pose():
     import warp as wp
 
-    from trackerd.body import DOF_LOWER, DOF_UPPER, NDOF, neutral_pose
-    from trackerd.kernels import swarm as kswarm
-    from trackerd.tracker import group_mask
+    from trackerd.model.body import DOF_LOWER, DOF_UPPER, NDOF, neutral_pose
+    from trackerd.track.kernels import swarm as kswarm
+    from trackerd.track.tracker import group_mask
     P, every, scale = 4 * 8 * 50, 8, 2.0
     arr = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device="cpu")
     rest = neutral_pose(get_body("medium")).astype(np.float32)
@@ -213,7 +213,7 @@ def test_reset_limbs_resamples_one_limb_per_chosen_particle_around_the_rest_pose
 
 def swap_legs_reference(x, v, masks, stage, every):
     """numpy reference of kernels/swarm.py swap_legs."""
-    from trackerd.body import DOF_INDEX as D
+    from trackerd.model.body import DOF_INDEX as D
     x, v = x.copy(), v.copy()
     chosen = (np.arange(len(x)) > 0) & (np.arange(len(x)) % every == 2 % every) if every > 0 else np.zeros(len(x), bool)
     left = np.arange(D["l_hip_flex"], D["l_hip_flex"] + 4)
@@ -231,9 +231,9 @@ def test_swap_legs_kernel_matches_reference(every):
     searches the legs, and nothing else changes; in a stage without the legs nothing changes."""
     import warp as wp
 
-    from trackerd.body import NDOF
-    from trackerd.kernels import swarm as kswarm
-    from trackerd.tracker import group_mask
+    from trackerd.model.body import NDOF
+    from trackerd.track.kernels import swarm as kswarm
+    from trackerd.track.tracker import group_mask
     rng = np.random.default_rng(every)
     P = 64
     x0 = rng.normal(size=(P, NDOF)).astype(np.float32)
@@ -260,7 +260,7 @@ def test_swap_legs_kernel_matches_reference(every):
     s[DOF_INDEX["l_knee_flex"]], s[DOF_INDEX["r_knee_flex"]] = 0.1, 0.9
     sw, _ = swap_legs_reference(np.tile(s, (3, 1)), np.zeros((3, NDOF)), masks, 0, 2)
     j0, j1 = forward_kinematics(s, body).joints, forward_kinematics(sw[2], body).joints
-    from trackerd.body import JOINT_INDEX as J
+    from trackerd.model.body import JOINT_INDEX as J
     for a, b in (("l_knee", "r_knee"), ("l_ankle", "r_ankle")):
         np.testing.assert_allclose(j1[J[a]] * [1, -1, 1], j0[J[b]], atol=1e-9)
 
@@ -268,8 +268,8 @@ def test_swap_legs_kernel_matches_reference(every):
 def test_reset_limbs_uniform_mode_covers_the_joint_range():
     import warp as wp
 
-    from trackerd.body import DOF_LOWER, DOF_UPPER, NDOF, neutral_pose
-    from trackerd.kernels import swarm as kswarm
+    from trackerd.model.body import DOF_LOWER, DOF_UPPER, NDOF, neutral_pose
+    from trackerd.track.kernels import swarm as kswarm
     P, every = 8 * 4 * 200, 8
     arr = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device="cpu")
     rest = neutral_pose(get_body("medium")).astype(np.float32)
@@ -297,8 +297,8 @@ def test_reset_limbs_fraction_redraws_only_some_of_the_limbs_dofs():
     """limb_reset_fraction q: each DOF of the reset limb is re-drawn with probability q, else kept."""
     import warp as wp
 
-    from trackerd.body import DOF_LOWER, DOF_UPPER, NDOF, neutral_pose
-    from trackerd.kernels import swarm as kswarm
+    from trackerd.model.body import DOF_LOWER, DOF_UPPER, NDOF, neutral_pose
+    from trackerd.track.kernels import swarm as kswarm
     P, every, q = 8 * 4 * 1500, 8, 0.5
     arr = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device="cpu")
     rest = neutral_pose(get_body("medium")).astype(np.float32)
@@ -473,7 +473,7 @@ def test_cooperative_schedule_searches_each_groups_dofs_all_iterations_long():
     DOFs, the rest the second's, side by side in every iteration. A walk tracked from the true first
     pose keeps legs and arms with the default groups (pelvis and legs; arms and spine); groups that
     leave the legs out lose them."""
-    from trackerd.body import JOINT_INDEX as J
+    from trackerd.model.body import JOINT_INDEX as J
     body = get_body("medium")
     cams = rig()
     truths = [walking_pose(body, f / 25) for f in range(12)]
@@ -507,7 +507,7 @@ def test_cooperative_schedule_searches_each_groups_dofs_all_iterations_long():
         TrackerConfig.from_dict({"cooperative_share": 1.0}, source="x.yaml")
     # a cooperative stage within a list of stages: [n, [[groups], [groups]]]
     mixed = [[5, [["position", "orientation", "spine", "legs"], ["arms", "spine"]]], [3, ["arms", "spine"]]]
-    from trackerd.tracker import schedule_stages
+    from trackerd.track.tracker import schedule_stages
     assert [np.shape(m) for _, m in schedule_stages(mixed, 8)] == [(2, 26), (26,)]
     trk = Tracker(cams, body, TrackerConfig(**{**FAST, "schedule": mixed}))
     assert trk.engine.stage_rows == [(0, (round(0.4 * FAST["particles"]),)), (2, ())] and trk.engine.masks.shape == (3, 26)
@@ -516,7 +516,7 @@ def test_cooperative_schedule_searches_each_groups_dofs_all_iterations_long():
                                               [4, ["arms"]]]}, source="x.yaml")
     with pytest.raises(ConfigError, match="tracker.cooperative_share.*2 share\\(s\\) for a cooperative stage of 3"):
         TrackerConfig.from_dict({"schedule": [[6, [["legs"], ["arms"], ["spine"]]], [4, ["arms"]]]}, source="x.yaml")
-    from trackerd.pso import PSOParams
+    from trackerd.track.engine import PSOParams
     with pytest.raises(ValueError, match="shape"):
         PSOParams(stages=[(8, np.ones((5, 26)))]).stage_plan(8)
 
@@ -525,8 +525,8 @@ def test_cooperative_schedule_of_three_groups_and_its_shares():
     """Three cooperative groups (the legs with the pelvis; the spine with the left arm; the right
     arm) split the swarm by cooperative_share's list, and track the walk from its true first pose
     as two groups do; the shares' and groups' validation names the key."""
-    from trackerd.body import JOINT_INDEX as J
-    from trackerd.pso import group_cuts
+    from trackerd.model.body import JOINT_INDEX as J
+    from trackerd.track.engine import group_cuts
     assert group_cuts(0.4, 2, 300) == (120,) and group_cuts([0.4, 0.35], 3, 300) == (120, 225)
     assert group_cuts([0.5, 0.5], 3, 10) == (5, 9) and group_cuts([0.1, 0.1, 0.1], 4, 4) == (1, 2, 3)
     assert group_cuts(0.5, 2, 1) == ()
@@ -595,7 +595,7 @@ def test_pose_prior_holds_the_twists_the_silhouettes_hardly_see():
 def test_leg_swaps_bring_back_a_track_with_the_legs_exchanged():
     """A track that holds the legs swapped (one thigh forward where the other is) finds the right
     legs within a few frames with leg swaps; without them the swarm's small steps keep it swapped."""
-    from trackerd.body import JOINT_INDEX as J
+    from trackerd.model.body import JOINT_INDEX as J
     body = get_body("medium")
     cams = rig()
     truth = walking_pose(body, 0.25)             # left thigh 0.4 rad forward, right 0.4 back
@@ -621,7 +621,7 @@ def test_leg_swaps_bring_back_a_track_with_the_legs_exchanged():
 
 
 def test_inner_edges_without_image_edges_are_warned_about():
-    from trackerd.tracker import edge_cue_warning
+    from trackerd.track.tracker import edge_cue_warning
     default = TrackerConfig()
     assert default.inner_edges > 0
     assert edge_cue_warning(default, "silhouette+canny") is None       # the defaults fit together
@@ -637,9 +637,9 @@ def test_reset_forearms_redraws_twist_and_elbow_of_one_arm_per_chosen_particle()
     particles are untouched; a stage without the arms changes nothing."""
     import warp as wp
 
-    from trackerd.body import DOF_INDEX, DOF_LOWER, DOF_UPPER, NDOF, neutral_pose
-    from trackerd.kernels import swarm as kswarm
-    from trackerd.tracker import group_mask
+    from trackerd.model.body import DOF_INDEX, DOF_LOWER, DOF_UPPER, NDOF, neutral_pose
+    from trackerd.track.kernels import swarm as kswarm
+    from trackerd.track.tracker import group_mask
     P, every = 8 * 2 * 400, 8
     arr = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device="cpu")
     centre = neutral_pose(get_body("medium")).astype(np.float32)
@@ -688,7 +688,7 @@ def test_forearm_resets_unfold_a_forearm_folded_onto_its_upper_arm():
     """A track that holds the right forearm folded onto the upper arm (the elbow at its limit) while
     the truth has it nearly straight and turned: with forearm resets the wrist comes back within a
     few frames; without them (and without limb resets) the swarm's small steps keep it folded."""
-    from trackerd.body import DOF_INDEX as D, DOF_UPPER, JOINT_INDEX as J
+    from trackerd.model.body import DOF_INDEX as D, DOF_UPPER, JOINT_INDEX as J
     body = get_body("medium")
     cams = rig()
     truth = walking_pose(body, 0.25)

@@ -15,11 +15,11 @@ import pytest
 rr = pytest.importorskip("rerun")
 pa = pytest.importorskip("pyarrow")
 
-from trackerd.body import DOF_INDEX, NSEG, forward_kinematics, get_body, neutral_pose  # noqa: E402
-from trackerd.camera import Camera  # noqa: E402
+from trackerd.model.body import DOF_INDEX, NSEG, forward_kinematics, get_body, neutral_pose  # noqa: E402
+from trackerd.model.camera import Camera  # noqa: E402
 from trackerd.errors import ConfigError  # noqa: E402
-from trackerd.types import FrameSet, Observation, PoseEstimate  # noqa: E402
-from trackerd.viewer import (CLASS_ESTIMATE, RerunViewer, add_rerun_argument, cone_mesh, cone_outlines,  # noqa: E402
+from trackerd.records import FrameSet, Observation, PoseEstimate  # noqa: E402
+from trackerd.outputs.viewer import (CLASS_ESTIMATE, RerunViewer, add_rerun_argument, cone_mesh, cone_outlines,  # noqa: E402
                              fitness_color, parse_serve_address, viewer_from_args)
 
 BODY = get_body("medium")
@@ -275,7 +275,7 @@ def test_malformed_estimate_is_dropped_not_raised():
 def test_options_inputs_jpeg_and_no_images(tmp_path, scene):
     cams, images, obs = scene
     from trackerd.config import RerunConfig
-    from trackerd.viewer import viewer_from_config
+    from trackerd.outputs.viewer import viewer_from_config
 
     v = RerunViewer(cams, BODY, sink="memory", image_every=1, show_inputs=True, jpeg_quality=80)
     v.submit(make_estimates(1)[0], images=images, observations=obs)
@@ -403,8 +403,8 @@ def test_viewer_from_args_logs_to_the_file(tmp_path):
 # ----------------------------------------------------------------------------- trackerd view over ZeroMQ
 def test_view_command_end_to_end(tmp_path):
     zmq = pytest.importorskip("zmq")
-    from trackerd import protocol
-    from trackerd.calibration import save_calibration
+    from trackerd.outputs import protocol
+    from trackerd.formats.calibration import save_calibration
     from trackerd.commands import view
 
     cams = make_cameras()

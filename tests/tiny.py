@@ -12,7 +12,7 @@ def tiny_tracker(seed: int) -> dict:
 
 def tiny_recording(folder: Path, frames: int, cameras: int = 3, size=(120, 68)) -> Path:
     """A synthetic 25 fps recording with plates and ground truth, rendered into ``folder``."""
-    from trackerd.synth import synthesize
+    from trackerd.sim.synth import synthesize
 
     synthesize(BVH, folder, cameras=cameras, size=size, fps=25.0, frames=frames, noise=1.0)
     return folder

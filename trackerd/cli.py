@@ -7,7 +7,7 @@ import importlib
 import logging
 import sys
 
-from .errors import InputError, TrackerdError
+from trackerd.errors import InputError, TrackerdError
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("demo", "synthesize a 4-camera recording from the bundled CMU clip and track it live"),
@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     rest = [] if idx is None else argv[idx + 1:]
     ns = top.parse_args(head)
     if ns.version:
-        from . import __version__
+        from trackerd import __version__
         print(f"trackerd {__version__}")
         return 0
     if ns.command is None:

@@ -12,7 +12,7 @@ expected and what was found. Unknown keys are errors, never silently ignored. Re
 resolved against the directory of the configuration file.
 
 The ``tracker`` and ``processing`` sections map by name onto the fields of
-:class:`trackerd.tracker.TrackerConfig` and :class:`trackerd.processing.ProcessingConfig`; the keys
+:class:`trackerd.track.tracker.TrackerConfig` and :class:`trackerd.imaging.processing.ProcessingConfig`; the keys
 are checked against those dataclasses' fields (and the type of each field's default) so the YAML
 stays in step with the code without a second list to maintain.
 """
@@ -28,7 +28,7 @@ from typing import Any
 
 import yaml
 
-from .errors import ConfigError
+from trackerd.errors import ConfigError
 
 __all__ = [
     "Config", "CameraSourceConfig", "SourcesConfig", "CalibrationConfig", "BodyConfig", "DevicesConfig",
@@ -54,7 +54,7 @@ class CameraSourceConfig:
     images: Path | None = None              # a folder of numbered images (or a glob pattern)
     device: int | str | None = None         # V4L2 index or /dev/videoN
     url: str | None = None                  # rtsp:// or http:// stream
-    synthetic: dict[str, Any] | None = None  # options of trackerd.sources.SyntheticSource
+    synthetic: dict[str, Any] | None = None  # options of trackerd.capture.sources.SyntheticSource
     width: int | None = None                # requested capture size (device/url), None = as delivered
     height: int | None = None
     fps: float | None = None                # requested rate (device) or image-folder rate
@@ -78,13 +78,13 @@ class SourcesConfig:
 
 @dataclass
 class CalibrationConfig:
-    path: Path | None = None                # any format trackerd.calibration.load_calibration reads
+    path: Path | None = None                # any format trackerd.formats.calibration.load_calibration reads
 
 
 @dataclass
 class BodyConfig:
     preset: str = "auto"                    # "auto" (the automatic start picks preset and scale),
-                                            # config/bodies/<preset>.yaml, a preset file, or "recording"
+                                            # trackerd/data/bodies/<preset>.yaml, a preset file, or "recording"
                                             # (the body in the recording's manifest)
     height: float | str | None = None       # metres, "auto" (the tracker estimates it) or None (preset's)
 
@@ -227,7 +227,7 @@ def config_from_dict(doc: Any, source=None, base_dir=None) -> Config:
     cfg.sources = _sources(v, doc.get("sources"), have_recording=cfg.recording is not None)
     cfg.calibration = _calibration(v, doc.get("calibration"))
     cfg.body = _body(v, doc.get("body"))
-    cfg.tracker = _dataclass_section(v, doc.get("tracker"), "tracker", "trackerd.tracker", "TrackerConfig",
+    cfg.tracker = _dataclass_section(v, doc.get("tracker"), "tracker", "trackerd.track.tracker", "TrackerConfig",
                                      _KNOWN_TRACKER_KEYS)
     cfg.devices = _devices(v, doc.get("devices"))
     cfg.processing = _processing(v, doc.get("processing"))
@@ -493,7 +493,7 @@ def _processing(v: _Validator, value) -> ProcessingSection:
     sec.plates = v.path(d, "plates", "processing")
     d.pop("workers", None)
     d.pop("plates", None)
-    sec.options = _dataclass_section(v, d, "processing", "trackerd.processing", "ProcessingConfig",
+    sec.options = _dataclass_section(v, d, "processing", "trackerd.imaging.processing", "ProcessingConfig",
                                      _KNOWN_PROCESSING_KEYS, extra=("workers", "plates"))
     return sec
 
@@ -728,8 +728,8 @@ def _rekey(e: ConfigError, cfg: Config, section: str, theirs: tuple[str, ...]) -
 
 
 def build_processing_config(cfg: Config):
-    """``cfg.processing.options`` as a :class:`trackerd.processing.ProcessingConfig` (range checks included)."""
-    from .processing import ProcessingConfig
+    """``cfg.processing.options`` as a :class:`trackerd.imaging.processing.ProcessingConfig` (range checks included)."""
+    from trackerd.imaging.processing import ProcessingConfig
     kw = dict(cfg.processing.options)
     if isinstance(kw.get("tracking_size"), list):
         kw["tracking_size"] = tuple(kw["tracking_size"])
@@ -742,8 +742,8 @@ def build_processing_config(cfg: Config):
 
 
 def build_tracker_config(cfg: Config, **overrides):
-    """``cfg.tracker`` (plus ``overrides``) as a :class:`trackerd.tracker.TrackerConfig`."""
-    from .tracker import TrackerConfig
+    """``cfg.tracker`` (plus ``overrides``) as a :class:`trackerd.track.tracker.TrackerConfig`."""
+    from trackerd.track.tracker import TrackerConfig
     kw = dict(cfg.tracker)
     kw.update({k: v for k, v in overrides.items() if v is not None})
     fields_ = {f.name: f for f in dataclasses.fields(TrackerConfig) if f.init}
@@ -767,7 +767,7 @@ def build_tracker_config(cfg: Config, **overrides):
 
 def _check_buildable(cfg: Config) -> None:
     """Run the stage dataclasses' own range checks now, so a bad value fails at load (exit 78)."""
-    if _dataclass_fields("trackerd.processing", "ProcessingConfig") is not None:
+    if _dataclass_fields("trackerd.imaging.processing", "ProcessingConfig") is not None:
         build_processing_config(cfg)
-    if _dataclass_fields("trackerd.tracker", "TrackerConfig") is not None:
+    if _dataclass_fields("trackerd.track.tracker", "TrackerConfig") is not None:
         build_tracker_config(cfg)

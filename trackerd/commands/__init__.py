@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import json
 
-from ..errors import ConfigError
+from trackerd.errors import ConfigError
 
 
 def json_option(text, option: str, what: str) -> dict:

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..bench import main_bench
+from trackerd.bench.pso import main_bench
 
 
 def _size(s: str):

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..calibration import FORMATS, detect_format, load_calibration, save_calibration
-from ..camera import Camera
+from trackerd.formats.calibration import FORMATS, detect_format, load_calibration, save_calibration
+from trackerd.model.camera import Camera
 
 __all__ = ["add_arguments", "run", "describe_camera", "format_rig"]
 

@@ -1,5 +1,5 @@
 """``trackerd demo``: synthesize a short 4-camera 480x270 recording from the bundled CMU clip
-(trackerd/data/cmu_131_01.bvh, via trackerd.synth), replay it live and lossless through the daemon's
+(trackerd/data/cmu_131_01.bvh, via trackerd.sim.synth), replay it live and lossless through the daemon's
 pipeline (CPU device and a CPU-sized swarm by default), then print the timing summary and the joint
 position error against the recording's ground truth, and say where everything was written.
 
@@ -22,7 +22,7 @@ CPU_TRACKER = {"particles": 200, "iterations": 10, "init_particles": 200, "init_
 
 
 def add_arguments(parser) -> None:
-    from .replay import add_replay_arguments
+    from trackerd.commands.replay import add_replay_arguments
 
     parser.add_argument("--out", default="trackerd-demo", metavar="DIR",
                         help="output folder (recording/, poses.jsonl, timing.jsonl, accuracy.json); "
@@ -52,11 +52,11 @@ def _explain_start(poses_path: Path, period_ms: float) -> None:
 
 
 def run(args) -> int:
-    from ..config import config_from_dict
-    from ..recording import MANIFEST_NAME, Recording
-    from ..service import run_pipeline
-    from ..synth import synthesize
-    from .replay import print_summary, replay_doc
+    from trackerd.config import config_from_dict
+    from trackerd.formats.recording import MANIFEST_NAME, Recording
+    from trackerd.daemon.service import run_pipeline
+    from trackerd.sim.synth import synthesize
+    from trackerd.commands.replay import print_summary, replay_doc
 
     out = Path(args.out).absolute()
     rec_dir = out / "recording"
@@ -95,7 +95,7 @@ def run(args) -> int:
     print_summary(res, cfg)
     _explain_start(Path(cfg.publisher.poses_jsonl), 1000.0 / rec.fps)
     if res.stats.published:
-        from ..offline import evaluate      # the `trackerd eval` figures
+        from trackerd.track.offline import evaluate      # the `trackerd eval` figures
 
         acc = evaluate(rec, cfg.publisher.poses_jsonl)
         (out / "accuracy.json").write_text(json.dumps(acc.to_dict(), indent=2) + "\n")

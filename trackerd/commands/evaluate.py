@@ -12,7 +12,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from ..offline import evaluate
+    from trackerd.track.offline import evaluate
     acc = evaluate(args.recording, args.poses)
     print(acc.table())
     print()

@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 import logging
 
-from ..export import DEFAULT_FPS, FORMATS, export_poses
+from trackerd.outputs.export import DEFAULT_FPS, FORMATS, export_poses
 
 log = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ import os
 import re
 from pathlib import Path
 
-from ..errors import InputError
+from trackerd.errors import InputError
 
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 

@@ -1,6 +1,6 @@
 """``trackerd listen``: subscribe to a running daemon and print (and optionally save) its poses.
 
-Every message is validated with :func:`trackerd.protocol.decode`: a malformed one is logged with the
+Every message is validated with :func:`trackerd.outputs.protocol.decode`: a malformed one is logged with the
 decoder's error text, counted, and skipped. Gaps in the publisher's ``seq`` are printed as dropped
 messages (a fresh subscriber misses what was sent before it joined; that is not counted). With
 ``--jsonl`` each pose is appended as the same record ``trackerd track`` writes to poses.jsonl.
@@ -16,9 +16,9 @@ from pathlib import Path
 
 import zmq
 
-from ..errors import InputError
-from ..protocol import MAX_PAYLOAD, TOPICS, decode, pose_record
-from ..publisher import DEFAULT_ENDPOINT, JsonlWriter
+from trackerd.errors import InputError
+from trackerd.outputs.protocol import MAX_PAYLOAD, TOPICS, decode, pose_record
+from trackerd.outputs.publisher import DEFAULT_ENDPOINT, JsonlWriter
 
 log = logging.getLogger("trackerd.listen")
 
@@ -76,7 +76,7 @@ def _curve_keys(server_pub: Path | None, client_secret: Path | None):
 
 
 def _fmt_pose(m: dict) -> str:
-    from ..body import JOINT_INDEX
+    from trackerd.model.body import JOINT_INDEX
     lat = "-" if m["latency_ms"] is None else f"{m['latency_ms']:.1f}"
     fit = "-" if m["fitness"] is None else f"{m['fitness']:.3f}"
     cams = "".join("1" if v else "0" for v in m["valid"])

@@ -39,10 +39,10 @@ def median_plate(frames: list[np.ndarray]) -> np.ndarray:
 
 
 def run(args) -> int:
-    from ..config import load_config
-    from ..errors import ConfigError
-    from ..recording import MANIFEST_NAME, write_manifest
-    from ..service import build_rig, install_signal_handlers
+    from trackerd.config import load_config
+    from trackerd.errors import ConfigError
+    from trackerd.formats.recording import MANIFEST_NAME, write_manifest
+    from trackerd.daemon.service import build_rig, install_signal_handlers
 
     if args.frames < 1:
         raise ConfigError(None, "--frames", "an integer >= 1", args.frames)

@@ -26,11 +26,11 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from ..acquisition import AcquisitionManager
-    from ..config import load_config
-    from ..errors import ConfigError
-    from ..ringbuffer import RingBuffer
-    from ..service import InputRecorder, build_rig, install_signal_handlers, sync_mode
+    from trackerd.capture.acquisition import AcquisitionManager
+    from trackerd.config import load_config
+    from trackerd.errors import ConfigError
+    from trackerd.capture.ringbuffer import RingBuffer
+    from trackerd.daemon.service import InputRecorder, build_rig, install_signal_handlers, sync_mode
 
     cfg = load_config(args.config)
     if args.duration is not None and not args.duration > 0:

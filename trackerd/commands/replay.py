@@ -12,7 +12,7 @@ import logging
 import sys
 from pathlib import Path
 
-from . import json_option
+from trackerd.commands import json_option
 
 log = logging.getLogger("trackerd.replay")
 
@@ -39,7 +39,7 @@ def _size(text: str):
 
 def add_replay_arguments(parser, *, recording: bool = True) -> None:
     """The options shared by replay and demo."""
-    from ..viewer import add_rerun_argument
+    from trackerd.outputs.viewer import add_rerun_argument
 
     if recording:
         parser.add_argument("recording", metavar="RECORDING", help="recording folder (or its manifest.yaml)")
@@ -87,7 +87,7 @@ def _rerun_doc(spec) -> dict | None:
     if mode == "connect":
         return {"mode": "connect", **({"address": target} if target else {"address": "rerun+http://127.0.0.1:9876/proxy"})}
     if mode == "serve":
-        from ..viewer import parse_serve_address
+        from trackerd.outputs.viewer import parse_serve_address
         host, port = parse_serve_address(target)
         return {"mode": "serve", "bind": host, "port": port}
     return {"mode": mode}
@@ -116,7 +116,7 @@ def replay_doc(args, base: dict | None = None, recording=None) -> dict:
         src["max_frames"] = args.frames
     doc["sources"] = src
     if args.lossless and getattr(args, "live", None):
-        from ..errors import ConfigError
+        from trackerd.errors import ConfigError
         raise ConfigError(None, "--lossless/--live", "at most one of the two", "both")
     lossless = args.lossless or (args.speed == "max" and not getattr(args, "live", None))
     if lossless:
@@ -183,7 +183,7 @@ def print_summary(res, cfg, out=sys.stdout) -> None:
     if st.incomplete_sets:
         print(f"frame sets with a camera missing: {st.incomplete_sets}", file=out)
     if cfg.timing.log is not None and Path(cfg.timing.log).exists():
-        from ..timing import format_summary, summarize
+        from trackerd.outputs.timing import format_summary, summarize
         try:
             print("\n" + format_summary(summarize(cfg.timing.log)), file=out)
         except Exception as e:  # noqa: BLE001 - the summary is a report, never a failure
@@ -200,8 +200,8 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from ..config import config_from_dict, read_config_doc
-    from ..service import run_pipeline
+    from trackerd.config import config_from_dict, read_config_doc
+    from trackerd.daemon.service import run_pipeline
 
     base, base_dir, source = {}, Path.cwd(), "<trackerd replay arguments>"
     if args.config:

@@ -20,8 +20,8 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from ..config import build_processing_config, build_tracker_config, load_config
-    from ..service import build_rig, resolve_body, run_pipeline
+    from trackerd.config import build_processing_config, build_tracker_config, load_config
+    from trackerd.daemon.service import build_rig, resolve_body, run_pipeline
 
     cfg = load_config(args.config)
     if args.check:

@@ -15,8 +15,8 @@ import argparse
 import re
 from pathlib import Path
 
-from ..errors import ConfigError
-from ..retarget import CMU_UNIT
+from trackerd.errors import ConfigError
+from trackerd.sim.retarget import CMU_UNIT
 
 __all__ = ["add_arguments", "run", "parse_size"]
 
@@ -60,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..synth import synthesize
+    from trackerd.sim.synth import synthesize
 
     size = parse_size(args.size)
     if args.cameras < 1 or args.cameras > 64:

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from ..timing import draw_timing_diagram, format_summary, summarize
+from trackerd.outputs.timing import draw_timing_diagram, format_summary, summarize
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -21,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     if args.deadline is not None and not args.deadline > 0:
-        from ..errors import InputError
+        from trackerd.errors import InputError
         raise InputError(None, "--deadline", "a positive number of milliseconds", args.deadline)
     s = summarize(args.log, deadline_ms=args.deadline)
     print(json.dumps(s, indent=2) if args.json else format_summary(s))

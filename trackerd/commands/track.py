@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from . import json_option
+from trackerd.commands import json_option
 
 
 def _size(s: str):
@@ -21,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--device", default="cpu", help="Warp device: cpu, cuda:0, ...")
     p.add_argument("--body", default="auto", help="'auto' (the automatic start picks the preset and scale "
-                   "that fit best), a preset name (config/bodies), a YAML path, or 'recording' (the manifest's)")
+                   "that fit best), a preset name (trackerd/data/bodies), a YAML path, or 'recording' (the manifest's)")
     p.add_argument("--size", type=_size, default=None, help="tracking resolution WxH (default: 480 px wide)")
     p.add_argument("--background", default=None, choices=["plate", "median", "mog2", "knn"],
                    help="background model (default: plate if the recording has plates, else median)")
@@ -38,17 +38,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "estimate is kept (twice the time; docs/accuracy.md)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     try:
-        from ..viewer import add_rerun_argument
+        from trackerd.outputs.viewer import add_rerun_argument
         add_rerun_argument(p)
     except ImportError:  # rerun-sdk missing: the option is simply not offered
         pass
 
 
 def run(args) -> int:
-    from ..offline import default_tracking_size, track_recording
-    from ..processing import ProcessingConfig
-    from ..recording import Recording
-    from ..tracker import TrackerConfig
+    from trackerd.track.offline import default_tracking_size, track_recording
+    from trackerd.imaging.processing import ProcessingConfig
+    from trackerd.formats.recording import Recording
+    from trackerd.track.tracker import TrackerConfig
     rec = Recording.open(args.recording)
     extra = json_option(args.tracker, "--tracker", "TrackerConfig fields")
     proc_extra = json_option(args.processing, "--processing", "image-processing fields")
@@ -60,9 +60,9 @@ def run(args) -> int:
                                        "background": method, **proc_extra}, source="--processing")
     viewer = None
     if getattr(args, "rerun", None):
-        from ..body import get_body
-        from ..offline import tracking_cameras
-        from ..viewer import viewer_from_args
+        from trackerd.model.body import get_body
+        from trackerd.track.offline import tracking_cameras
+        from trackerd.outputs.viewer import viewer_from_args
         vb = get_body("medium") if args.body in ("auto", "recording") else get_body(args.body)
         viewer = viewer_from_args(args, tracking_cameras(rec, proc.tracking_size), vb)
     try:

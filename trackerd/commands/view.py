@@ -1,7 +1,7 @@
 """``trackerd view [ENDPOINT]``: subscribe to a running daemon's pose stream and show it in rerun.
 
-Each ``pose`` message (:func:`trackerd.protocol.decode`) becomes a :class:`~trackerd.types.PoseEstimate`
-that a :class:`~trackerd.viewer.RerunViewer` logs: skeleton, body cones (FK of the state with the body
+Each ``pose`` message (:func:`trackerd.outputs.protocol.decode`) becomes a :class:`~trackerd.records.PoseEstimate`
+that a :class:`~trackerd.outputs.viewer.RerunViewer` logs: skeleton, body cones (FK of the state with the body
 the stream names, or ``--body``), quality and timing series, tracking-state log. With
 ``--calibration`` the cameras appear as frusta with the projected model in each camera view. The
 ``meta`` message supplies the camera names (series labels) and the body. Malformed messages are
@@ -20,9 +20,9 @@ import time
 
 import numpy as np
 
-from ..errors import DecodeError, InputError
-from ..types import PoseEstimate
-from ..viewer import DEFAULT_CONNECT_URL, RerunViewer
+from trackerd.errors import DecodeError, InputError
+from trackerd.records import PoseEstimate
+from trackerd.outputs.viewer import DEFAULT_CONNECT_URL, RerunViewer
 
 log = logging.getLogger(__name__)
 
@@ -93,8 +93,8 @@ def _capture_time(msg: dict) -> float | None:
 def run(args: argparse.Namespace) -> int:
     import zmq
 
-    from ..body import get_body
-    from ..protocol import MAX_PAYLOAD, TOPIC_META, TOPIC_POSE, decode
+    from trackerd.model.body import get_body
+    from trackerd.outputs.protocol import MAX_PAYLOAD, TOPIC_META, TOPIC_POSE, decode
 
     sink, target = _sink(args)
     if args.count is not None and args.count < 1:
@@ -103,7 +103,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(None, "--image-every", "an integer >= 1", args.image_every)
     cameras = None
     if args.calibration:
-        from ..calibration import load_calibration
+        from trackerd.formats.calibration import load_calibration
         cameras = load_calibration(args.calibration)
     fixed_body = get_body(args.body) if args.body else None
 
