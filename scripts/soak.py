@@ -2,7 +2,7 @@
 """Soak test: a long looped replay through the whole daemon pipeline, sampling memory and latency.
 
 Renders a tiny synthetic recording (trackerd.sim.synth; default 3 cameras at 80x45, 50 frames), then
-replays it in a loop through :func:`trackerd.daemon.service.run_pipeline` -- acquisition threads, ring
+replays it in a loop through :func:`trackerd.daemon.runner.run_pipeline` -- acquisition threads, ring
 buffer, processing pool, PSO on the CPU (default 16 particles x 2 iterations), ZeroMQ publisher,
 poses.jsonl and the timing log, exactly what ``trackerd replay --loop --speed max`` runs -- for
 ``--frames`` frame sets (default 20,000). Every ``--every`` frame sets it records:
@@ -73,7 +73,7 @@ def main(argv=None) -> int:
     import logging
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     from trackerd.config import config_from_dict
-    from trackerd.daemon.service import run_pipeline
+    from trackerd.daemon.runner import run_pipeline
     from trackerd.sim.synth import synthesize
 
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="trackerd-soak-"))

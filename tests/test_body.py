@@ -39,9 +39,9 @@ def test_zero_pose_joint_positions_from_segment_lengths():
     up = np.array([0.0, 0.0, 1.0])
     expect = {
         "pelvis": root,
-        "thorax": root + up * d.pelvis_len,
+        "lumbar": root + up * d.pelvis_len,
         "neck": root + up * (d.pelvis_len + d.torso_len),
-        "head": root + up * (d.pelvis_len + d.torso_len + d.head_len),
+        "head_top": root + up * (d.pelvis_len + d.torso_len + d.head_len),
         "l_shoulder": root + np.array([0, d.shoulder_half_width, d.pelvis_len + d.torso_len - d.shoulder_drop]),
         "r_shoulder": root + np.array([0, -d.shoulder_half_width, d.pelvis_len + d.torso_len - d.shoulder_drop]),
         "l_hip": root + np.array([0, d.hip_half_width, 0]),
@@ -59,7 +59,7 @@ def test_zero_pose_joint_positions_from_segment_lengths():
         np.testing.assert_allclose(j[J[name]], p, atol=1e-12, err_msg=name)
     # standing: ankles at ankle height, head top at the model height
     assert j[J["l_ankle"], 2] == pytest.approx(d.ankle_height)
-    assert j[J["head"], 2] == pytest.approx(d.model_height())
+    assert j[J["head_top"], 2] == pytest.approx(d.model_height())
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -144,7 +144,7 @@ def test_sign_conventions_of_shoulders_hips_and_spine():
     s = zero_pose()
     s[DOF_INDEX["head_flex"]] = 0.6
     j = fk_joints(s)
-    assert j[J["head"], 0] > j[J["neck"], 0] + 0.1
+    assert j[J["head_top"], 0] > j[J["neck"], 0] + 0.1
 
 
 def _arm_jacobian(s, side="l", h=1e-6):

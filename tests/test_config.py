@@ -216,7 +216,7 @@ def test_config_from_dict_without_file():
 
 
 def test_processing_workers_auto(tmp_path):
-    from trackerd.daemon.service import processing_workers
+    from trackerd.daemon.rig import processing_workers
     assert load_config(write(tmp_path, MINIMAL + "processing: {workers: auto}\n")).processing.workers is None
     assert load_config(write(tmp_path, MINIMAL)).processing.workers is None
     assert load_config(write(tmp_path, MINIMAL + "processing: {workers: 3}\n")).processing.workers == 3

@@ -94,7 +94,7 @@ def _mutate(rec, how):
     elif how == "string_in_state":
         rec["state"][3] = "0.5"
     elif how == "joint_two_values":
-        rec["joints"]["head"] = [0.0, 1.0]
+        rec["joints"]["head_top"] = [0.0, 1.0]
     elif how == "frame_float":
         rec["frame"] = 1.5
     elif how == "no_state":
@@ -180,7 +180,7 @@ def test_trc_round_trip(tmp_path, rng):
     assert lines[0] == "PathFileType\t4\t(X/Y/Z)\tout.trc"
     assert lines[1] == "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames"
     assert lines[2] == "60\t60\t7\t16\tm\t60\t11\t7"
-    assert lines[3].startswith("Frame#\tTime\tpelvis\t\t\tthorax\t\t\t")
+    assert lines[3].startswith("Frame#\tTime\tpelvis\t\t\tlumbar\t\t\t")
     assert lines[4].startswith("\t\tX1\tY1\tZ1\tX2\tY2\tZ2")
     trc = read_trc(out)
     assert trc.markers == JOINTS and trc.units == "m" and trc.data_rate == 60.0
@@ -196,20 +196,20 @@ def test_trc_is_y_up(tmp_path):
     p = write_poses(tmp_path / "poses.jsonl", s)
     export_poses(p, "trc", tmp_path / "o.trc")
     pos = read_trc(tmp_path / "o.trc").positions[0]
-    head, ankle = pos[JOINTS.index("head")], pos[JOINTS.index("l_ankle")]
+    head, ankle = pos[JOINTS.index("head_top")], pos[JOINTS.index("l_ankle")]
     assert head[1] - ankle[1] == pytest.approx(body.model_height() - body.ankle_height, abs=1e-5)  # Y is up
     assert pos[0][2] == pytest.approx(1.0) and pos[0][0] == pytest.approx(2.0)      # world x -> Z, y -> X
 
 
 def test_trc_missing_values_are_empty_cells(tmp_path, rng):
     p, recs = _lines(tmp_path, rng, 2)
-    recs[1]["joints"]["head"] = [None, None, None]
+    recs[1]["joints"]["head_top"] = [None, None, None]
     p.write_text("".join(json.dumps(r) + "\n" for r in recs))
     export_poses(p, "trc", tmp_path / "o.trc")
     last = (tmp_path / "o.trc").read_text().split("\n")[6].split("\t")
-    i = 2 + 3 * JOINTS.index("head")
+    i = 2 + 3 * JOINTS.index("head_top")
     assert last[i:i + 3] == ["", "", ""]
-    assert np.isnan(read_trc(tmp_path / "o.trc").positions[1, JOINTS.index("head")]).all()
+    assert np.isnan(read_trc(tmp_path / "o.trc").positions[1, JOINTS.index("head_top")]).all()
 
 
 def test_fps_from_the_first_record_and_override(tmp_path, rng):
@@ -324,7 +324,7 @@ def test_bvh_rest_pose_is_y_up_facing_z(tmp_path):
     export_poses(p, "bvh", tmp_path / "o.bvh")
     bvh = load_bvh(tmp_path / "o.bvh")
     rest = bvh.rest_positions()
-    assert rest[bvh.index("head")][1] > rest[bvh.index("neck")][1] > rest[bvh.index("thorax")][1] > 0  # +Y up
+    assert rest[bvh.index("head_top")][1] > rest[bvh.index("neck")][1] > rest[bvh.index("lumbar")][1] > 0  # +Y up
     assert rest[bvh.index("l_hip")][0] > 0 > rest[bvh.index("r_hip")][0]                           # left = +X
     assert rest[bvh.index("l_ankle_End")][2] > rest[bvh.index("l_ankle")][2]                        # toes to +Z
 

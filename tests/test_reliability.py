@@ -29,7 +29,8 @@ from trackerd.outputs import protocol
 from trackerd.capture.acquisition import AcquisitionManager
 from trackerd.config import config_from_dict
 from trackerd.capture.ringbuffer import RingBuffer
-from trackerd.daemon.service import Pipeline, run_pipeline
+from trackerd.daemon.pipeline import Pipeline
+from trackerd.daemon.runner import run_pipeline
 from trackerd.capture.sources import OpenCVCameraSource, SyntheticSource
 from trackerd.outputs.timing import read_log, summarize
 
@@ -605,7 +606,7 @@ def test_kernel_launch_failure_drops_the_frame_and_continues(recording, tmp_path
 
     calls = _engine_patch(monkeypatch, flaky)
     cfg = config_from_dict(base_doc(recording, tmp_path), source="<test>")
-    with caplog.at_level("ERROR", logger="trackerd.daemon.service"):
+    with caplog.at_level("ERROR", logger="trackerd.daemon.pipeline"):
         res = run_pipeline(cfg, notify=False)
     st = res.stats
     failed = calls["n"] // 4

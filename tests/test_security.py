@@ -23,7 +23,8 @@ from trackerd.outputs import protocol
 from trackerd.config import config_from_dict, load_config
 from trackerd.errors import ConfigError, InputError
 from trackerd.outputs.publisher import Publisher
-from trackerd.daemon.service import Pipeline, build_rig
+from trackerd.daemon.pipeline import Pipeline
+from trackerd.daemon.rig import build_rig
 
 from tiny import env_for_subprocess, tiny_recording, tiny_tracker
 

@@ -20,7 +20,8 @@ from trackerd.outputs import protocol
 from trackerd.config import config_from_dict
 from trackerd.errors import ConfigError, DeviceError
 from trackerd.formats.recording import Recording
-from trackerd.daemon.service import Pipeline, run_pipeline
+from trackerd.daemon.pipeline import Pipeline
+from trackerd.daemon.runner import run_pipeline
 from trackerd.outputs.timing import read_log
 
 from tiny import env_for_subprocess, pipeline_doc, read_jsonl, tiny_recording, tiny_tracker
@@ -97,7 +98,7 @@ def test_max_speed_lossless_replay_reads_on_demand(recording, tmp_path):
     thread returns, so at most ON_DEMAND_CREDITS frame sets are between reading and estimation, however
     slow the tracker (a queue filling up behind the tracker would be capture-to-publish latency), and
     nothing is lost."""
-    from trackerd.daemon.service import ON_DEMAND_CREDITS
+    from trackerd.daemon.pipeline import ON_DEMAND_CREDITS
     cfg = config_from_dict(base_doc(recording, tmp_path, ring_buffer={"policy": "lossless", "capacity": 8}),
                            source="<test>")
     ahead = []
@@ -242,7 +243,7 @@ def test_missing_cuda_falls_back_to_cpu_and_says_so(recording, tmp_path, caplog)
         pytest.skip("this machine has a CUDA device")
     except DeviceError:
         pass
-    with caplog.at_level("WARNING", logger="trackerd.daemon.service"):
+    with caplog.at_level("WARNING", logger="trackerd.daemon.pipeline"):
         res = run_pipeline(cfg, notify=False)
     assert res.reason == "eos" and res.stats.devices == ["cpu"] and res.stats.tracked == 3
     assert any("GPU MISSING" in r.message and "cuda:0" in r.message and "CPU" in r.message
@@ -380,7 +381,7 @@ def test_two_device_lock_step_takes_the_best_and_recenters(recording):
     """Two trackers (both on the CPU here; cuda:0 + cuda:1 on a rig) search in lock step; the estimate
     is the better of the two, and the other swarm is re-centred on it before the next frame."""
     from trackerd.imaging.processing import ProcessingConfig, ProcessingPool
-    from trackerd.daemon.service import _Evaluator, _preallocate
+    from trackerd.daemon.evaluator import Evaluator, preallocate
     from trackerd.track.tracker import Tracker, TrackerConfig
     from trackerd.records import FrameSet
 
@@ -392,8 +393,8 @@ def test_two_device_lock_step_takes_the_best_and_recenters(recording):
     trackers = [Tracker(cams, body=src.body(), config=TrackerConfig(**{**TINY_TRACKER, "seed": s}), device="cpu")
                 for s in (1, 2)]
     for t in trackers:
-        _preallocate(t)
-    ev = _Evaluator(trackers, ["cpu", "cpu"])
+        preallocate(t)
+    ev = Evaluator(trackers, ["cpu", "cpu"])
     ev.start()
     stop = threading.Event()
     try:

@@ -237,7 +237,7 @@ def test_retarget_axes_and_resampling():
     pos = bvh_joint_positions(b)
     J = JOINT_INDEX
     # Z is up: head above pelvis above ankles; left hip on the subject's left (+y in the pelvis frame)
-    assert np.all(pos.joints[:, J["head"], 2] > pos.joints[:, J["pelvis"], 2])
+    assert np.all(pos.joints[:, J["head_top"], 2] > pos.joints[:, J["pelvis"], 2])
     assert np.all(pos.joints[:, J["pelvis"], 2] > pos.joints[:, J["l_ankle"], 2])
     t, T = resample_positions(pos, 25.0, start=1.0, frames=5)
     np.testing.assert_allclose(t, 1.0 + np.arange(5) / 25)

@@ -54,7 +54,7 @@ def _explain_start(poses_path: Path, period_ms: float) -> None:
 def run(args) -> int:
     from trackerd.config import config_from_dict
     from trackerd.formats.recording import MANIFEST_NAME, Recording
-    from trackerd.daemon.service import run_pipeline
+    from trackerd.daemon.runner import run_pipeline
     from trackerd.sim.synth import synthesize
     from trackerd.commands.replay import print_summary, replay_doc
 

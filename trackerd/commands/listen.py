@@ -22,7 +22,7 @@ from trackerd.outputs.publisher import DEFAULT_ENDPOINT, JsonlWriter
 
 log = logging.getLogger("trackerd.listen")
 
-_SHOW_JOINTS = ("pelvis", "head", "l_wrist", "r_wrist")
+_SHOW_JOINTS = ("pelvis", "head_top", "l_wrist", "r_wrist")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

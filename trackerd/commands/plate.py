@@ -42,7 +42,8 @@ def run(args) -> int:
     from trackerd.config import load_config
     from trackerd.errors import ConfigError
     from trackerd.formats.recording import MANIFEST_NAME, write_manifest
-    from trackerd.daemon.service import build_rig, install_signal_handlers
+    from trackerd.daemon.rig import build_rig
+    from trackerd.daemon.runner import install_signal_handlers
 
     if args.frames < 1:
         raise ConfigError(None, "--frames", "an integer >= 1", args.frames)

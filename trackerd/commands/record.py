@@ -30,7 +30,9 @@ def run(args) -> int:
     from trackerd.config import load_config
     from trackerd.errors import ConfigError
     from trackerd.capture.ringbuffer import RingBuffer
-    from trackerd.daemon.service import InputRecorder, build_rig, install_signal_handlers, sync_mode
+    from trackerd.capture.recorder import InputRecorder
+    from trackerd.daemon.rig import build_rig, sync_mode
+    from trackerd.daemon.runner import install_signal_handlers
 
     cfg = load_config(args.config)
     if args.duration is not None and not args.duration > 0:

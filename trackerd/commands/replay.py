@@ -201,7 +201,7 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     from trackerd.config import config_from_dict, read_config_doc
-    from trackerd.daemon.service import run_pipeline
+    from trackerd.daemon.runner import run_pipeline
 
     base, base_dir, source = {}, Path.cwd(), "<trackerd replay arguments>"
     if args.config:

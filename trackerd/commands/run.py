@@ -21,7 +21,8 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     from trackerd.config import build_processing_config, build_tracker_config, load_config
-    from trackerd.daemon.service import build_rig, resolve_body, run_pipeline
+    from trackerd.daemon.rig import build_rig, resolve_body
+    from trackerd.daemon.runner import run_pipeline
 
     cfg = load_config(args.config)
     if args.check:

@@ -61,7 +61,7 @@ SEGMENTS = ["pelvis", "torso", "head", "l_upper_arm", "l_lower_arm", "r_upper_ar
 NSEG = len(SEGMENTS)
 ALL_CONES = (1 << NSEG) - 1   # a bit mask of cones (bit s: SEGMENTS[s]) that selects all of them
 
-JOINTS = ["pelvis", "thorax", "neck", "head", "l_shoulder", "l_elbow", "l_wrist", "r_shoulder",
+JOINTS = ["pelvis", "lumbar", "neck", "head_top", "l_shoulder", "l_elbow", "l_wrist", "r_shoulder",
           "r_elbow", "r_wrist", "l_hip", "l_knee", "l_ankle", "r_hip", "r_knee", "r_ankle"]
 NJOINT = len(JOINTS)
 JOINT_INDEX = {n: i for i, n in enumerate(JOINTS)}
@@ -79,7 +79,7 @@ class BodyDims:
     name: str = "medium"
     height: float = 1.75
     pelvis_below: float = 0.06      # pelvis cone extends this far below the hip line
-    pelvis_len: float = 0.10        # hip line (root) to the lumbar joint ("thorax")
+    pelvis_len: float = 0.10        # hip line (root) to the lumbar joint
     pelvis_r1: float = 0.15
     pelvis_r2: float = 0.14
     hip_half_width: float = 0.09

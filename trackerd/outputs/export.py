@@ -541,8 +541,8 @@ class BVHJointSpec:
 def bvh_skeleton(body: BodyDims) -> list[BVHJointSpec]:
     """The BVH hierarchy of the 26-DOF model, depth-first (the order of the channels in MOTION).
 
-    pelvis (root) -> thorax -> {neck -> head, l_shoulder -> l_elbow -> l_wrist, r_...},
-    pelvis -> l_hip -> l_knee -> l_ankle, r_... . The shoulders hang off the thorax (not the neck as in
+    pelvis (root) -> lumbar -> {neck -> head_top, l_shoulder -> l_elbow -> l_wrist, r_...},
+    pelvis -> l_hip -> l_knee -> l_ankle, r_... . The shoulders hang off the lumbar joint (not the neck as in
     :data:`trackerd.model.body.JOINT_PARENTS`, which is for drawing): in the model they move with the torso
     and not with the head nod. The leaf joints (head, wrists, ankles) have zero rotations in the model
     and an End Site for the hand, foot and crown, which carries no data (cosmetic lengths).
@@ -552,13 +552,13 @@ def bvh_skeleton(body: BodyDims) -> list[BVHJointSpec]:
     z = lambda v: P @ np.asarray(v, dtype=np.float64)  # noqa: E731 - local shorthand for "to output axes"
     spec = [
         ("pelvis", None, [0, 0, 0], ROOT_ORDER, None),
-        ("thorax", "pelvis", [0, 0, d.pelvis_len], JOINT_ORDER, None),
-        ("neck", "thorax", [0, 0, d.torso_len], JOINT_ORDER, None),
-        ("head", "neck", [0, 0, d.head_len], JOINT_ORDER, [0, 0, 0.25 * d.head_len]),
+        ("lumbar", "pelvis", [0, 0, d.pelvis_len], JOINT_ORDER, None),
+        ("neck", "lumbar", [0, 0, d.torso_len], JOINT_ORDER, None),
+        ("head_top", "neck", [0, 0, d.head_len], JOINT_ORDER, [0, 0, 0.25 * d.head_len]),
     ]
     for side, s in (("l", 1.0), ("r", -1.0)):
         spec += [
-            (f"{side}_shoulder", "thorax", [0, s * d.shoulder_half_width, d.torso_len - d.shoulder_drop],
+            (f"{side}_shoulder", "lumbar", [0, s * d.shoulder_half_width, d.torso_len - d.shoulder_drop],
              JOINT_ORDER, None),
             (f"{side}_elbow", f"{side}_shoulder", [0, 0, -d.upper_arm_len], JOINT_ORDER, None),
             (f"{side}_wrist", f"{side}_elbow", [0, 0, -d.lower_arm_len], JOINT_ORDER, [0, 0, -0.35 * d.lower_arm_len]),
@@ -598,9 +598,9 @@ def local_rotations(state) -> dict[str, np.ndarray]:
     I3 = np.eye(3)
     rots = {
         "pelvis": Rz(g("root_yaw")) @ Ry(g("root_pitch")) @ Rx(g("root_roll")),
-        "thorax": Ry(g("torso_flex")) @ Rx(g("torso_lateral")) @ Rz(g("torso_twist")),
+        "lumbar": Ry(g("torso_flex")) @ Rx(g("torso_lateral")) @ Rz(g("torso_twist")),
         "neck": Ry(g("head_flex")),
-        "head": I3,
+        "head_top": I3,
     }
     for side, s in (("l", 1.0), ("r", -1.0)):
         rots[f"{side}_shoulder"] = shoulder_rotation(*(g(f"{side}_shoulder_{d}") for d in ("flex", "abd", "twist")), s)

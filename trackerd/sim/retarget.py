@@ -8,9 +8,9 @@ Steps (:func:`retarget`):
    rotation.
 2. **Joint correspondence** (:data:`JOINT_MAPS`, chosen automatically by the names present). Our
    ``pelvis`` (the root) is the midpoint of the two BVH hip joints, because in the body model the root
-   lies on the hip line, halfway between ``l_hip`` and ``r_hip``. Our ``thorax`` is the lumbar joint
+   lies on the hip line, halfway between ``l_hip`` and ``r_hip``. Our ``lumbar`` is the lumbar joint
    at the top of the pelvis cone, straight above the root in the pelvis frame; in CMU skeletons the
-   lumbar joint (``Hips``/``lowerback``) sits a few cm *behind* the hip line, so the thorax target is
+   lumbar joint (``Hips``/``lowerback``) sits a few cm *behind* the hip line, so the lumbar target is
    placed at the same height above the hip midpoint along the BVH pelvis's up axis but without that
    backward offset (otherwise the fit would tilt the pelvis back by ~20 degrees). ``head`` is the
    BVH head's End Site (the top of the head); the other joints map one to one.
@@ -60,14 +60,14 @@ CMU_UNIT = 0.056444  # metres per CMU length unit (1/0.45 inch)
 # "mb": MotionBuilder/Mixamo-style naming (LeftArm = the humerus head, LeftShoulder = the clavicle).
 JOINT_MAPS: dict[str, dict[str, str]] = {
     "cmu": {
-        "thorax": "lowerback", "neck": "Neck", "head": "Head_End",
+        "lumbar": "lowerback", "neck": "Neck", "head_top": "Head_End",
         "l_shoulder": "LeftShoulder", "l_elbow": "LeftElbow", "l_wrist": "LeftWrist",
         "r_shoulder": "RightShoulder", "r_elbow": "RightElbow", "r_wrist": "RightWrist",
         "l_hip": "LeftHip", "l_knee": "LeftKnee", "l_ankle": "LeftAnkle",
         "r_hip": "RightHip", "r_knee": "RightKnee", "r_ankle": "RightAnkle",
     },
     "mb": {
-        "thorax": "Spine", "neck": "Neck", "head": "Head_End",
+        "lumbar": "Spine", "neck": "Neck", "head_top": "Head_End",
         "l_shoulder": "LeftArm", "l_elbow": "LeftForeArm", "l_wrist": "LeftHand",
         "r_shoulder": "RightArm", "r_elbow": "RightForeArm", "r_wrist": "RightHand",
         "l_hip": "LeftUpLeg", "l_knee": "LeftLeg", "l_ankle": "LeftFoot",
@@ -79,10 +79,10 @@ _AXES = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 _TWIST = [DOF_INDEX[n] for n in ("l_shoulder_twist", "r_shoulder_twist", "l_hip_twist", "r_hip_twist")]
 _YAW = DOF_INDEX["root_yaw"]
-# Per-joint weights of the position residual: the thorax is a soft constraint (its definition differs
+# Per-joint weights of the position residual: the lumbar joint is a soft constraint (its definition differs
 # most between skeletons), everything else counts fully.
 _WEIGHTS = np.ones(len(JOINTS))
-_WEIGHTS[JOINT_INDEX["thorax"]] = 0.5
+_WEIGHTS[JOINT_INDEX["lumbar"]] = 0.5
 
 
 def bvh_to_model_axes(p: np.ndarray) -> np.ndarray:
@@ -143,11 +143,11 @@ def bvh_joint_positions(bvh: BVH, mapping=None, unit_scale: float = CMU_UNIT) ->
     out[:, JOINT_INDEX["pelvis"]] = hipmid
     # Thorax: as high above the hip midpoint as the BVH lumbar joint, along the pelvis's up axis
     # (the BVH root's +Y), without the lumbar joint's forward/backward offset. The BVH pelvis frame is
-    # that of the thorax joint's parent chain root (the ROOT, index 0).
+    # that of the lumbar joint's parent chain root (the ROOT, index 0).
     up = rot[:, 0, :, 1]
-    lum = out[:, JOINT_INDEX["thorax"]]
+    lum = out[:, JOINT_INDEX["lumbar"]]
     h = np.einsum("fi,fi->f", lum - hipmid, up)
-    out[:, JOINT_INDEX["thorax"]] = hipmid + h[:, None] * up
+    out[:, JOINT_INDEX["lumbar"]] = hipmid + h[:, None] * up
     return BVHPositions(bvh_to_model_axes(out), bvh.fps, bvh.source, jm)
 
 
@@ -197,7 +197,7 @@ def _lengths(j: np.ndarray) -> np.ndarray:
         0.5 * d("l_hip", "r_hip"),
         0.5 * d("l_shoulder", "r_shoulder"),
         np.linalg.norm(shoulder_mid - j[:, J["pelvis"]], axis=-1),
-        d("neck", "head"),
+        d("neck", "head_top"),
     ], axis=-1)
     return np.median(L, axis=0)
 

@@ -1,5 +1,5 @@
 """Offline tracking of a recording folder (``trackerd track``) and accuracy against ground truth
-(``trackerd eval``). The daemon (trackerd.daemon.service) runs the same stages live; this is the plain
+(``trackerd eval``). The daemon (trackerd.daemon.pipeline) runs the same stages live; this is the plain
 frame-by-frame loop: read frames -> observations -> tracker -> poses.jsonl (one line per frame,
 flushed per line, so a killed run leaves only valid lines)."""
 from __future__ import annotations
