@@ -22,12 +22,12 @@ body:
   preset: medium                 # config/bodies/*.yaml
   height: 1.78                   # metres; null = the preset's; "auto" = estimated at initialisation
 
-tracker:                         # PSO settings (trackerd.tracker.TrackerConfig fields)
+tracker:                         # the PSO (docs/configuration.md, "tracker")
   particles: 300
   iterations: 10
   seed: 0
-  init_slice: 2                  # the automatic start spread over frames, 2 of its 39 searches each
-                                 # (the whole start: 84 ms in one frame, H200; docs/benchmarks.md)
+  advanced:                      # the search's finer settings; the defaults are the measured ones
+    init_slice: 2                # the automatic start spread over frames, 2 of its searches per frame
 
 devices:
   use: [cuda:0]                  # one evaluation thread per device

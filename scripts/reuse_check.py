@@ -2,8 +2,7 @@
 """Several trackers, one after another, in one process, on one device: each must track as a fresh
 process would. The accuracy sweep (scripts/accuracy_sweep.py) and any host that rebuilds its tracker
 (a reconfigured daemon) depend on it. Per run: the same seed gives the same poses as that seed's
-first run (to --tol), and the swarm's random states are distinct per particle; with and without
-graphs.
+first run (to --tol), and the swarm's random states are distinct per particle.
 
     python scripts/reuse_check.py REC [--device cuda:0] [--frames 40]
 
@@ -38,31 +37,27 @@ def main(argv=None) -> int:
     proc = ProcessingConfig.from_dict({"tracking_size": default_tracking_size(rec)}, source="reuse_check")
     seq = [(i, o) for i, _, o, _ in recording_observations(rec, proc, 0, args.frames)]
     cams = tracking_cameras(rec, proc.tracking_size)
-    first: dict[tuple[int, bool], np.ndarray] = {}
+    first: dict[int, np.ndarray] = {}
     rows, bad = [], 0
-    for use_graph in (True, False):
-        for seed in (1, 2, 1, 1, 2):
-            cfg = TrackerConfig.from_dict({"seed": seed, "fps": float(rec.fps), "use_graph": use_graph},
-                                          source="reuse_check")
-            tracker = Tracker(cams, "auto", cfg, device=args.device)
-            ests = track_observations(tracker, seq)
-            # the swarm's random states: one per particle, all distinct (seeded alike, they stay alike)
-            wp.synchronize_device(tracker.engine.device)
-            rng_distinct = len(np.unique(tracker.engine.rng.numpy()))
-            del tracker
-            gc.collect()
-            states = np.stack([e.state for e in ests])
-            acc = accuracy_of(rec, [e.frame for e in ests], [e.joints for e in ests], "reuse_check")
-            ref = first.setdefault((seed, use_graph), states)
-            diff = float(np.abs(states - ref).max())
-            ok = diff <= args.tol and rng_distinct == cfg.particles
-            bad += not ok
-            row = {"graph": use_graph, "seed": seed, "mean_mm": round(acc.mean_mm, 1), "max_state_diff": diff,
-                   "rng_distinct": rng_distinct, "ok": ok}
-            rows.append(row)
-            print(json.dumps(row), flush=True)
-    print(f"graph vs direct launches, seed 1: max state difference "
-          f"{float(np.abs(first[1, True] - first[1, False]).max()):.3g}")
+    for seed in (1, 2, 1, 1, 2):
+        cfg = TrackerConfig.from_dict({"seed": seed, "fps": float(rec.fps)}, source="reuse_check")
+        tracker = Tracker(cams, "auto", cfg, device=args.device)
+        ests = track_observations(tracker, seq)
+        # the swarm's random states: one per particle, all distinct (seeded alike, they stay alike)
+        wp.synchronize_device(tracker.engine.device)
+        rng_distinct = len(np.unique(tracker.engine.rng.numpy()))
+        del tracker
+        gc.collect()
+        states = np.stack([e.state for e in ests])
+        acc = accuracy_of(rec, [e.frame for e in ests], [e.joints for e in ests], "reuse_check")
+        ref = first.setdefault(seed, states)
+        diff = float(np.abs(states - ref).max())
+        ok = diff <= args.tol and rng_distinct == cfg.particles
+        bad += not ok
+        row = {"seed": seed, "mean_mm": round(acc.mean_mm, 1), "max_state_diff": diff,
+               "rng_distinct": rng_distinct, "ok": ok}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(rows, fh, indent=1)

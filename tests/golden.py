@@ -16,10 +16,10 @@ BVH = HERE.parent / "trackerd" / "data" / "cmu_131_01.bvh"
 FRAMES = 8
 # the shipped defaults but a smaller swarm, and the paper's flat schedule beside them
 RUNS = {
-    "defaults": {"particles": 48, "iterations": 4, "init_particles": 48, "init_iterations": 3,
-                 "init_rounds": 1, "init_headings": 2, "seed": 3},
-    "flat": {"particles": 48, "iterations": 4, "init_particles": 48, "init_iterations": 3,
-             "init_rounds": 1, "init_headings": 2, "seed": 5, "schedule": "flat"},
+    "defaults": {"particles": 48, "iterations": 4, "seed": 3,
+                 "advanced": {"init_particles": 48, "init_iterations": 3, "init_rounds": 1, "init_headings": 2}},
+    "flat": {"particles": 48, "iterations": 4, "seed": 5, "schedule": "flat",
+             "advanced": {"init_particles": 48, "init_iterations": 3, "init_rounds": 1, "init_headings": 2}},
 }
 
 
@@ -32,7 +32,7 @@ def recording(folder: Path) -> Path:
 
 def track(rec: Path, out: Path, tracker: dict) -> list[list[float]]:
     from trackerd.track.offline import track_recording
-    from trackerd.track.tracker import TrackerConfig
+    from trackerd.track.config import TrackerConfig
 
     track_recording(rec, out, TrackerConfig.from_dict(tracker), device="cpu")
     return [json.loads(line)["state"] for line in out.read_text().splitlines()]

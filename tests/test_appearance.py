@@ -7,14 +7,15 @@ import pytest
 from trackerd.track import appearance as appear
 from trackerd.model.body import NSEG, SEGMENTS
 from trackerd.errors import ConfigError
-from trackerd.track.reference import chromaticity
+from trackerd.track.geometry import chromaticity
 from trackerd.track.offline import recording_observations, tracking_cameras
 from trackerd.imaging.processing import ProcessingConfig
 from trackerd.formats.recording import Recording
 from trackerd.sim.synth import Palette
-from trackerd.track.tracker import Tracker, TrackerConfig
+from trackerd.track.config import TrackerConfig
+from trackerd.track.tracker import Tracker
 
-from tiny import tiny_recording, tiny_tracker
+from tiny import tiny_recording, tiny_tracker, tracker_config
 
 
 @pytest.fixture(scope="module")
@@ -103,33 +104,16 @@ def test_vectorised_cone_samples_match_the_point_by_point_reference(scene):
     assert total > 500
 
 
-def test_colours_learned_after_a_delay(scene):
-    """appearance_delay: no colours with the start's pose; learned from the track's pose that many
-    frames later (and, without updates, kept from then on)."""
-    rec, cams, obs = scene
-    trk = Tracker(cams, rec.body_dims, TrackerConfig(**{**tiny_tracker(3), "appearance": 0.5,
-                                                        "appearance_update": 0.0, "appearance_delay": 2}))
-    trk.step(obs[0], 0)
-    assert trk.initialized and trk.appearance is None
-    trk.step(obs[1], 1)
-    assert trk.appearance is None
-    est = trk.step(obs[2], 2)
-    seen = appear.learn(est.state, trk.body, cams, [o.image for o in obs[2]], [o.silhouette for o in obs[2]],
-                        along=trk.config.appearance_samples)
-    assert trk.appearance is not None and np.array_equal(trk.appearance.enabled, seen.enabled)
-    np.testing.assert_allclose(trk.appearance.colours, seen.colours, atol=1e-7)
-
-
 def test_tracker_learns_the_colours_at_the_start_and_forgets_them_on_reset(scene):
     rec, cams, obs = scene
-    cfg = TrackerConfig(**{**tiny_tracker(3), "appearance": 1.0})
+    cfg = tracker_config(tiny_tracker(3), appearance=1.0)
     trk = Tracker(cams, rec.body_dims, cfg)
     assert trk.appearance is None
     est = trk.step(obs[0], 0)
     assert trk.initialized and trk.appearance is not None and trk.appearance.enabled.sum() >= 6
     e1 = trk.step(obs[1], 1)
     # the fitness now holds the appearance term: a track on the same frames without it scores lower
-    plain = Tracker(cams, rec.body_dims, TrackerConfig(**tiny_tracker(3)))
+    plain = Tracker(cams, rec.body_dims, tracker_config(tiny_tracker(3)))
     plain.step(obs[0], 0)
     plain.engine.set_observations(*plain._obs_arrays(obs[1]))
     f_plain = plain.engine.evaluate_states(e1.state[None])[0][0]
@@ -141,32 +125,22 @@ def test_tracker_learns_the_colours_at_the_start_and_forgets_them_on_reset(scene
 
 
 @pytest.mark.parametrize("key,value,expected", [
-    ("appearance", -1.0, "a finite number >= 0"),
+    ("appearance", -1.0, "a number >= 0"),
     ("appearance_samples", 0, "an integer >= 1"),
-    ("appearance_tau", 0.0, "a number in (0, 1]"),
-    ("appearance_update", 1.5, "a rate in [0, 1]"),
-    ("appearance_cones", ["l_forearm"], "a list of cones among"),
+    ("appearance_tau", 0.0, "a number in (0.0, 1.0]"),
+    ("appearance_update", 1.5, "a number in [0.0, 1.0]"),
 ])
 def test_appearance_config_errors_name_the_key(key, value, expected):
     with pytest.raises(ConfigError) as e:
-        TrackerConfig.from_dict({key: value}, source="trackerd.yaml")
-    assert f"tracker.{key}" in str(e.value) and expected in str(e.value)
-
-
-def test_only_the_stages_that_search_an_arm_sample_colours():
-    from trackerd.model.body import ALL_CONES
-    from trackerd.track.tracker import schedule_stages, stage_cones
-    assert stage_cones(schedule_stages("hierarchical", 10)) == [0, ALL_CONES]
-    assert stage_cones(schedule_stages("flat", 10)) is None
-    custom = schedule_stages([[3, ["legs"]], [3, ["r_arm", "position"]], [4, ["spine"]]], 10)
-    assert stage_cones(custom) == [0, ALL_CONES, 0]
+        TrackerConfig.from_dict({"advanced": {key: value}}, source="trackerd.yaml")
+    assert f"tracker.advanced.{key}" in str(e.value) and expected in str(e.value)
 
 
 def test_two_passes_keep_the_forward_colours(scene, tmp_path, monkeypatch):
     from trackerd.track.offline import backward_pass, track_observations, track_recording
     rec, cams, obs = scene
     # colours learned once per track: the backward pass scores the forward track's very colours
-    cfg = TrackerConfig(**{**tiny_tracker(2), "appearance": 0.5, "appearance_update": 0.0, "fps": 25.0})
+    cfg = tracker_config(tiny_tracker(2), appearance=0.5, appearance_update=0.0, fps=25.0)
     seq = list(enumerate(obs))
     fwd_tracker = Tracker(cams, rec.body_dims, cfg)
     fwd = track_observations(fwd_tracker, seq)
@@ -175,7 +149,7 @@ def test_two_passes_keep_the_forward_colours(scene, tmp_path, monkeypatch):
     assert back_tracker.appearance is fwd_tracker.appearance and back[-1].tracking_state == "tracking"
     # followed (the default): the backward pass goes on from the forward's colours (its first
     # update moves them), it does not learn a fresh model from its own first frame
-    cfg = TrackerConfig(**{**tiny_tracker(2), "appearance": 0.5, "appearance_update": 0.5, "fps": 25.0})
+    cfg = tracker_config(tiny_tracker(2), appearance=0.5, appearance_update=0.5, fps=25.0)
     fwd_tracker = Tracker(cams, rec.body_dims, cfg)
     fwd = track_observations(fwd_tracker, seq)
     start = fwd_tracker.appearance
@@ -186,7 +160,7 @@ def test_two_passes_keep_the_forward_colours(scene, tmp_path, monkeypatch):
     back, _ = backward_pass(back_tracker, fwd, seq[::-1], body=fwd_tracker.body, appearance=start)
     assert len(followed) == len(seq) and followed[0] is start and back_tracker.appearance is not start
     # the same through trackerd track --passes 2 (the colour images kept for the backward pass)
-    cfg = TrackerConfig(**{**tiny_tracker(2), "appearance": 0.5, "fps": 25.0})
+    cfg = tracker_config(tiny_tracker(2), appearance=0.5, fps=25.0)
     out = tmp_path / "poses.jsonl"
     got = track_recording(rec, out, cfg, ProcessingConfig(tracking_size=(240, 135)), body="recording",
                           progress=False, passes=2)
@@ -207,13 +181,13 @@ def test_input_errors_survive_a_worker_process():
 
 def test_colours_follow_the_frames_at_the_update_rate(scene):
     rec, cams, obs = scene
-    trk = Tracker(cams, rec.body_dims, TrackerConfig(**{**tiny_tracker(3), "appearance": 0.5,
-                                                        "appearance_update": 0.5}))
+    trk = Tracker(cams, rec.body_dims, tracker_config(tiny_tracker(3), appearance=0.5,
+                                                        appearance_update=0.5))
     trk.step(obs[0], 0)
     first = trk.appearance
     est = trk.step(obs[1], 1)
     seen = appear.learn(est.state, trk.body, cams, [o.image for o in obs[1]], [o.silhouette for o in obs[1]],
-                        along=trk.config.appearance_samples)
+                        along=trk.config.advanced.appearance_samples)
     both = first.enabled & seen.enabled
     assert both.sum() >= 6 and trk.appearance is not first
     np.testing.assert_allclose(trk.appearance.colours[both], 0.5 * (first.colours[both] + seen.colours[both]),

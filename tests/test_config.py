@@ -117,14 +117,14 @@ def test_recording_supplies_sources(tmp_path):
 
 
 @pytest.mark.parametrize("text,key,expected", [
-    (MINIMAL + "publsher: {}\n", "publsher", "known key"),
-    (MINIMAL + "ring_buffer: {capacity: 4, polcy: live}\n", "ring_buffer.polcy", "known key"),
+    (MINIMAL + "publsher: {}\n", "publsher", "a key of"),
+    (MINIMAL + "ring_buffer: {capacity: 4, polcy: live}\n", "ring_buffer.polcy", "a key of"),
     (MINIMAL + "ring_buffer: {capacity: four}\n", "ring_buffer.capacity", "integer"),
     (MINIMAL + "ring_buffer: {capacity: 0}\n", "ring_buffer.capacity", "integer"),
     (MINIMAL + "ring_buffer: {policy: newest}\n", "ring_buffer.policy", "live, lossless"),
-    (MINIMAL + "sources: {mode: fuzzy}\n", "sources", "known key"),   # duplicate section: YAML keeps the last
+    (MINIMAL + "sources: {mode: fuzzy}\n", "sources", "a key of"),   # duplicate section: YAML keeps the last
     (MINIMAL.replace("calibration: calib.toml", "calibration: {path: c.toml, units: mm}"),
-     "calibration.units", "known key"),
+     "calibration.units", "a key of"),
     (MINIMAL + "devices: {use: [gpu0]}\n", "devices.use[0]", "cuda"),
     (MINIMAL + "devices: {fallback_to_cpu: yes please}\n", "devices.fallback_to_cpu", "true or false"),
     (MINIMAL + "publisher: {endpoint: 'tcp://0.0.0.0:5555'}\n", "publisher.endpoint", "loopback"),
@@ -136,14 +136,14 @@ def test_recording_supplies_sources(tmp_path):
     (MINIMAL + "rerun: {mode: serve, bind: 0.0.0.0}\n", "rerun.bind", "loopback"),
     (MINIMAL + "body: {height: 7}\n", "body.height", "number"),
     (MINIMAL + "processing: {threshold: 300}\n", "processing.threshold", "[0, 255]"),
-    (MINIMAL + "processing: {thresold: 30}\n", "processing.thresold", "known key"),
+    (MINIMAL + "processing: {thresold: 30}\n", "processing.thresold", "a key of"),
     (MINIMAL + "processing: {tracking_size: [120]}\n", "processing.tracking_size", "width, height"),
     (MINIMAL + "record_input: {path: r, fourcc: H264X}\n", "record_input.fourcc", "four-character"),
     (MINIMAL + "tracker: {particles: 0}\n", "tracker.particles", ">= 1"),
     (MINIMAL + "tracker: {particles: 10.5}\n", "tracker.particles", "integer"),
-    (MINIMAL + "tracker: {partcles: 10}\n", "tracker.partcles", "known key"),
-    (MINIMAL + "tracker: {speed: {arms: fast}}\n", "tracker.speed.arms", "number"),
-    (MINIMAL + "tracker: {speed: {wings: 1.0}}\n", "tracker.speed.wings", "known key"),
+    (MINIMAL + "tracker: {partcles: 10}\n", "tracker.partcles", "a key of"),
+    (MINIMAL + "tracker: {advanced: {speed: {arms: fast}}}\n", "tracker.advanced.speed.arms", "number"),
+    (MINIMAL + "tracker: {advanced: {speed: {wings: 1.0}}}\n", "tracker.advanced.speed.wings", "a key of"),
 ])
 def test_bad_values_name_the_key(tmp_path, text, key, expected):
     if key == "sources":
@@ -161,7 +161,7 @@ def test_bad_values_name_the_key(tmp_path, text, key, expected):
     ("- {name: a, device: -1}", "sources.cameras[0].device", "V4L2"),
     ("- {name: a, url: not-a-url}", "sources.cameras[0].url", "URL"),
     ("- {name: a, video: a.mp4, width: 0}", "sources.cameras[0].width", "integer"),
-    ("- {name: a, video: a.mp4, colour: red}", "sources.cameras[0].colour", "known key"),
+    ("- {name: a, video: a.mp4, colour: red}", "sources.cameras[0].colour", "a key of"),
     ("- [a, b]", "sources.cameras[0]", "mapping"),
 ])
 def test_bad_cameras(tmp_path, cams, key, expected):
@@ -228,15 +228,15 @@ def test_processing_workers_auto(tmp_path):
 
 def test_every_tracker_field_is_documented():
     """docs/configuration.md's tracker table names every TrackerConfig field (and no removed one)."""
-    import dataclasses
     import re
-    from trackerd.track.tracker import TrackerConfig
+    from trackerd import schema
+    from trackerd.track.config import AdvancedConfig, TrackerConfig
     text = (ROOT / "docs" / "configuration.md").read_text()
     section = text.split("## tracker", 1)[1].split("\n## ", 1)[0]
     documented = set()
     for line in section.splitlines():
         if line.startswith("| `"):
-            documented |= set(re.findall(r"`([a-z_0-9]+)`", line.split("|")[1]))
-    fields = {f.name for f in dataclasses.fields(TrackerConfig)}
+            documented |= set(re.findall(r"`([a-z_0-9.]+)`", line.split("|")[1]))
+    fields = set(schema.known_keys(TrackerConfig)) | {f"advanced.{k}" for k in schema.known_keys(AdvancedConfig)}
     assert fields - documented == set(), "undocumented tracker keys"
     assert documented - fields == set(), "documented keys that TrackerConfig does not have"

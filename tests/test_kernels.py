@@ -6,15 +6,17 @@ import numpy as np
 import pytest
 import warp as wp
 
+from trackerd.track import geometry
 from trackerd.track import reference as ref
 from trackerd.model.body import (DOF_INDEX, DOF_LOWER, DOF_UPPER, NDOF, BodyDims, forward_kinematics, neutral_pose)
 from trackerd.model.camera import Camera
 from trackerd.track.kernels import fitness as kfit
 from trackerd.track.kernels import project as kproj
 from trackerd.track.kernels import swarm as kswarm
-from trackerd.track.engine import PSOParams, SwarmEngine, cut_vector
+from trackerd.track.config import INNER_CONES, paper_config
+from trackerd.track.engine import Sampling, SwarmEngine
 
-ONE_GROUP = cut_vector(())   # a stage that is not cooperative
+ONE_GROUP = int(kswarm.NOCUT)   # a swarm of one particle group
 
 DEV = "cpu"
 
@@ -42,10 +44,10 @@ def random_rig(rng, n=3, w=96, h=64):
 
 def observations_for(rng, cams, body, state, blobs=True, dmax=15.0):
     """Silhouettes = the model of ``state`` plus random blobs; distance map of the silhouette edges."""
-    quads, ok = ref.project_trapezoids(state, body, cams)
+    quads, ok = geometry.project_trapezoids(state, body, cams)
     sils, dists = [], []
     for c, cam in enumerate(cams):
-        sil = ref.model_mask(quads[0, c], ok[0, c], cam.width, cam.height)[0].astype(np.uint8)
+        sil = geometry.model_mask(quads[0, c], ok[0, c], cam.width, cam.height)[0].astype(np.uint8)
         if blobs:
             for _ in range(3):
                 cv2.circle(sil, (int(rng.integers(0, cam.width)), int(rng.integers(0, cam.height))),
@@ -78,17 +80,17 @@ def test_projection_kernel_matches_reference():
     body = BodyDims()
     cams = random_rig(rng, 4)
     states = random_states(rng, 32, body)
-    eng = SwarmEngine(cams, body, 32, 1, device=DEV, use_graph=False)
+    eng = SwarmEngine(cams, body, paper_config(32, 1), device=DEV, use_graph=False)
     eng.set_observations(*observations_for(rng, cams, body, states[0]))
     eng.evaluate_states(states)
     q, ok = eng.projected()
-    qr, okr = ref.project_trapezoids(states, body, cams)
+    qr, okr = geometry.project_trapezoids(states, body, cams)
     assert np.array_equal(ok, okr)
     assert np.abs(q[ok] - qr[ok]).max() < 2e-3   # pixels, float32 vs float64
 
 
-@pytest.mark.parametrize("w1,w2,cov", [(1.0, 1.0, 0.5), (0.7, 0.3, 0.5), (2.0, 0.5, 0.8), (1.0, 1.0, 0.2)])
-def test_fitness_kernel_matches_reference_exact_counts(w1, w2, cov):
+@pytest.mark.parametrize("w1,w2", [(1.0, 1.0), (0.7, 0.3), (2.0, 0.5)])
+def test_fitness_kernel_matches_reference_exact_counts(w1, w2):
     rng = np.random.default_rng(int(w1 * 10 + w2 * 100))
     body = BodyDims()
     cams = random_rig(rng, 3)
@@ -96,8 +98,7 @@ def test_fitness_kernel_matches_reference_exact_counts(w1, w2, cov):
     sils, dists = observations_for(rng, cams, body, truth)
     states = np.concatenate([truth[None], truth + rng.normal(0, 0.05, (11, NDOF)), random_states(rng, 12, body)])
     states = np.clip(states, DOF_LOWER, DOF_UPPER)
-    eng = SwarmEngine(cams, body, len(states), 1, params=PSOParams(w1=w1, w2=w2, coverage=cov), device=DEV,
-                       use_graph=False)
+    eng = SwarmEngine(cams, body, paper_config(len(states), 1, w1=w1, w2=w2), device=DEV, use_graph=False)
     valid = np.array([1, 1, 1])
     eng.set_observations(sils, dists, valid)
     F, cf, counts, iou = eng.evaluate_states(states)
@@ -109,40 +110,25 @@ def test_fitness_kernel_matches_reference_exact_counts(w1, w2, cov):
             m, o, e, ds = ref.rasterize_counts(quads[p, c], ok[p, c], sils[c], dists[c])
             assert tuple(counts[p, c]) == (m, o, e), (p, c)
             area = int(sils[c].sum())
-            assert cf[p, c] == pytest.approx(ref.camera_fitness(m, o, e, ds, area, w1, w2, cov), abs=1e-5)
-    # outline sampled along rows only (the edge term without the column pass)
-    rows = SwarmEngine(cams, body, len(states), 1, params=PSOParams(w1=w1, w2=w2, coverage=cov, outline="rows"),
-                       device=DEV,
-                       use_graph=False)
-    rows.set_observations(sils, dists, valid)
-    _, cf3, counts3, _ = rows.evaluate_states(states)
-    for p in range(0, n, 5):
-        for c in range(3):
-            m, o, e, ds = ref.rasterize_counts(quads[p, c], ok[p, c], sils[c], dists[c], columns=False)
-            assert tuple(counts3[p, c]) == (m, o, e)
-            assert cf3[p, c] == pytest.approx(ref.camera_fitness(m, o, e, ds, int(sils[c].sum()), w1, w2, cov),
-                                                   abs=1e-5)
+            assert cf[p, c] == pytest.approx(ref.camera_fitness(m, o, e, ds, area, w1, w2), abs=1e-5)
     # and the end-to-end reference (float64 projection) agrees on fitness
-    Fr, cfr, countsr, iour = ref.fitness(states, body, cams, sils, dists, w1, w2, coverage=cov)
+    Fr, cfr, countsr, iour = ref.fitness(states, body, cams, sils, dists, w1, w2)
     assert np.abs(F - Fr).max() < 1e-3
     assert np.abs(F - cf.mean(axis=1)).max() < 1e-6
     assert np.abs(iou - iour).max() < 1e-2
     assert F[0] < np.median(F)   # the true pose explains the silhouettes best
 
 
-ARMS = sum(1 << i for i in (3, 4, 5, 6))
-
-
-@pytest.mark.parametrize("samples,mask", [(5, ref.ALL_CONES), (8, ARMS)])
-def test_inner_edges_kernel_matches_reference_exact_counts(samples, mask):
+@pytest.mark.parametrize("samples", [5, 8])
+def test_inner_edges_kernel_matches_reference_exact_counts(samples):
+    mask = INNER_CONES
     rng = np.random.default_rng(40 + samples)
     body = BodyDims()
     cams = random_rig(rng, 3)
     truth = random_states(rng, 1, body)[0]
     sils, dists = observations_for(rng, cams, body, truth)
     states = np.concatenate([truth[None], random_states(rng, 31, body, spread=1.0)])
-    eng = SwarmEngine(cams, body, len(states), 1, params=PSOParams(inner_edges=samples, inner_cones=mask),
-                      device=DEV, use_graph=False)
+    eng = SwarmEngine(cams, body, paper_config(len(states), 1, inner_edges=samples), device=DEV, use_graph=False)
     eng.set_observations(sils, dists, np.ones(3))
     F, cf, counts, _ = eng.evaluate_states(states)
     quads, ok, depth = eng.projected(depth=True)
@@ -155,7 +141,7 @@ def test_inner_edges_kernel_matches_reference_exact_counts(samples, mask):
             assert cf[p, c] == pytest.approx(ref.camera_fitness(m, o, e, ds, int(sils[c].sum()), 1.0, 1.0),
                                              abs=1e-5)
             inner_total += ref.inner_edge_samples(quads[p, c], ok[p, c], depth[p, c], dists[c], samples, mask)[0]
-    assert inner_total > 50          # the random poses do put cones in front of others
+    assert inner_total > 20          # the random poses do put arms in front of other cones
     # the depths are the cameras' z of the cone axis ends
     fk = forward_kinematics(states, body)
     for c, cam in enumerate(cams):
@@ -182,8 +168,8 @@ def _forearm_scene():
     cam = Camera.looking_at("front", [3.5, 0.3, 1.2], [0.0, 0.0, 1.0], 160, 120, 50.0)
     truth = _arm_across_torso(body, 1.6)
     wrong = _arm_across_torso(body, 2.1)
-    quads, ok, depth = ref.project_trapezoids(np.stack([truth, wrong]), body, [cam], return_depth=True)
-    sil = ref.model_mask(quads[0, 0], ok[0, 0], cam.width, cam.height)[0].astype(np.uint8)
+    quads, ok, depth = geometry.project_trapezoids(np.stack([truth, wrong]), body, [cam], return_depth=True)
+    sil = geometry.model_mask(quads[0, 0], ok[0, 0], cam.width, cam.height)[0].astype(np.uint8)
     return body, cam, truth, wrong, quads, ok, depth, sil
 
 
@@ -192,19 +178,19 @@ def test_inner_edges_see_a_forearm_in_front_of_the_torso():
     Observation: the silhouette of the true pose and a distance map of every cone's own outline (what
     Canny finds on clothes of different colours)."""
     body, cam, truth, wrong, quads, ok, depth, sil = _forearm_scene()
-    sil_w = ref.model_mask(quads[1, 0], ok[1, 0], cam.width, cam.height)[0].astype(np.uint8)
+    sil_w = geometry.model_mask(quads[1, 0], ok[1, 0], cam.width, cam.height)[0].astype(np.uint8)
     assert int((sil != sil_w).sum()) <= 3         # the two poses have (almost) the same silhouette
     edges = np.zeros_like(sil)
     for s in range(11):
         one = np.zeros(11, bool)
         one[s] = True
-        m = ref.model_mask(quads[0, 0], one, cam.width, cam.height)[0].astype(np.uint8)
+        m = geometry.model_mask(quads[0, 0], one, cam.width, cam.height)[0].astype(np.uint8)
         edges |= m - cv2.erode(m, np.ones((3, 3), np.uint8))
     d = cv2.distanceTransform((1 - edges).astype(np.uint8), cv2.DIST_L2, 3)
     dist = np.clip(d / 15.0, 0, 1).astype(np.float32)
     fit = {}
     for inner in (0, 8):
-        eng = SwarmEngine([cam], body, 2, 1, params=PSOParams(inner_edges=inner), device=DEV, use_graph=False)
+        eng = SwarmEngine([cam], body, paper_config(2, 1, inner_edges=inner), device=DEV, use_graph=False)
         eng.set_observations(sil[None], dist[None], [1])
         fit[inner] = eng.evaluate_states(np.stack([truth, wrong]))[0]
     n_true = ref.inner_edge_samples(quads[0, 0], ok[0, 0], depth[0, 0], dist, 8)[0]
@@ -221,33 +207,32 @@ def _painted(quads, ok, depth, cam, colours, background=(90, 110, 100)):
     for s in np.argsort(-depth.mean(axis=1)):          # far to near
         one = np.zeros(len(ok), bool)
         one[s] = ok[s]
-        img[ref.model_mask(quads, one, cam.width, cam.height)[0]] = colours[s]
+        img[geometry.model_mask(quads, one, cam.width, cam.height)[0]] = colours[s]
     return img
 
 
-@pytest.mark.parametrize("along,tau,w3,sampled", [(3, 0.08, 1.0, ref.ALL_CONES), (4, 0.2, 2.0, ARMS)])
-def test_appearance_kernel_matches_reference(along, tau, w3, sampled):
+@pytest.mark.parametrize("along,tau,w3", [(3, 0.08, 1.0), (4, 0.2, 2.0)])
+def test_appearance_kernel_matches_reference(along, tau, w3):
     rng = np.random.default_rng(60 + along)
     body = BodyDims()
     cams = random_rig(rng, 3)
     truth = random_states(rng, 1, body)[0]
     sils, dists = observations_for(rng, cams, body, truth)
     colours = rng.integers(20, 250, (11, 3))
-    quads_t, ok_t, depth_t = ref.project_trapezoids(truth[None], body, cams, return_depth=True)
+    quads_t, ok_t, depth_t = geometry.project_trapezoids(truth[None], body, cams, return_depth=True)
     images = np.stack([_painted(quads_t[0, c], ok_t[0, c], depth_t[0, c], cam, colours)
                        for c, cam in enumerate(cams)])
     images = np.clip(images + rng.normal(0, 6, images.shape), 0, 255).astype(np.uint8)
-    models = ref.chromaticity(colours)
+    models = geometry.chromaticity(colours)
     enabled = np.ones(11, bool)
     enabled[[0, 7]] = False                               # cones without a model are not sampled
     mask = sum(1 << s for s in range(11) if enabled[s])
     states = np.concatenate([truth[None], random_states(rng, 23, body, spread=1.0)])
-    base = SwarmEngine(cams, body, len(states), 1, device=DEV, use_graph=False)
+    base = SwarmEngine(cams, body, paper_config(len(states), 1), device=DEV, use_graph=False)
     base.set_observations(sils, dists, np.ones(3))
     cf0 = base.evaluate_states(states)[1]
-    eng = SwarmEngine(cams, body, len(states), 1, device=DEV, use_graph=False,
-                      params=PSOParams(appearance=w3, appearance_samples=along, appearance_tau=tau,
-                                       appearance_cones=sampled))
+    eng = SwarmEngine(cams, body, paper_config(len(states), 1, appearance=w3, appearance_samples=along,
+                                               appearance_tau=tau), device=DEV, use_graph=False)
     eng.set_appearance(models, enabled)
     eng.set_observations(sils, dists, np.ones(3), images)
     F, cf, counts, _ = eng.evaluate_states(states)
@@ -256,17 +241,16 @@ def test_appearance_kernel_matches_reference(along, tau, w3, sampled):
     for p in range(len(states)):
         for c in range(3):
             # the sampled cones with a colour
-            f3 = ref.appearance_score(quads[p, c], ok[p, c], depth[p, c], ref.chromaticity(images[c]), models,
-                                      along, tau, cone_mask=mask & sampled)
+            f3 = ref.appearance_score(quads[p, c], ok[p, c], depth[p, c], geometry.chromaticity(images[c]), models,
+                                      along, tau, cone_mask=mask)
             f3s.append(f3)
             assert cf[p, c] == pytest.approx(1.0 - (1.0 - cf0[p, c]) * f3 ** w3, abs=2e-5), (p, c)
     f3s = np.array(f3s).reshape(len(states), 3)
     assert f3s[0].mean() > f3s[1:].mean() + 0.1           # the painted truth matches its colours best
     assert len(np.unique(np.round(f3s, 4))) > 40          # real, varied scores (not a constant)
-    # a stage that samples no cone leaves the fitness alone
-    off = SwarmEngine(cams, body, len(states), 1, device=DEV, use_graph=False,
-                      params=PSOParams(appearance=w3, appearance_cones=0))
-    off.set_appearance(models, enabled)
+    # no cone with a colour: the fitness is the paper's
+    off = SwarmEngine(cams, body, paper_config(len(states), 1, appearance=w3), device=DEV, use_graph=False)
+    off.set_appearance(models, np.zeros(11, bool))
     off.set_observations(sils, dists, np.ones(3), images)
     assert np.allclose(off.evaluate_states(states)[1], cf0, atol=1e-6)
 
@@ -280,12 +264,12 @@ def test_appearance_sees_a_forearm_the_silhouette_cannot():
     shirt, skin, trousers = (40, 40, 190), (140, 170, 225), (60, 50, 40)
     colours = np.array([trousers, shirt, skin, shirt, skin, shirt, skin] + [trousers] * 4)
     img = _painted(quads[0, 0], ok[0, 0], depth[0, 0], cam, colours)
-    eng = SwarmEngine([cam], body, 2, 1, params=PSOParams(appearance=1.0), device=DEV, use_graph=False)
+    eng = SwarmEngine([cam], body, paper_config(2, 1, appearance=1.0), device=DEV, use_graph=False)
     eng.set_observations(sil[None], dist[None].astype(np.float32), [1], img[None])
     plain = eng.evaluate_states(np.stack([truth, wrong]))[0]
-    eng.set_appearance(ref.chromaticity(colours), np.ones(11, bool))
+    eng.set_appearance(geometry.chromaticity(colours), np.ones(11, bool))
     fit = eng.evaluate_states(np.stack([truth, wrong]))[0]
-    base = SwarmEngine([cam], body, 2, 1, device=DEV, use_graph=False)
+    base = SwarmEngine([cam], body, paper_config(2, 1), device=DEV, use_graph=False)
     base.set_observations(sil[None], dist[None].astype(np.float32), [1])
     f0 = base.evaluate_states(np.stack([truth, wrong]))[0]
     assert np.allclose(plain, f0, atol=1e-6)              # no models yet: the paper's fitness
@@ -298,7 +282,7 @@ def test_fitness_counts_pixels_once_and_uses_only_valid_cameras():
     cams = random_rig(rng, 2)
     state = neutral_pose(body)
     sils, dists = observations_for(rng, cams, body, state, blobs=False)
-    eng = SwarmEngine(cams, body, 1, 1, device=DEV, use_graph=False)
+    eng = SwarmEngine(cams, body, paper_config(1, 1), device=DEV, use_graph=False)
     eng.set_observations(sils, dists, [1, 0])
     F, cf, counts, iou = eng.evaluate_states(state[None])
     # overlapping cones (pelvis/torso/thighs) counted once: model pixels == silhouette pixels == overlap
@@ -355,7 +339,7 @@ def test_update_swarm_matches_formula_and_limits():
     k, w, c1, c2 = 1, 0.7, 1.5, 1.5
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
     masks = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
-    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, masks, ONE_GROUP, w, c1, c2, 0.0, 0.0, arr(vmax), arr(lo), arr(hi), arr(r), key, _no_groups(), 0,
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, masks, ONE_GROUP, w, c1, c2, 0.0, arr(vmax), arr(lo), arr(hi), arr(r), key, _no_groups(),
                                                    arr(pbest), xw, vw], device=DEV)
     r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
     r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
@@ -435,7 +419,7 @@ def _masked_step(x, v, pbest, social, r, k, w, c1, c2, vmax, lo, hi, mask):
 
 def _group_masks():
     """Two cooperative groups as (2, NDOF) float32 that share the spine: trunk and legs; arms and spine."""
-    from trackerd.track.tracker import cooperative_masks
+    from trackerd.track.config import cooperative_masks
     return cooperative_masks([["position", "orientation", "spine", "legs"], ["arms", "spine"]]).astype(np.float32)
 
 
@@ -444,11 +428,10 @@ def _no_groups():
     return wp.array(np.full(2, np.iinfo(np.uint64).max, np.uint64), dtype=wp.uint64, device=DEV)
 
 
-@pytest.mark.parametrize("context", ["global", "groups"])
-def test_update_swarm_cooperative_groups_search_their_dofs_in_the_bests_context(context):
-    """split > 0: particles below it step their group's DOFs (row 0) by the PSO formula, the rest row
-    1's; the DOFs a group does not search take the global best's values ("global"), or the other
-    group's best's with the social pull towards the group's own best ("groups"); velocity 0."""
+def test_update_swarm_cooperative_groups_search_their_dofs_in_the_bests_context():
+    """cut > 0: particles below it step their group's DOFs (row 0) by the PSO formula, the rest row
+    1's, the social pull towards the group's own best; the DOFs a group does not search take the
+    other group's best's values, velocity 0."""
     rng = np.random.default_rng(26)
     P, K, split = 40, 3, 15
     lo, hi, x, v, pbest, r, vmax = _random_swarm(rng, P, K, 0.3, 0.5, 0.4)
@@ -459,16 +442,12 @@ def test_update_swarm_cooperative_groups_search_their_dofs_in_the_bests_context(
     k, w, c1, c2 = 2, 0.5, 1.0, 2.0
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
     rows = _group_masks()
-    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(rows), cut_vector((split,)), w, c1, c2, 0.0, 0.0, arr(vmax), arr(lo),
-                                                   arr(hi), arr(r), key, gkey, int(context == "groups"),
-                                                   arr(pbest), xw, vw], device=DEV)
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, arr(rows), split, w, c1, c2, 0.0, arr(vmax), arr(lo),
+                                                   arr(hi), arr(r), key, gkey, arr(pbest), xw, vw], device=DEV)
     first = np.arange(P)[:, None] < split
     mask = np.where(first, rows[0], rows[1])
-    if context == "global":
-        social, held_from = pbest[g], pbest[g]
-    else:
-        social = np.where(first, pbest[g0], pbest[g1])
-        held_from = np.where(first, pbest[g1], pbest[g0])
+    social = np.where(first, pbest[g0], pbest[g1])
+    held_from = np.where(first, pbest[g1], pbest[g0])
     xe, ve = _masked_step(x, v, pbest, social, r, k, w, c1, c2, vmax, lo, hi, mask)
     held = mask == 0
     xe[held] = np.broadcast_to(held_from, xe.shape)[held]
@@ -478,60 +457,15 @@ def test_update_swarm_cooperative_groups_search_their_dofs_in_the_bests_context(
     assert np.abs(vw.numpy() - ve).max() < 1e-5
 
 
-def test_update_swarm_three_groups_hold_each_dof_at_the_best_of_the_group_that_searches_it():
-    """Three cooperative groups (cuts 12 and 25 of 40 particles; the right arm's group has no spine,
-    and nobody searches the head): each particle steps its group's DOFs by the PSO formula with its
-    group's best as the social pull; a held DOF takes the best of the first group after the
-    particle's own (in turn) that searches it, or the next group's where none does."""
-    from trackerd.track.tracker import cooperative_masks
-    rng = np.random.default_rng(27)
-    P, K, cuts = 40, 2, (12, 25)
-    lo, hi, x, v, pbest, r, vmax = _random_swarm(rng, P, K, 0.3, 0.5, 0.4)
-    rows = cooperative_masks([["position", "orientation", "legs"], ["spine", "l_arm"], ["r_arm"]]).astype(np.float32)
-    rows[1, DOF_INDEX["head_flex"]] = 0.0
-    bests = (7, 20, 33)
-    key = wp.array(np.array([(5 << 32) | 20], dtype=np.uint64), dtype=wp.uint64, device=DEV)
-    gkey = wp.array(np.array([(9 << 32) | bests[0], (5 << 32) | bests[1], (8 << 32) | bests[2],
-                              np.iinfo(np.uint64).max], dtype=np.uint64), dtype=wp.uint64, device=DEV)
-    xw, vw = wp.array(x, dtype=float, device=DEV), wp.array(v, dtype=float, device=DEV)
-    k, w, c1, c2 = 1, 0.5, 1.0, 2.0
-    arr = lambda a: wp.array(a, dtype=float, device=DEV)
-    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(rows), cut_vector(cuts), w, c1, c2, 0.0, 0.0, arr(vmax),
-                                                   arr(lo), arr(hi), arr(r), key, gkey, 1, arr(pbest), xw, vw], device=DEV)
-    group = np.searchsorted(np.array(cuts), np.arange(P), side="right")
-    mask = rows[group]
-    social = pbest[np.array(bests)[group]]
-    xe, ve = _masked_step(x, v, pbest, social, r, k, w, c1, c2, vmax, lo, hi, mask)
-    for p in range(P):
-        own = group[p]
-        for d in np.nonzero(mask[p] == 0)[0]:
-            src = next((j for j in ((own + 1) % 3, (own + 2) % 3) if rows[j, d] > 0), (own + 1) % 3)
-            xe[p, d] = pbest[bests[src], d]
-            ve[p, d] = 0.0
-    assert np.abs(xw.numpy() - xe).max() < 1e-5
-    assert np.abs(vw.numpy() - ve).max() < 1e-5
-    # the head, searched by no group: from the next group's best
-    hd = DOF_INDEX["head_flex"]
-    assert xw.numpy()[0, hd] == pbest[bests[1], hd] and xw.numpy()[30, hd] == pbest[bests[0], hd]
-
-
 def test_group_best_finds_each_groups_arg_min():
     rng = np.random.default_rng(3)
     for P, split in ((40, 15), (300, 150), (7, 1)):
         f = rng.random(P).astype(np.float32)
         keys = wp.zeros(2, dtype=wp.uint64, device=DEV)
         wp.launch(kswarm.reset_keys, dim=2, inputs=[keys], device=DEV)
-        wp.launch(kswarm.group_best, dim=P, inputs=[wp.array(f, dtype=float, device=DEV), cut_vector((split,)), keys], device=DEV)
+        wp.launch(kswarm.group_best, dim=P, inputs=[wp.array(f, dtype=float, device=DEV), split, keys], device=DEV)
         idx = keys.numpy() & 0xFFFFFFFF
         assert idx[0] == np.argmin(f[:split]) and idx[1] == split + np.argmin(f[split:])
-    # four groups: each its own arg-min
-    P, cuts = 300, (100, 180, 290)
-    f = rng.random(P).astype(np.float32)
-    keys = wp.zeros(4, dtype=wp.uint64, device=DEV)
-    wp.launch(kswarm.reset_keys, dim=4, inputs=[keys], device=DEV)
-    wp.launch(kswarm.group_best, dim=P, inputs=[wp.array(f, dtype=float, device=DEV), cut_vector(cuts), keys], device=DEV)
-    bounds = (0,) + cuts + (P,)
-    assert [int(i) for i in keys.numpy() & 0xFFFFFFFF] == [a + int(np.argmin(f[a:b])) for a, b in zip(bounds, bounds[1:])]
 
 
 def test_rediversify_cooperative_groups_draw_only_their_dofs():
@@ -547,8 +481,8 @@ def test_rediversify_cooperative_groups_draw_only_their_dofs():
     pf = wp.zeros(P, dtype=float, device=DEV)
     rows = _group_masks()
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0,
-                                                  arr(rows), cut_vector((split,)), rng_state, x, v, pf], device=DEV)
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0,
+                                                  arr(rows), split, rng_state, x, v, pf], device=DEV)
     xs, vs = x.numpy().copy(), v.numpy().copy()
     assert np.array_equal(xs[0], center)
     for group, sl in ((0, slice(1, split)), (1, slice(split, P))):
@@ -561,12 +495,9 @@ def test_rediversify_cooperative_groups_draw_only_their_dofs():
 
 
 def _coupled_pairs(kc):
-    """(DOF, pelvis DOF, coefficient) of the couplings: the spine (kc[0]) and the hips (kc[1], with
-    the sign of the thigh's rotation about the pelvis DOF's axis)."""
-    pairs = [(6, 4, kc[0]), (7, 5, kc[0]), (8, 3, kc[0])]
-    for side, d0 in ((1.0, 18), (-1.0, 22)):
-        pairs += [(d0, 4, -kc[1]), (d0 + 1, 5, side * kc[1]), (d0 + 2, 3, side * kc[1])]
-    return pairs
+    """(DOF, pelvis DOF, coefficient) of the trunk coupling: the spine's flexion, lateral bend and
+    twist to the pelvis's pitch, roll and yaw."""
+    return [(6, 4, kc), (7, 5, kc), (8, 3, kc)]
 
 
 def _coupled_update_reference(x, v, pbest, g, r1, r2, w, c1, c2, kc, vmax, lo, hi, mask):
@@ -596,12 +527,12 @@ def test_update_swarm_with_trunk_coupling_matches_reference(stage_mask):
     mask = np.ones(NDOF, np.float32)
     if stage_mask == "spine only":
         mask[:6] = 0.0           # the pelvis held: the coupling changes nothing
-    g, k, w, c1, c2, kc = 9, 1, 0.5, 1.0, 2.0, (1.0, 0.7)
+    g, k, w, c1, c2, kc = 9, 1, 0.5, 1.0, 2.0, 0.7
     key = wp.array(np.array([(5 << 32) | g], dtype=np.uint64), dtype=wp.uint64, device=DEV)
     arr = lambda a: wp.array(a, dtype=float, device=DEV)
     xw, vw = arr(x), arr(v)
-    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), ONE_GROUP, w, c1, c2, *kc, arr(vmax), arr(lo),
-                                                   arr(hi), arr(r), key, _no_groups(), 0, arr(pbest), xw, vw], device=DEV)
+    wp.launch(kswarm.update_swarm, dim=P, inputs=[k, arr(mask[None, :]), ONE_GROUP, w, c1, c2, kc, arr(vmax), arr(lo),
+                                                   arr(hi), arr(r), key, _no_groups(), arr(pbest), xw, vw], device=DEV)
     r1 = r[:, k * 2 * NDOF:k * 2 * NDOF + NDOF]
     r2 = r[:, k * 2 * NDOF + NDOF:(k + 1) * 2 * NDOF]
     xe, ve = _coupled_update_reference(x.astype(np.float64), v, pbest.astype(np.float64), g, r1, r2, w, c1, c2,
@@ -610,14 +541,14 @@ def test_update_swarm_with_trunk_coupling_matches_reference(stage_mask):
     assert np.abs(vw.numpy() - ve).max() < 1e-5
     if stage_mask == "spine only":
         xu, vu = _coupled_update_reference(x.astype(np.float64), v, pbest.astype(np.float64), g, r1, r2, w, c1,
-                                           c2, (0.0, 0.0), vmax, lo, hi, mask)
+                                           c2, 0.0, vmax, lo, hi, mask)
         assert np.abs(xe - xu).max() < 1e-6
     else:
         # coupled: pure pelvis steps (the bests differ from x in the pelvis and, to first order, in
-        # nothing else) leave the torso's and the thighs' orientations (the u of the coupled DOFs)
+        # nothing else) leave the torso's orientation (the u of the coupled DOFs)
         # unchanged where no limit is hit. Every particle at one pose, its bests that pose with the
-        # pelvis turned and tilted and the spine and hips compensated
-        full = (1.0, 1.0)
+        # pelvis turned and tilted and the spine compensated
+        full = 1.0
         x2 = np.tile(np.clip(neutral_pose(BodyDims()), lo, hi), (P, 1)).astype(np.float32)
         x2[:, [18, 22]] = 0.3     # hips flexed a little, off their limits
         pb2 = x2.copy()
@@ -625,8 +556,8 @@ def test_update_swarm_with_trunk_coupling_matches_reference(stage_mask):
         for d, q, c in _coupled_pairs(full):
             pb2[:, d] -= c * (pb2[:, q] - x2[:, q])
         xw2, vw2 = arr(x2), arr(np.zeros_like(v))
-        wp.launch(kswarm.update_swarm, dim=P, inputs=[k, 0, arr(mask[None, :]), ONE_GROUP, w, c1, c2, *full, arr(vmax),
-                                                       arr(lo), arr(hi), arr(r), key, _no_groups(), 0, arr(pb2), xw2, vw2], device=DEV)
+        wp.launch(kswarm.update_swarm, dim=P, inputs=[k, arr(mask[None, :]), ONE_GROUP, w, c1, c2, full, arr(vmax),
+                                                       arr(lo), arr(hi), arr(r), key, _no_groups(), arr(pb2), xw2, vw2], device=DEV)
         xn = xw2.numpy()
         moved = [3, 4, 5] + [d for d, _, _ in _coupled_pairs(full)]
         inside = np.all((xn[:, moved] > lo[moved] + 1e-4) & (xn[:, moved] < hi[moved] - 1e-4), axis=1)
@@ -636,7 +567,7 @@ def test_update_swarm_with_trunk_coupling_matches_reference(stage_mask):
         assert np.abs(xn[inside, 3:6] - x2[inside, 3:6]).max() > 1e-3
 
 
-def test_rediversify_with_pelvis_coupling_draws_torso_and_thighs_with_their_own_spread():
+def test_rediversify_with_pelvis_coupling_draws_the_torso_with_its_own_spread():
     P = 4000
     rng_state = wp.zeros(P, dtype=wp.uint32, device=DEV)
     center = neutral_pose(BodyDims()).astype(np.float32)
@@ -646,22 +577,22 @@ def test_rediversify_with_pelvis_coupling_draws_torso_and_thighs_with_their_own_
     arr = lambda a: wp.array(np.asarray(a, np.float32), dtype=float, device=DEV)
     ones = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
     draws = {}
-    for kc in ((0.0, 0.0), (1.0, 1.0)):
+    for kc in (0.0, 1.0):
         wp.launch(kswarm.seed_rng, dim=P, inputs=[11, rng_state], device=DEV)
         x = wp.zeros((P, NDOF), dtype=float, device=DEV)
         v = wp.zeros((P, NDOF), dtype=float, device=DEV)
         pf = wp.zeros(P, dtype=float, device=DEV)
         wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                      arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, *kc,
+                                                      arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, kc,
                                                       ones, ONE_GROUP, rng_state, x, v, pf], device=DEV)
         draws[kc] = x.numpy().copy()
-    a, b = draws[(0.0, 0.0)], draws[(1.0, 1.0)]
+    a, b = draws[0.0], draws[1.0]
     assert np.array_equal(b[0], center)
-    pairs = _coupled_pairs((1.0, 1.0))
+    pairs = _coupled_pairs(1.0)
     coupled = [d for d, _, _ in pairs]
     others = [d for d in range(NDOF) if d not in coupled]
     assert np.array_equal(a[:, others], b[:, others])     # the same draw; only the coupled DOFs move
-    # free of the limits: abduction and twist of the hips are drawn around 0 within wide limits
+    # free of the limits: the spine's DOFs are drawn within wide limits
     for d, q, c in pairs:
         own = b[1:, d] + c * b[1:, q] - (center[d] + c * center[q])
         assert abs(own.std() / 0.02 - 1) < 0.1, (d, own.std())       # u: its own spread
@@ -681,7 +612,7 @@ def test_rediversify_statistics():
     pf = wp.zeros(P, dtype=float, device=DEV)
     ones = wp.array(np.ones((1, NDOF), np.float32), dtype=float, device=DEV)
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, ones, ONE_GROUP, rng_state,
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, ones, ONE_GROUP, rng_state,
                                                   x, v, pf], device=DEV)
     xs = x.numpy().copy()   # on the CPU device .numpy() is a view
     assert np.array_equal(xs[0], center)                  # the previous best survives
@@ -693,7 +624,7 @@ def test_rediversify_statistics():
     assert np.all(pf.numpy() > 1e29)
     # a second draw is different (the state advanced)
     wp.launch(kswarm.rediversify, dim=P, inputs=[arr(center), arr(center), arr(np.zeros(NDOF)), arr(sigma),
-                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, 0.0, ones, ONE_GROUP, rng_state,
+                                                  arr(sigma * 0.5), arr(DOF_LOWER), arr(DOF_UPPER), 0, 1.0, 0.0, ones, ONE_GROUP, rng_state,
                                                   x, v, pf], device=DEV)
     assert not np.allclose(x.numpy()[1:], xs[1:])
 
@@ -754,7 +685,7 @@ def test_graph_replay_equals_direct_launches():
     rng, body, cams, truth, (sils, dists) = _rig_and_obs()
     results = []
     for use_graph in (True, False):
-        eng = SwarmEngine(cams, body, 24, 3, device=DEV, seed=11, use_graph=use_graph)
+        eng = SwarmEngine(cams, body, paper_config(24, 3), device=DEV, seed=11, use_graph=use_graph)
         eng.set_observations(sils, dists)
         eng.set_center(truth + 0.03)
         results.append([eng.run_frame() for _ in range(2)])
@@ -767,9 +698,9 @@ def test_pso_improves_on_the_start_pose():
     start = truth.copy()
     start[:3] += [0.06, -0.05, 0.03]
     start[10:18] += 0.25
-    eng = SwarmEngine(cams, body, 64, 8, device=DEV, seed=1,
-                      params=PSOParams(sigma=np.full(NDOF, 0.05), sigma_v=np.full(NDOF, 0.01),
-                                       vmax=np.full(NDOF, 0.05)))
+    eng = SwarmEngine(cams, body, paper_config(64, 8), device=DEV, seed=1,
+                      sampling=Sampling(sigma=np.full(NDOF, 0.05), sigma_v=np.full(NDOF, 0.01),
+                                        vmax=np.full(NDOF, 0.05), motion=np.zeros(NDOF)))
     eng.set_observations(sils, dists)
     f0 = eng.evaluate_states(start[None])[0][0]
     eng.set_center(start)

@@ -202,13 +202,13 @@ def test_adaptive_background_after_warmup(method):
 
 
 def test_config_validation_names_field():
-    with pytest.raises(ConfigError, match=r"imaging.background.*plate, median, mog2, knn.*mgo2"):
-        ProcessingConfig(background="mgo2")
-    with pytest.raises(ConfigError, match="imaging.tracking_size"):
-        ProcessingConfig(tracking_size=(480,))
-    with pytest.raises(ConfigError, match="imaging.distance_max"):
-        ProcessingConfig(distance_max=0)
-    with pytest.raises(ConfigError, match=r"cfg.yaml: imaging.thresold"):
+    with pytest.raises(ConfigError, match=r"processing.background.*plate, median, mog2, knn.*mgo2"):
+        ProcessingConfig.from_dict({"background": "mgo2"})
+    with pytest.raises(ConfigError, match=r"processing.tracking_size: expected a list of 2 items \(\[width, height\]"):
+        ProcessingConfig.from_dict({"tracking_size": [480]})
+    with pytest.raises(ConfigError, match="processing.distance_max"):
+        ProcessingConfig.from_dict({"distance_max": 0})
+    with pytest.raises(ConfigError, match=r"cfg.yaml: processing.thresold.*did you mean 'threshold'"):
         ProcessingConfig.from_dict({"thresold": 3}, source="cfg.yaml")
     c = ProcessingConfig.from_dict({"tracking_size": [320, 180], "background": "knn"})
     assert c.tracking_size == (320, 180) and c.background == "knn"

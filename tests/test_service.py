@@ -303,10 +303,10 @@ def test_a_sliced_start_reports_initializing_frames_then_tracks_and_publishes_ev
     from trackerd.commands.replay import add_replay_arguments, replay_doc
     ap = argparse.ArgumentParser()
     add_replay_arguments(ap)
-    args = ap.parse_args([str(recording), "--tracker", '{"init_slice": 1}', "--seed", "3"])
+    args = ap.parse_args([str(recording), "--tracker", '{"advanced": {"init_slice": 1}}', "--seed", "3"])
     base = base_doc(recording, tmp_path)
     doc = replay_doc(args, base)
-    assert doc["tracker"] == {**TINY_TRACKER, "init_slice": 1, "seed": 3}
+    assert doc["tracker"] == {**TINY_TRACKER, "advanced": {**TINY_TRACKER["advanced"], "init_slice": 1}, "seed": 3}
     res = run_pipeline(config_from_dict(doc, source="<test>"), notify=False)
     assert res.reason == "eos" and res.stats.tracked == res.stats.published == FRAMES
     poses = read_jsonl(tmp_path / "poses.jsonl")
@@ -390,7 +390,7 @@ def test_two_device_lock_step_takes_the_best_and_recenters(recording):
     pool = ProcessingPool(3, ProcessingConfig(tracking_size=(120, 68)), workers=1, plates=src.backgrounds())
     # Both on "cpu": the evaluator lets them take turns (Warp CPU tile kernels are not safe to launch
     # from two threads at once); on a rig each GPU runs its own swarm concurrently.
-    trackers = [Tracker(cams, body=src.body(), config=TrackerConfig(**{**TINY_TRACKER, "seed": s}), device="cpu")
+    trackers = [Tracker(cams, body=src.body(), config=TrackerConfig.from_dict({**TINY_TRACKER, "seed": s}), device="cpu")
                 for s in (1, 2)]
     for t in trackers:
         preallocate(t)

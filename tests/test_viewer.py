@@ -500,8 +500,9 @@ def test_render_overlay_script(tmp_path):
 
     script = Path(__file__).resolve().parent.parent / "scripts" / "render_overlay.py"
     out = tmp_path / "fig.png"
+    from tiny import env_for_subprocess
     r = subprocess.run([sys.executable, str(script), "--headless", "--out", str(out), "--camera", "1"],
-                       capture_output=True, text=True, timeout=120)
+                       env=env_for_subprocess(), capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000

@@ -6,8 +6,8 @@ BVH = Path(__file__).resolve().parent.parent / "trackerd" / "data" / "cmu_131_01
 
 def tiny_tracker(seed: int) -> dict:
     """A swarm small enough that a CPU daemon test runs in seconds."""
-    return {"particles": 16, "iterations": 2, "init_particles": 24, "init_iterations": 2,
-            "init_rounds": 1, "init_headings": 1, "seed": seed}
+    return {"particles": 16, "iterations": 2, "seed": seed,
+            "advanced": {"init_particles": 24, "init_iterations": 2, "init_rounds": 1, "init_headings": 1}}
 
 
 def tiny_recording(folder: Path, frames: int, cameras: int = 3, size=(120, 68)) -> Path:
@@ -46,9 +46,32 @@ def read_jsonl(path: Path) -> list[dict]:
 
 
 def env_for_subprocess(**extra) -> dict:
-    """The test process's environment without systemd's notify/watchdog variables, unbuffered."""
+    """The test process's environment without systemd's notify/watchdog variables, unbuffered, with
+    the trackerd under test first on the import path (a script run from scripts/ finds it)."""
     import os
+
+    import trackerd
     env = {k: v for k, v in os.environ.items() if k not in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID")}
     env["PYTHONUNBUFFERED"] = "1"
+    root = str(Path(trackerd.__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
     env.update(extra)
     return env
+
+
+def tracker_config(base: dict | None = None, **over):
+    """A TrackerConfig from flat keyword settings: a field of TrackerConfig goes to the top level,
+    any other to ``advanced`` (a test convenience; configuration files spell ``advanced`` out)."""
+    from trackerd import schema
+    from trackerd.track.config import TrackerConfig
+
+    top = set(schema.known_keys(TrackerConfig))
+    doc: dict = {"advanced": {}}
+    for k, v in {**(base or {}), **over}.items():
+        if k == "advanced":
+            doc["advanced"].update(v)
+        elif k in top:
+            doc[k] = v
+        else:
+            doc["advanced"][k] = v
+    return TrackerConfig.from_dict(doc, source="test")

@@ -11,15 +11,12 @@ rejection is a :class:`~trackerd.errors.ConfigError` naming the file, the dotted
 expected and what was found. Unknown keys are errors, never silently ignored. Relative paths are
 resolved against the directory of the configuration file.
 
-The ``tracker`` and ``processing`` sections map by name onto the fields of
-:class:`trackerd.track.tracker.TrackerConfig` and :class:`trackerd.imaging.processing.ProcessingConfig`; the keys
-are checked against those dataclasses' fields (and the type of each field's default) so the YAML
-stays in step with the code without a second list to maintain.
+The ``tracker`` and ``processing`` sections are the records :class:`trackerd.track.config.TrackerConfig`
+and :class:`trackerd.imaging.config.ProcessingConfig`, checked by the schema layer (trackerd.schema):
+the YAML keys are those records' fields, with no second list to maintain.
 """
 from __future__ import annotations
 
-import dataclasses
-import importlib
 import math
 import re
 from dataclasses import dataclass, field
@@ -28,7 +25,10 @@ from typing import Any
 
 import yaml
 
+from trackerd import schema
 from trackerd.errors import ConfigError
+from trackerd.imaging.config import ProcessingConfig
+from trackerd.track.config import TrackerConfig
 
 __all__ = [
     "Config", "CameraSourceConfig", "SourcesConfig", "CalibrationConfig", "BodyConfig", "DevicesConfig",
@@ -199,11 +199,16 @@ def read_config_doc(path) -> dict:
         raise ConfigError(path, "(file)", "a readable UTF-8 text file", str(e)) from None
     try:
         doc = yaml.safe_load(text)
-    except yaml.YAMLError as e:
+    except yaml.constructor.ConstructorError as e:     # a tag the safe loader refuses (!!python/...)
         mark = getattr(e, "problem_mark", None)
-        where = f"line {mark.line + 1}" if mark is not None else "(syntax)"
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else "(syntax)"
         problem = getattr(e, "problem", None) or str(e).splitlines()[0]
         raise ConfigError(path, where, "plain YAML (safe subset: no python/* tags)", str(problem)) from None
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else "(syntax)"
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise ConfigError(path, where, "valid YAML syntax (a YAML syntax error)", str(problem)) from None
     except (ValueError, TypeError, IndexError, OverflowError, RecursionError) as e:
         # PyYAML's safe constructors raise these for bad typed scalars (`!!int 1e`, `!!float ''`)
         raise ConfigError(path, "(syntax)", "plain YAML with valid scalar values", f"{type(e).__name__}: {e}") from None
@@ -227,8 +232,7 @@ def config_from_dict(doc: Any, source=None, base_dir=None) -> Config:
     cfg.sources = _sources(v, doc.get("sources"), have_recording=cfg.recording is not None)
     cfg.calibration = _calibration(v, doc.get("calibration"))
     cfg.body = _body(v, doc.get("body"))
-    cfg.tracker = _dataclass_section(v, doc.get("tracker"), "tracker", "trackerd.track.tracker", "TrackerConfig",
-                                     _KNOWN_TRACKER_KEYS)
+    cfg.tracker = _tracker(v, doc.get("tracker"))
     cfg.devices = _devices(v, doc.get("devices"))
     cfg.processing = _processing(v, doc.get("processing"))
     cfg.ring_buffer = _ring(v, doc.get("ring_buffer"))
@@ -236,7 +240,6 @@ def config_from_dict(doc: Any, source=None, base_dir=None) -> Config:
     cfg.timing = _timing(v, doc.get("timing"))
     cfg.rerun = _rerun(v, doc.get("rerun"))
     cfg.record_input = _record_input(v, doc.get("record_input"))
-    _check_buildable(cfg)
     if cfg.recording is None and not cfg.sources.cameras:
         raise v.err("sources.cameras", "at least one camera (or a `recording:` folder)", None)
     if cfg.sources.cameras and cfg.recording is None and cfg.calibration.path is None:
@@ -268,7 +271,7 @@ class _Validator:
     def no_unknown(self, d: dict, key: str, allowed) -> None:
         for k in d:
             if k not in allowed:
-                raise self.err(_join(key, k), f"a known key ({', '.join(sorted(allowed))})", k)
+                raise self.err(_join(key, k), schema.unknown_key_text(str(k), sorted(allowed), key), k)
 
     def boolean(self, d, k, key, default):
         if k not in d:
@@ -493,8 +496,8 @@ def _processing(v: _Validator, value) -> ProcessingSection:
     sec.plates = v.path(d, "plates", "processing")
     d.pop("workers", None)
     d.pop("plates", None)
-    sec.options = _dataclass_section(v, d, "processing", "trackerd.imaging.processing", "ProcessingConfig",
-                                     _KNOWN_PROCESSING_KEYS, extra=("workers", "plates"))
+    ProcessingConfig.from_dict(d, source=v.source, prefix="processing")
+    sec.options = d
     return sec
 
 
@@ -610,164 +613,20 @@ def _record_input(v: _Validator, value) -> RecordInputConfig:
     return r
 
 
-# ---------------------------------------------------------------- sections that map onto dataclasses
-# Used only when the target module cannot be imported (so a config can still be checked in isolation).
-_KNOWN_TRACKER_KEYS = {"particles", "iterations", "w", "c1", "c2", "w1", "w2", "seed", "init"}
-_KNOWN_PROCESSING_KEYS = {"tracking_size", "background", "threshold"}
-
-
-def _dataclass_fields(module: str, cls: str) -> dict[str, dataclasses.Field] | None:
-    try:
-        mod = importlib.import_module(module)
-        klass = getattr(mod, cls)
-    except (ImportError, AttributeError):
-        return None
-    if not dataclasses.is_dataclass(klass):
-        return None
-    return {f.name: f for f in dataclasses.fields(klass) if f.init}
-
-
-def _field_default(f: dataclasses.Field):
-    if f.default is not dataclasses.MISSING:
-        return f.default
-    if f.default_factory is not dataclasses.MISSING:   # type: ignore[misc]
-        try:
-            return f.default_factory()                  # type: ignore[misc]
-        except Exception:                               # noqa: BLE001 - a factory we cannot call: no type check
-            return None
-    return None
-
-
-def _check_like(v: _Validator, key: str, value, default) -> Any:
-    """Check ``value`` has the type of the field's ``default`` (int accepted for float, lists for tuples)."""
-    if default is None:
-        if isinstance(value, (dict, set)):
-            raise v.err(key, "a scalar or a list", value)
-        return value
-    if isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise v.err(key, "true or false", value)
-        return value
-    if isinstance(default, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise v.err(key, "an integer", value)
-        return value
-    if isinstance(default, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise v.err(key, "a finite number", value)
-        return float(value)
-    if isinstance(default, str):
-        if not isinstance(value, str):
-            raise v.err(key, "a string", value)
-        return value
-    if isinstance(default, (tuple, list)):
-        if not isinstance(value, (list, tuple)):
-            raise v.err(key, f"a list like {list(default)}", value)
-        # Lengths are left to the dataclass's own checks (some lists are fixed-size, some are not).
-        out = [_check_like(v, f"{key}[{i}]", x, default[min(i, len(default) - 1)] if default else None)
-               for i, x in enumerate(value)]
-        return tuple(out) if isinstance(default, tuple) else out
-    if isinstance(default, dict):
-        if not isinstance(value, dict):
-            raise v.err(key, "a mapping", value)
-        out = {}
-        for k, x in value.items():
-            if default and k not in default:
-                raise v.err(f"{key}.{k}", f"a known key ({', '.join(sorted(map(str, default)))})", k)
-            out[k] = _check_like(v, f"{key}.{k}", x, default.get(k)) if default else x
-        return out
-    if dataclasses.is_dataclass(default):
-        if not isinstance(value, dict):
-            raise v.err(key, "a mapping", value)
-        sub = {f.name: f for f in dataclasses.fields(default) if f.init}
-        out = {}
-        for k, x in value.items():
-            if k not in sub:
-                raise v.err(f"{key}.{k}", f"a known key ({', '.join(sorted(sub))})", k)
-            out[k] = _check_like(v, f"{key}.{k}", x, _field_default(sub[k]))
-        return out
-    return value
-
-
-def _dataclass_section(v: _Validator, value, key: str, module: str, cls: str, fallback: set[str],
-                       extra: tuple[str, ...] = ()) -> dict:
-    """Validate a mapping whose keys are the fields of ``module.cls`` (a dataclass).
-
-    Returns the checked mapping (not the instance): the service builds the instance, because some
-    fields depend on the run (device, camera count). Numeric range checks beyond the type are left to
-    the dataclass's own ``__post_init__`` / validate (called by the service at start, which turns a
-    ValueError into a ConfigError naming this section).
-    """
-    d = v.mapping(value, key)
-    fields_ = _dataclass_fields(module, cls)
-    if fields_ is None:
-        v.no_unknown(d, key, fallback | set(extra))
-        return dict(d)
-    for k in d:
-        if k not in fields_:
-            raise v.err(_join(key, k), f"a known key ({', '.join(sorted(set(fields_) | set(extra)))})", k)
-    out = {}
-    for k, x in d.items():
-        out[k] = _check_like(v, f"{key}.{k}", x, _field_default(fields_[k]))
-        if isinstance(x, (int, float)) and not isinstance(x, bool) and not math.isfinite(x):
-            raise v.err(f"{key}.{k}", "a finite number", x)
-    return out
+def _tracker(v: _Validator, value) -> dict:
+    d = v.mapping(value, "tracker")
+    TrackerConfig.from_dict(d, source=v.source, prefix="tracker")
+    return dict(d)
 
 
 # ============================================================================ building the stage configs
-def _rekey(e: ConfigError, cfg: Config, section: str, theirs: tuple[str, ...]) -> ConfigError:
-    fieldname = e.field
-    for prefix in theirs:
-        if fieldname.startswith(prefix + "."):
-            fieldname = section + fieldname[len(prefix):]
-            break
-    else:
-        if not fieldname.startswith(section + "."):
-            fieldname = f"{section}.{fieldname}"
-    return ConfigError(cfg.source, fieldname, e.expected, e.got)
+def build_processing_config(cfg: Config) -> ProcessingConfig:
+    """``cfg.processing.options`` as a :class:`~trackerd.imaging.config.ProcessingConfig`."""
+    return ProcessingConfig.from_dict(cfg.processing.options, source=cfg.source, prefix="processing")
 
 
-def build_processing_config(cfg: Config):
-    """``cfg.processing.options`` as a :class:`trackerd.imaging.processing.ProcessingConfig` (range checks included)."""
-    from trackerd.imaging.processing import ProcessingConfig
-    kw = dict(cfg.processing.options)
-    if isinstance(kw.get("tracking_size"), list):
-        kw["tracking_size"] = tuple(kw["tracking_size"])
-    try:
-        return ProcessingConfig(**kw)
-    except ConfigError as e:
-        raise _rekey(e, cfg, "processing", ("imaging",)) from None
-    except (TypeError, ValueError) as e:
-        raise ConfigError(cfg.source, "processing", "valid ProcessingConfig values", str(e)) from None
-
-
-def build_tracker_config(cfg: Config, **overrides):
-    """``cfg.tracker`` (plus ``overrides``) as a :class:`trackerd.track.tracker.TrackerConfig`."""
-    from trackerd.track.tracker import TrackerConfig
-    kw = dict(cfg.tracker)
-    kw.update({k: v for k, v in overrides.items() if v is not None})
-    fields_ = {f.name: f for f in dataclasses.fields(TrackerConfig) if f.init}
-    for k, val in list(kw.items()):
-        f = fields_.get(k)
-        if f is None:
-            raise ConfigError(cfg.source, f"tracker.{k}", f"a known key ({', '.join(sorted(fields_))})", k)
-        default = _field_default(f)
-        if dataclasses.is_dataclass(default) and isinstance(val, dict):
-            kw[k] = dataclasses.replace(default, **val)
-    try:
-        tc = TrackerConfig(**kw)
-        if hasattr(tc, "validate"):
-            tc.validate(cfg.source, "tracker")
-        return tc
-    except ConfigError as e:
-        raise _rekey(e, cfg, "tracker", ("tracker", "pso")) from None
-    except (TypeError, ValueError) as e:
-        raise ConfigError(cfg.source, "tracker", "valid TrackerConfig values", str(e)) from None
-
-
-def _check_buildable(cfg: Config) -> None:
-    """Run the stage dataclasses' own range checks now, so a bad value fails at load (exit 78)."""
-    if _dataclass_fields("trackerd.imaging.processing", "ProcessingConfig") is not None:
-        build_processing_config(cfg)
-    if _dataclass_fields("trackerd.track.tracker", "TrackerConfig") is not None:
-        build_tracker_config(cfg)
+def build_tracker_config(cfg: Config, **overrides) -> TrackerConfig:
+    """``cfg.tracker`` with ``overrides`` merged in (command-line options; ``advanced`` merged key by
+    key) as a :class:`~trackerd.track.config.TrackerConfig`."""
+    doc = schema.merge(cfg.tracker, {k: v for k, v in overrides.items() if v is not None})
+    return TrackerConfig.from_dict(doc, source=cfg.source, prefix="tracker")

@@ -18,10 +18,15 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from trackerd.track import reference as ref
+from trackerd.track import geometry
 from trackerd.model.body import NDOF, BodyDims, neutral_pose
 from trackerd.model.camera import Camera
-from trackerd.track.engine import PSOParams, SwarmEngine
+from trackerd.track.config import TrackerConfig, paper_config
+from trackerd.track.engine import Sampling, SwarmEngine
+from trackerd.track.geometry import chromaticity
+
+CONFIGS = ("paper", "defaults")   # the paper's tracker; the shipped one (every default term)
+SHIRT_BGR = (60, 90, 200)          # the colour the benchmark's person wears (appearance term)
 
 PAPER_TABLE1 = {  # particles -> (GPU ms, CPU ms, speed-up); 4 cameras, 480x270, 10 iterations
     100: (45.4, 169.5, 3.7), 300: (61.7, 439.8, 7.1), 1000: (110.8, 1378.1, 12.4)}
@@ -37,10 +42,10 @@ def bench_rig(ncam: int, width: int, height: int) -> list[Camera]:
 
 
 def bench_observations(cams: list[Camera], body: BodyDims, pose: np.ndarray, dmax: float = 30.0):
-    quads, ok = ref.project_trapezoids(pose, body, cams)
+    quads, ok = geometry.project_trapezoids(pose, body, cams)
     sils, dists = [], []
     for c, cam in enumerate(cams):
-        sil = ref.model_mask(quads[0, c], ok[0, c], cam.width, cam.height)[0].astype(np.uint8)
+        sil = geometry.model_mask(quads[0, c], ok[0, c], cam.width, cam.height)[0].astype(np.uint8)
         edge = sil - cv2.erode(sil, np.ones((3, 3), np.uint8))
         d = cv2.distanceTransform((1 - edge).astype(np.uint8), cv2.DIST_L2, 3)
         sils.append(sil)
@@ -69,27 +74,40 @@ class BenchResult:
     max_ms: float
     graph: bool
     covered_px: float       # mean model pixels per (particle, camera) at the final iteration
+    config: str = "paper"   # CONFIGS
 
 
 def run_one(device: str, ncam: int, particles: int, iterations: int, width: int, height: int,
-            frames: int, warmup: int = 3, use_graph: bool | None = None, block_dim: int | None = None,
-            seed: int = 0, outline: str | None = None, inner_edges: int = 0) -> BenchResult:
+            frames: int, warmup: int = 3, use_graph: bool = True, block_dim: int | None = None,
+            seed: int = 0, config: str = "paper") -> BenchResult:
+    """Time one configuration: ``config`` "paper" (paper_config: the swarm the paper times) or
+    "defaults" (the shipped tracker with every default term, its own spreads; the person's colour
+    images and cone colours in place, so the appearance term does its full work)."""
     body = BodyDims()
     cams = bench_rig(ncam, width, height)
     pose = bench_pose(body)
     sils, dists = bench_observations(cams, body, pose)
-    sig = np.full(NDOF, 0.05)
-    extra = {} if outline is None else {"outline": outline}
-    if inner_edges:
-        extra["inner_edges"] = int(inner_edges)
-    eng = SwarmEngine(cams, body, particles, iterations, PSOParams(sigma=sig, sigma_v=0.25 * sig, vmax=sig, **extra),
-                      device=device, seed=seed, use_graph=use_graph, block_dim=block_dim)
+    images = None
+    if config == "paper":
+        sig = np.full(NDOF, 0.05)
+        eng = SwarmEngine(cams, body, paper_config(particles, iterations), device=device, seed=seed,
+                          sampling=Sampling(sig, 0.25 * sig, sig, np.zeros(NDOF)), use_graph=use_graph,
+                          block_dim=block_dim)
+    elif config == "defaults":
+        cfg = TrackerConfig(particles=particles, iterations=iterations, seed=seed)
+        eng = SwarmEngine(cams, body, cfg, device=device, use_graph=use_graph, block_dim=block_dim)
+        images = np.zeros(sils.shape + (3,), np.uint8)
+        images[sils > 0] = SHIRT_BGR
+        colour = chromaticity(np.array(SHIRT_BGR, np.uint8))
+        eng.set_appearance(np.tile(colour, (11, 1)), np.ones(11, bool))
+    else:
+        raise ValueError(f"config: one of {', '.join(CONFIGS)} (got {config!r})")
     start = pose + 0.02
     times = []
     for i in range(warmup + frames):
         eng.set_center(start)   # fixed work per frame: the same search around the same start
         t0 = time.perf_counter()
-        eng.set_observations(sils, dists)
+        eng.set_observations(sils, dists, images=images)
         eng.run_frame()
         dt = (time.perf_counter() - t0) * 1000.0
         if i >= warmup:
@@ -98,7 +116,7 @@ def run_one(device: str, ncam: int, particles: int, iterations: int, width: int,
     return BenchResult(device=str(eng.device), cameras=ncam, particles=particles, iterations=iterations,
                        width=width, height=height, frames=frames, mean_ms=statistics.fmean(times),
                        sd_ms=statistics.pstdev(times), p50_ms=statistics.median(times), max_ms=max(times),
-                       graph=eng.graph is not None, covered_px=float(counts[..., 0].mean()))
+                       graph=eng.graph is not None, covered_px=float(counts[..., 0].mean()), config=config)
 
 
 def environment() -> dict:
@@ -154,26 +172,32 @@ def sweep_table(results: list[BenchResult], key: str) -> str:
 
 def main_bench(devices: list[str], frames: int, cpu_frames: int, cameras=(1, 2, 4), particles=(100, 300, 1000),
                iterations: int = 10, sweep_particles=(), sweep_sizes=(), out_json: str | None = None,
-               log=print, outline: str | None = None, inner_edges: int = 0) -> dict:
+               log=print, configs=("paper",)) -> dict:
     results: list[BenchResult] = []
+    shipped: list[BenchResult] = []     # the shipped tracker's defaults (configs "defaults")
     cpu = next((d for d in devices if d == "cpu"), None)
     gpus = [d for d in devices if d != "cpu"]
     for dev in devices:
         n = cpu_frames if dev == "cpu" else frames
         for ncam in cameras:
             for p in particles:
-                r = run_one(dev, ncam, p, iterations, 480, 270, n, outline=outline, inner_edges=inner_edges)
+                r = run_one(dev, ncam, p, iterations, 480, 270, n)
                 log(f"{r.device:8s} cams={ncam} particles={p:5d} {fmt(r)} ms (p50 {r.p50_ms:.2f}, max {r.max_ms:.2f})")
                 results.append(r)
+        if "defaults" in configs:
+            for p in particles:
+                r = run_one(dev, 4, p, iterations, 480, 270, n, config="defaults")
+                log(f"{r.device:8s} defaults cams=4 particles={p:5d} {fmt(r)} ms")
+                shipped.append(r)
     sweeps = []
     for dev in gpus:
         for p in sweep_particles:
-            r = run_one(dev, 4, p, iterations, 480, 270, frames, outline=outline, inner_edges=inner_edges)
+            r = run_one(dev, 4, p, iterations, 480, 270, frames)
             log(f"{r.device:8s} sweep particles={p:6d} {fmt(r)} ms")
             sweeps.append(r)
         for (w, h) in sweep_sizes:
             for p in (300, 1000):
-                r = run_one(dev, 4, p, iterations, w, h, frames, outline=outline, inner_edges=inner_edges)
+                r = run_one(dev, 4, p, iterations, w, h, frames)
                 log(f"{r.device:8s} sweep size={w}x{h} particles={p} {fmt(r)} ms")
                 sweeps.append(r)
     cpu_name = None
@@ -183,13 +207,15 @@ def main_bench(devices: list[str], frames: int, cpu_frames: int, cameras=(1, 2, 
     if gpus:
         gpu_name = next((r.device for r in results if not r.device.startswith("cpu")), None)
     doc = {"environment": environment(), "iterations": iterations,
-           "outline": outline or PSOParams().outline, "inner_edges": int(inner_edges),
            "results": [asdict(r) for r in results], "sweeps": [asdict(r) for r in sweeps],
+           "defaults": [asdict(r) for r in shipped],
            "cpu_path": "Warp CPU device (LLVM-compiled kernels, one core per launch), whole frame as a Warp CPU graph"}
     md = ["## Table I (4/2/1 cameras, 480x270, %d iterations)" % iterations, "",
           table1(results, cpu_name, gpu_name)]
     if sweeps:
         md += ["", "## Sweeps (4 cameras)", "", sweep_table(sweeps, "sweep")]
+    if shipped:
+        md += ["", "## The shipped defaults (4 cameras, 480x270; every default term)", "", sweep_table(shipped, "defaults")]
     doc["markdown"] = "\n".join(md)
     if out_json:
         with open(out_json, "w") as f:

@@ -1,4 +1,5 @@
-"""``trackerd bench``: the paper's Table I grid on CPU and GPU, and particle/resolution sweeps."""
+"""``trackerd bench``: the paper's Table I grid on CPU and GPU, particle/resolution sweeps, and the shipped
+defaults beside them (``--defaults``)."""
 from __future__ import annotations
 
 import argparse
@@ -22,10 +23,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sweep-particles", default="100,300,1000,2000,5000,10000",
                    help="GPU particle sweep at 4 cameras 480x270 ('' for none)")
     p.add_argument("--sweep-sizes", default="480x270,960x540,1920x1080", help="GPU resolution sweep ('' for none)")
-    p.add_argument("--outline", choices=("rows", "rows+columns"), default=None,
-                   help="outline samples of the edge term (default: the tracker's, rows+columns)")
-    p.add_argument("--inner-edges", type=int, default=0,
-                   help="inner-edge samples per cone side of the edge term (default 0: off)")
+    p.add_argument("--defaults", action="store_true",
+                   help="also time the shipped tracker (every default term) at 4 cameras beside the paper's swarm")
     p.add_argument("--json", default="bench.json", help="write all results here (default bench.json)")
 
 
@@ -43,7 +42,7 @@ def run(args) -> int:
                      particles=ints(args.particles), iterations=args.iterations,
                      sweep_particles=ints(args.sweep_particles),
                      sweep_sizes=[_size(s) for s in args.sweep_sizes.split(",") if s.strip()],
-                     out_json=args.json, outline=args.outline, inner_edges=args.inner_edges)
+                     out_json=args.json, configs=("paper", "defaults") if args.defaults else ("paper",))
     print()
     print(doc["environment"])
     print(doc["markdown"])

@@ -17,8 +17,8 @@ log = logging.getLogger("trackerd.demo")
 BVH = Path(__file__).resolve().parent.parent / "data" / "cmu_131_01.bvh"
 
 # A swarm the 2-core CPU runs at about 100 ms per frame at 480x270 (the paper's 300 x 10 runs on a GPU).
-CPU_TRACKER = {"particles": 200, "iterations": 10, "init_particles": 200, "init_iterations": 10,
-               "init_rounds": 2, "init_headings": 8}
+CPU_TRACKER = {"particles": 200, "iterations": 10,
+               "advanced": {"init_particles": 200, "init_iterations": 10, "init_rounds": 2, "init_headings": 8}}
 
 
 def add_arguments(parser) -> None:

@@ -12,6 +12,7 @@ import logging
 import sys
 from pathlib import Path
 
+from trackerd import schema
 from trackerd.commands import json_option
 
 log = logging.getLogger("trackerd.replay")
@@ -60,7 +61,7 @@ def add_replay_arguments(parser, *, recording: bool = True) -> None:
     parser.add_argument("--seed", type=int, default=None, help="random seed of the swarm")
     parser.add_argument("--tracker", default=None, metavar="JSON",
                         help="JSON object of extra tracker settings (TrackerConfig fields), e.g. "
-                             "'{\"init_slice\": 2}'")
+                             "'{\"advanced\": {\"init_slice\": 2}}'")
     parser.add_argument("--device", action="append", default=None, metavar="DEV",
                         help="compute device: cpu, cuda, cuda:N (repeat for several)")
     parser.add_argument("--fallback-to-cpu", action="store_true", default=None,
@@ -125,7 +126,7 @@ def replay_doc(args, base: dict | None = None, recording=None) -> dict:
         doc["ring_buffer"] = {**(doc.get("ring_buffer") or {}), "policy": "live"}
     trk = dict(doc.get("tracker") or {})
     if getattr(args, "tracker", None):
-        trk.update(json_option(args.tracker, "--tracker", "TrackerConfig fields"))
+        trk = schema.merge(trk, json_option(args.tracker, "--tracker", "tracker settings"))
     for k in ("particles", "iterations", "seed"):
         if getattr(args, k) is not None:
             trk[k] = getattr(args, k)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 
+from trackerd import schema
 from trackerd.commands import json_option
 
 
@@ -28,7 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start", type=int, default=0, help="first frame")
     p.add_argument("--frames", type=int, default=None, help="number of frames")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--tracker", default=None, help="JSON object of extra TrackerConfig fields")
+    p.add_argument("--tracker", default=None, metavar="JSON",
+                   help='tracker settings as a JSON object, e.g. \'{"advanced": {"appearance": 0}}\' (docs/configuration.md)')
     p.add_argument("--processing", default=None,
                    help="JSON object of extra image-processing fields (the config file's imaging keys), "
                         "e.g. '{\"edge_method\": \"silhouette+canny\"}'")
@@ -50,10 +52,11 @@ def run(args) -> int:
     from trackerd.formats.recording import Recording
     from trackerd.track.tracker import TrackerConfig
     rec = Recording.open(args.recording)
-    extra = json_option(args.tracker, "--tracker", "TrackerConfig fields")
+    extra = json_option(args.tracker, "--tracker", "tracker settings")
     proc_extra = json_option(args.processing, "--processing", "image-processing fields")
-    cfg = TrackerConfig.from_dict({"particles": args.particles, "iterations": args.iterations, "seed": args.seed,
-                                   "fps": float(rec.fps), **extra}, source="command line")
+    cfg = TrackerConfig.from_dict(schema.merge({"particles": args.particles, "iterations": args.iterations,
+                                                "seed": args.seed, "fps": float(rec.fps)}, extra),
+                                  source="command line")
     has_plates = all(rec.background(i) is not None for i in range(len(rec.entries)))
     method = args.background or ("plate" if has_plates else "median")
     proc = ProcessingConfig.from_dict({"tracking_size": args.size or default_tracking_size(rec),

@@ -185,7 +185,8 @@ class Pipeline:
         from trackerd.outputs.publisher import CurveConfig as PubCurve
         from trackerd.outputs.publisher import Publisher
         from trackerd.outputs.timing import TimingLog
-        from trackerd.track.tracker import Tracker, edge_cue_warning
+        from trackerd.track.config import edge_cue_warning
+        from trackerd.track.tracker import Tracker
 
         cfg = self.cfg
         t0 = time.monotonic()

@@ -44,13 +44,12 @@ import logging
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, fields
-from typing import Literal
 
 import cv2
 import numpy as np
 
 from trackerd.errors import ConfigError, InputError
+from trackerd.imaging.config import BACKGROUND_METHODS, EDGE_METHODS, ProcessingConfig
 from trackerd.records import FrameSet, Observation, ObservationSet
 
 __all__ = [
@@ -62,120 +61,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-BACKGROUND_METHODS = ("plate", "median", "mog2", "knn")
-EDGE_METHODS = ("silhouette", "silhouette+canny", "canny")
 STAGES = ("resize", "segment", "clean", "edges", "distance")
-
-
-@dataclass(frozen=True)
-class ProcessingConfig:
-    """Options of the image-processing stage (the ``imaging`` section of the daemon's config)."""
-
-    tracking_size: tuple[int, int] | None = (480, 270)
-    """(width, height) in pixels that frames are resized to before segmentation; None keeps the input size."""
-    background: Literal["plate", "median", "mog2", "knn"] = "plate"
-    """Background model per camera, see the module docstring."""
-    threshold: float = 30.0
-    """Plate models: foreground candidate when max over B, G, R of |frame - plate| exceeds this (0..255)."""
-    shadow_suppression: bool = True
-    """Remove shadow pixels (plate: Horprasert test; MOG2/KNN: their shadow label)."""
-    shadow_brightness_min: float = 0.6
-    """Darkest shadow accepted, as the brightness ratio alpha = I.E / E.E (a darker pixel is foreground)."""
-    shadow_brightness_max: float = 0.97
-    """Lightest shadow: alpha above this is not a shadow (the candidate is foreground)."""
-    shadow_chroma_max: float = 0.10
-    """Largest normalised chromaticity distortion |I - alpha E| / |E| of a shadow pixel."""
-    median_frames: int = 30
-    """MedianBackground: number of first frames whose per-pixel median becomes the plate."""
-    mog2_var_threshold: float = 16.0
-    """MOG2 varThreshold (squared Mahalanobis distance)."""
-    knn_dist2_threshold: float = 400.0
-    """KNN dist2Threshold (squared distance)."""
-    adaptive_history: int = 500
-    """MOG2/KNN history length (frames)."""
-    warmup_frames: int = 30
-    """MOG2/KNN: frames learnt at OpenCV's automatic rate before observations are valid."""
-    learning_rate: float = 0.0
-    """MOG2/KNN learning rate after the warm-up; 0 freezes the model (a still subject does not fade)."""
-    open_size: int = 3
-    """Elliptical kernel size of the morphological opening (0 or 1: none)."""
-    close_size: int = 7
-    """Elliptical kernel size of the morphological closing (0 or 1: none)."""
-    max_components: int = 1
-    """Keep at most this many connected components (largest first); 0 keeps all that pass the area tests."""
-    keep_fraction: float = 0.2
-    """Keep components with at least this fraction of the largest component's area."""
-    min_component_area: int = 50
-    """Drop components smaller than this (pixels at tracking resolution)."""
-    fill_holes_max: float = 0.05
-    """Fill holes of at most this fraction of the silhouette area (0: no filling, 1: fill every hole)."""
-    min_foreground_px: int = 0
-    """Observations with fewer silhouette pixels are marked invalid (0: never)."""
-    edge_method: Literal["silhouette", "silhouette+canny", "canny"] = "silhouette+canny"
-    """Edge pixels for the distance map: silhouette boundary, plus Canny inside it, or Canny only."""
-    canny_low: float = 50.0
-    """Canny lower hysteresis threshold."""
-    canny_high: float = 150.0
-    """Canny upper hysteresis threshold."""
-    canny_dilate: int = 5
-    """Canny edges are kept inside the silhouette dilated by this kernel size."""
-    distance_max: float = 30.0
-    """Distance (pixels at tracking resolution) that maps to 1.0 in the normalised distance map."""
-
-    def __post_init__(self):
-        def bad(name, expected, got):
-            raise ConfigError(None, f"imaging.{name}", expected, got)
-
-        if self.tracking_size is not None:
-            ts = self.tracking_size
-            if (not isinstance(ts, (tuple, list)) or len(ts) != 2
-                    or not all(isinstance(v, (int, np.integer)) and v >= 8 for v in ts)):
-                bad("tracking_size", "[width, height], integers >= 8, or null", ts)
-            object.__setattr__(self, "tracking_size", (int(ts[0]), int(ts[1])))
-        if self.background not in BACKGROUND_METHODS:
-            bad("background", "one of " + ", ".join(BACKGROUND_METHODS), self.background)
-        if self.edge_method not in EDGE_METHODS:
-            bad("edge_method", "one of " + ", ".join(EDGE_METHODS), self.edge_method)
-        if not 0.0 <= self.threshold <= 255.0:
-            bad("threshold", "a number in [0, 255]", self.threshold)
-        if not 0.0 <= self.shadow_brightness_min <= self.shadow_brightness_max <= 1.0:
-            bad("shadow_brightness_min/max", "0 <= min <= max <= 1",
-                (self.shadow_brightness_min, self.shadow_brightness_max))
-        if not self.shadow_chroma_max >= 0.0:
-            bad("shadow_chroma_max", "a number >= 0", self.shadow_chroma_max)
-        for name in ("median_frames", "adaptive_history"):
-            if int(getattr(self, name)) < 1:
-                bad(name, "an integer >= 1", getattr(self, name))
-        for name in ("warmup_frames", "open_size", "close_size", "max_components",
-                     "min_component_area", "min_foreground_px", "canny_dilate"):
-            if int(getattr(self, name)) < 0:
-                bad(name, "an integer >= 0", getattr(self, name))
-        if not 0.0 <= self.learning_rate <= 1.0:
-            bad("learning_rate", "a number in [0, 1]", self.learning_rate)
-        if not 0.0 <= self.keep_fraction <= 1.0:
-            bad("keep_fraction", "a number in [0, 1]", self.keep_fraction)
-        if not 0.0 <= self.fill_holes_max <= 1.0:
-            bad("fill_holes_max", "a number in [0, 1]", self.fill_holes_max)
-        if not self.distance_max > 0.0:
-            bad("distance_max", "a number > 0 (pixels)", self.distance_max)
-
-    @classmethod
-    def from_dict(cls, d: dict, source=None) -> "ProcessingConfig":
-        """Build from a parsed YAML mapping; unknown keys are rejected with the allowed ones named."""
-        if not isinstance(d, dict):
-            raise ConfigError(source, "imaging", "a mapping", d)
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ConfigError(source, f"imaging.{unknown[0]}", "one of " + ", ".join(sorted(names)),
-                              unknown[0])
-        kw = dict(d)
-        if isinstance(kw.get("tracking_size"), list):
-            kw["tracking_size"] = tuple(kw["tracking_size"])
-        try:
-            return cls(**kw)
-        except ConfigError as e:
-            raise ConfigError(source, e.field, e.expected, e.got) from None
 
 
 # --------------------------------------------------------------------------- helpers

@@ -3,7 +3,7 @@
 The silhouette and its outline hold a forearm in front of the torso, or turned about its upper arm,
 only weakly (docs/accuracy.md, Session 8); its colour against the shirt (skin, a sleeve of another
 colour) does. When the automatic start has found the pose, every cone is sampled at the points the
-fitness kernel scores (:func:`trackerd.track.reference.appearance_points`: a grid inside its projected
+fitness kernel scores (:func:`trackerd.track.geometry.appearance_points`: a grid inside its projected
 trapezoid) in every camera; the samples another cone hides, or that fall outside the silhouette, are
 left out, and the median chromaticity (b, g, r / (b + g + r + 10): shading changes the brightness,
 not the hue) of the rest is the cone's colour. A cone with fewer than ``min_samples`` usable samples
@@ -23,7 +23,7 @@ import numpy as np
 
 from trackerd.model.body import NSEG, SEGMENTS, BodyDims
 from trackerd.model.camera import Camera
-from trackerd.track.reference import (APPEAR_ACROSS, INNER_MARGIN, appearance_points, appearance_visible, chromaticity,
+from trackerd.track.geometry import (APPEAR_ACROSS, INNER_MARGIN, appearance_points, appearance_visible, chromaticity,
                           f32, side_t, project_trapezoids)
 
 
@@ -57,7 +57,7 @@ def cone_samples(state, body: BodyDims, cameras: list[Camera], images, silhouett
     cameras with an image (``images`` BGR uint8 at tracking resolution, None for a camera without
     one or not valid in this frame). The same samples, in the same order, as
     :func:`cone_samples_reference`, all of a camera's at once (numpy): a track that follows the
-    colours (``tracker.appearance_update``) learns them in every frame."""
+    colours (``tracker.advanced.appearance_update``) learns them in every frame."""
     t = side_t(along)
     out: list[list[np.ndarray]] = [[] for _ in range(NSEG)]
     for c, quads, oks, depth in _imaged_views(state, body, cameras, images):
@@ -84,7 +84,7 @@ def cone_samples(state, body: BodyDims, cameras: list[Camera], images, silhouett
 def _hidden(q: np.ndarray, ok: np.ndarray, z: np.ndarray, pts: np.ndarray, zs: np.ndarray) -> np.ndarray:
     """(11, along, 3) whether another cone whose axis is over INNER_MARGIN nearer covers each sample
     point of ``pts`` (11, along, 3, 2) at its cone's axis depth ``zs`` (11, along): the hidden half
-    of trackerd.track.reference._cover for every point and every other cone at once."""
+    of trackerd.track.geometry._cover for every point and every other cone at once."""
     n = q.shape[0]
     p = pts[:, :, :, None, :]                                  # (11, A, 3, 1, 2) against cone j
     qy = q[:, :, 1]
@@ -112,7 +112,7 @@ def _hidden(q: np.ndarray, ok: np.ndarray, z: np.ndarray, pts: np.ndarray, zs: n
 def cone_samples_reference(state, body: BodyDims, cameras: list[Camera], images, silhouettes,
                            along: int) -> list[list[np.ndarray]]:
     """:func:`cone_samples` point by point, through the fitness reference's own visibility test
-    (trackerd.track.reference.appearance_visible): the oracle the vectorised version is tested against."""
+    (trackerd.track.geometry.appearance_visible): the oracle the vectorised version is tested against."""
     t = side_t(along)
     out: list[list[np.ndarray]] = [[] for _ in range(NSEG)]
     for c, quads, oks, depth in _imaged_views(state, body, cameras, images):

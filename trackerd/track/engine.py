@@ -10,16 +10,16 @@ stream are process-global in Warp, and several evaluation threads may share the 
 from __future__ import annotations
 
 import logging
-import os
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
-from trackerd.model.body import ALL_CONES, DOF_LOWER, DOF_UPPER, NDOF, NSEG, BodyDims
+from trackerd.model.body import DOF_LOWER, DOF_UPPER, NDOF, NSEG, BodyDims, neutral_pose
 from trackerd.model.camera import Camera
 from trackerd.errors import DeviceError
+from trackerd.track.config import INNER_CONES, TrackerConfig, cooperative_masks, prior_weights
 from trackerd.track.kernels import fitness as kfit
 from trackerd.track.kernels import project as kproj
 from trackerd.track.kernels import swarm as kswarm
@@ -53,115 +53,35 @@ def load_kernels(device) -> None:
         _LOADED.add(key)
 
 
-MAX_GROUPS = 4   # particle groups of a cooperative stage (kernels/swarm.py mask_row takes three cuts)
+MIN_DEPTH = 0.05   # m: a cone with a corner closer than this to a camera's plane is not drawn there
 
 
-def group_cuts(share, groups: int, particles: int) -> tuple:
-    """The first particle of each cooperative group after the first: ``share`` is the first group's
-    share of the swarm (two groups) or the shares of all groups but the last (a sequence of
-    ``groups`` - 1 numbers); every group keeps at least one particle. () where the swarm has too few
-    particles to split."""
-    if groups < 2 or particles < groups:
-        return ()
-    if groups > MAX_GROUPS:
-        raise ValueError(f"a cooperative stage has at most {MAX_GROUPS} particle groups (got {groups})")
-    shares = [float(share)] if np.isscalar(share) else [float(v) for v in share]
-    if len(shares) != groups - 1:
-        raise ValueError(f"{groups} cooperative groups take {groups - 1} shares (got {len(shares)})")
-    cuts, start = [], 0
-    for k, c in enumerate(np.cumsum(shares)):
-        start = int(min(max(round(c * particles), start + 1), particles - (groups - 1 - k)))
-        cuts.append(start)
-    return tuple(cuts)
+def group_cut(share: float, particles: int) -> int:
+    """The first particle of the cooperative schedule's second group: ``share`` of the swarm in the
+    first, at least one particle in each; NOCUT (one group) where the swarm has fewer than two."""
+    if particles < 2:
+        return int(kswarm.NOCUT)
+    return int(min(max(round(float(share) * particles), 1), particles - 1))
 
 
-def cut_vector(cuts: tuple):
-    """A stage's group cuts as the kernels' wp.vec3i, absent groups at NOCUT."""
-    c = list(cuts) + [int(kswarm.NOCUT)] * (3 - len(cuts))
-    return wp.vec3i(*c)
+@dataclass(frozen=True)
+class Sampling:
+    """The spreads a swarm samples with (each (26,)): re-diversification sd, initial velocity sd,
+    velocity clamp, and the gain of the constant-velocity prediction."""
 
+    sigma: np.ndarray
+    sigma_v: np.ndarray
+    vmax: np.ndarray
+    motion: np.ndarray
 
-@dataclass
-class PSOParams:
-    """Global-best PSO coefficients and the per-DOF sampling scales (all arrays are (26,))."""
-
-    w: float = 0.7             # inertia
-    c1: float = 1.5            # cognitive
-    c2: float = 1.5            # social
-    w1: float = 1.0            # exponent of the silhouette overlap term f1
-    w2: float = 1.0            # exponent of the edge term f2
-    coverage: float = 0.5      # f1 = (1 - coverage) overlap/model + coverage overlap/silhouette
-    sigma: np.ndarray = field(default_factory=lambda: np.full(NDOF, 0.05))     # re-diversification sd
-    sigma_v: np.ndarray = field(default_factory=lambda: np.full(NDOF, 0.02))   # initial velocity sd
-    vmax: np.ndarray = field(default_factory=lambda: np.full(NDOF, 0.1))       # velocity clamp
-    motion: np.ndarray = field(default_factory=lambda: np.zeros(NDOF))         # constant-velocity prediction gain
-    # adaptive spread (kernels/swarm.py adapt_spread, at the end of every frame, in the graph): the
-    # next frame samples each DOF with sigma x clip(adaptive_spread |change| / sigma, 1, adaptive_max),
-    # its velocities likewise (0: the configured spread always)
-    adaptive_spread: float = 0.0
-    adaptive_max: float = 3.0
-    min_depth: float = 0.05    # corners closer than this to the camera plane (m) invalidate a cone
-    wide_every: int = 0        # every n-th particle re-diversifies with wide_scale x sigma (0: none)
-    wide_scale: float = 3.0
-    # pelvis couplings (kernels/swarm.py coupling_of): the spine (trunk_coupling) and the hips
-    # (hip_coupling) move relative to the pelvis's orientation where both are searched (0: as they are)
-    trunk_coupling: float = 0.0
-    hip_coupling: float = 0.0
-    # hierarchical schedule: (iterations, DOF mask) per stage; None = the paper's flat PSO, one stage
-    # of all iterations over all DOFs. Each later stage re-diversifies around the global best. A
-    # stage's mask of shape (G, 26), G = 2..4, makes it cooperative (kernels/swarm.py mask_row): G
-    # particle groups search side by side, the first cooperative_share of the particles the first
-    # row's DOFs, the rest the second's (with more groups: cooperative_share lists the shares of all
-    # but the last group; group_cuts), each group's other DOFs held (cooperative_context)
-    stages: list | None = None
-    cooperative_share: float | tuple = 0.5
-    # the DOFs a cooperative group does not search: "global", the global best's; "groups", the best's
-    # of the group that searches them, its own best as the social pull (cooperative coevolution: the
-    # groups' progress of an iteration meets in the next one)
-    cooperative_context: str = "groups"
-    # limb resets: every reset_every-th particle samples one limb around ``rest`` (26,) with
-    # reset_scale x sigma or uniformly (kernels/swarm.py reset_limbs; 0: off)
-    rest: np.ndarray | None = None
-    # pose prior (kernels/swarm.py prior_penalty): per DOF, a weight of the squared offset from
-    # ``rest`` that the swarm adds to a pose's fitness when it compares poses (the reported fitness
-    # is without it); None: none
-    prior: np.ndarray | None = None
-    reset_every: int = 0
-    reset_scale: float = 3.0
-    reset_uniform: bool = False  # True: uniformly within the DOF limits instead
-    reset_fraction: float = 1.0  # probability that each of the reset limb's DOFs is re-drawn
-    swap_every: int = 0        # every n-th particle takes the legs swapped left/right (kernels/swarm.py swap_legs; 0: off)
-    forearm_every: int = 0     # every n-th particle re-draws one forearm (kernels/swarm.py reset_forearms; 0: off)
-    forearm_margin: float = 0.0  # the fitness by which such a particle must beat the rest to become the best
-    outline: str = "rows+columns"  # where the edge term samples the model outline: run ends along
-                               # rows and columns, or along rows only ("rows")
-    inner_edges: int = 0       # inner-edge samples per cone side (0: off): where a cone lies in front
-                               # of another, its sides are sampled in the edge distance map too
-    inner_cones: int = ALL_CONES  # bit s: cone s (trackerd.model.body.SEGMENTS order) has inner samples
-    # appearance term (kernels/fitness.py appearance_fitness): the exponent w3 of f3 (0: off, and no
-    # colour image is copied), sample points along each cone's axis, and the colour tolerance
-    appearance: float = 0.0
-    appearance_samples: int = 4
-    appearance_tau: float = 0.08
-    # per stage of the plan, the bit mask of the cones the appearance term samples there (None: all;
-    # trackerd.track.tracker.stage_cones)
-    appearance_stage_cones: list | None = None
-    appearance_cones: int = ALL_CONES  # the cones sampled at all (bit s: SEGMENTS[s])
-
-    def stage_plan(self, iterations: int) -> list[tuple[int, np.ndarray]]:
-        """[(iterations, mask), ...]: mask (26,) for a stage, (G, 26) for a cooperative one of G groups."""
-        if not self.stages:
-            return [(int(iterations), np.ones(NDOF))]
-        plan = []
-        for n, m in self.stages:
-            m = np.asarray(m, dtype=np.float64)
-            if not (m.shape == (NDOF,) or (m.ndim == 2 and 2 <= m.shape[0] <= MAX_GROUPS and m.shape[1] == NDOF)):
-                raise ValueError(f"a stage's DOF mask has shape ({NDOF},) or (G, {NDOF}), G from 2 to {MAX_GROUPS} "
-                                 f"(got {m.shape})")
-            plan.append((int(n), m))
-        if sum(n for n, _ in plan) != iterations or any(n < 1 for n, _ in plan):
-            raise ValueError(f"stage iterations {[n for n, _ in plan]} must be >= 1 and sum to {iterations}")
-        return plan
+    @classmethod
+    def of(cls, cfg: TrackerConfig) -> "Sampling":
+        """The tracker's: sigma from the groups' speeds and the frame rate (TrackerConfig.sigma)."""
+        a = cfg.advanced
+        sigma = cfg.sigma()
+        motion = np.full(NDOF, a.joint_motion_gain)
+        motion[:3] = a.motion_gain
+        return cls(sigma, a.velocity_init * sigma, a.velocity_clamp * sigma, motion)
 
 
 @dataclass
@@ -176,71 +96,61 @@ class FrameResult:
 class SwarmEngine:
     """One particle swarm over one rig of cameras on one device."""
 
-    def __init__(self, cameras: list[Camera], body: BodyDims, particles: int, iterations: int,
-                 params: PSOParams | None = None, device: str = "cpu", seed: int = 0,
-                 use_graph: bool | None = None, block_dim: int | None = None,
-                 cams_per_block: int | None = None):
-        if particles < 1 or iterations < 1:
-            raise ValueError("particles and iterations must be >= 1")
+    def __init__(self, cameras: list[Camera], body: BodyDims, config: TrackerConfig | None = None, *,
+                 device: str = "cpu", seed: int | None = None, sampling: Sampling | None = None,
+                 use_graph: bool = True, block_dim: int | None = None):
+        """A swarm of ``config.particles`` running ``config.iterations`` per frame with
+        ``config.advanced``'s constants (``sampling``: spreads other than the tracker's own, e.g. the
+        automatic start's); ``seed``: the random streams' (``config.seed`` by default); ``use_graph``
+        False launches the kernels one by one (tests compare both)."""
+        cfg = config or TrackerConfig()
         sizes = {(c.width, c.height) for c in cameras}
         if len(sizes) != 1:
             raise ValueError(f"all cameras must share the tracking resolution, got {sorted(sizes)}")
         self.cameras = cameras
         self.width, self.height = sizes.pop()
-        self.P, self.K, self.C = int(particles), int(iterations), len(cameras)
-        self.params = params or PSOParams()
+        self.config = cfg
+        self.P, self.K, self.C = int(cfg.particles), int(cfg.iterations), len(cameras)
         self.device = resolve_device(device)
         self.is_cuda = self.device.is_cuda
         self.stream = wp.Stream(self.device) if self.is_cuda else None
-        # tuning override for benchmarks: TRACKERD_BLOCK_DIM (docs/benchmarks.md)
-        env_bd = os.environ.get("TRACKERD_BLOCK_DIM")
-        self.block_dim = block_dim or (int(env_bd) if env_bd and self.is_cuda else 32 if self.is_cuda else 1)
-        # cameras per rasteriser block (CUDA only; TRACKERD_CAMS_PER_BLOCK for benchmarks)
-        env_cpb = os.environ.get("TRACKERD_CAMS_PER_BLOCK")
-        cpb = cams_per_block or (int(env_cpb) if env_cpb else 1)
-        self.cams_per_block = max(1, min(int(cpb), self.C)) if self.is_cuda else 1
+        self.block_dim = block_dim or (32 if self.is_cuda else 1)
         self.gb_block = 256 if self.is_cuda else 1
         load_kernels(self.device)
-        self._alloc(body, seed)
+        self._alloc(body, cfg.seed if seed is None else seed, sampling or Sampling.of(cfg))
         self.graph = None
-        want_graph = True if use_graph is None else use_graph
-        if want_graph:
+        if use_graph:
             self._capture()
 
     # ------------------------------------------------------------------ buffers
-    def _alloc(self, body: BodyDims, seed: int) -> None:
+    def _alloc(self, body: BodyDims, seed: int, sampling: Sampling) -> None:
         d, P, C, H, W = self.device, self.P, self.C, self.height, self.width
         f32 = np.float32
         arr = lambda a, dt=float: wp.array(np.asarray(a, dtype=f32) if dt is float else a, dtype=dt, device=d)
         pinned = self.is_cuda
+        a = self.config.advanced
         self.body = arr(body.as_vector())
         self.lo = arr(DOF_LOWER)
         self.hi = arr(DOF_UPPER)
-        p = self.params
-        self.sigma = arr(p.sigma)
-        self.sigma_v = arr(p.sigma_v)
-        self.vmax = arr(p.vmax)
+        self.sigma = arr(sampling.sigma)
+        self.sigma_v = arr(sampling.sigma_v)
+        self.vmax = arr(sampling.vmax)
         # the configured spreads; sigma, sigma_v and vmax above are the ones in force (adapt_spread)
-        self.sigma0 = arr(p.sigma)
-        self.sigma_v0 = arr(p.sigma_v)
-        self.vmax0 = arr(p.vmax)
-        self.motion = arr(p.motion)
-        self.rest = arr(np.zeros(NDOF) if p.rest is None else p.rest)
-        self.prior_w = arr(np.zeros(NDOF) if p.prior is None else p.prior)
-        self.plan = p.stage_plan(self.K)
-        # the DOF masks: one row per stage, one per particle group for a cooperative stage (its
-        # groups start at ``cuts``); stage_rows[i]: (stage i's first row, its cuts; (): not cooperative)
-        rows, self.stage_rows = [], []
-        for _, m in self.plan:
-            cuts = group_cuts(p.cooperative_share, m.shape[0], P) if m.ndim == 2 else ()
-            if cuts:
-                self.stage_rows.append((len(rows), cuts))
-                rows += list(m)
-            else:
-                self.stage_rows.append((len(rows), ()))
-                rows.append(m if m.ndim == 1 else m.max(axis=0))
-        self.stage_cut = [cut_vector(c) for _, c in self.stage_rows]       # the kernels' form of each stage's cuts
-        self.masks = wp.array(np.stack(rows).astype(f32), dtype=float, device=d)
+        self.sigma0 = arr(sampling.sigma)
+        self.sigma_v0 = arr(sampling.sigma_v)
+        self.vmax0 = arr(sampling.vmax)
+        self.motion = arr(sampling.motion)
+        self.rest = arr(neutral_pose(body))
+        self.prior_w = arr(prior_weights(a.pose_prior))
+        # the DOF masks: one row per particle group (mask_row: the particles from ``cut`` on search
+        # row 1); the flat schedule, or a swarm too small to split, searches one row
+        self.cut = int(kswarm.NOCUT)
+        rows = np.ones((1, NDOF))
+        if self.config.schedule == "cooperative":
+            masks = cooperative_masks(a.cooperative_groups)
+            self.cut = group_cut(a.cooperative_share, P)
+            rows = masks if self.cut != int(kswarm.NOCUT) else masks.max(axis=0, keepdims=True)
+        self.masks = wp.array(rows.astype(f32), dtype=float, device=d)
         self.cam_R = wp.array(np.stack([c.R for c in self.cameras]).astype(f32), dtype=wp.mat33, device=d)
         self.cam_t = wp.array(np.stack([c.t for c in self.cameras]).astype(f32), dtype=wp.vec3, device=d)
         self.cam_K = wp.array(np.stack([c.K for c in self.cameras]).astype(f32), dtype=wp.mat33, device=d)
@@ -254,19 +164,13 @@ class SwarmEngine:
         self.h_dist = wp.zeros((C, H, W), dtype=float, device="cpu", pinned=pinned)
         self.h_valid = wp.zeros(C, dtype=wp.int32, device="cpu", pinned=pinned)
         self.pref = wp.zeros((C, H, W + 1), dtype=wp.int32, device=d)
-        # the appearance term's colour images and cone models: row i for stage i of the plan, the
-        # last row (all sampled cones) for evaluate_states; models[i, s][3] 1: cone s has a colour and
-        # is sampled in that stage (none until set_appearance)
-        self.use_appearance = p.appearance > 0
+        # the appearance term's colour images and cone models: models[s][3] 1: cone s has a colour
+        # (none until set_appearance)
+        self.use_appearance = a.appearance > 0
         ci = (C, H, W, 3) if self.use_appearance else (C, 1, 1, 3)
         self.image = wp.zeros(ci, dtype=wp.uint8, device=d)
         self.h_image = wp.zeros(ci, dtype=wp.uint8, device="cpu", pinned=pinned)
-        self.models = wp.zeros((len(self.plan) + 1, NSEG), dtype=wp.vec4, device=d)
-        cones = p.appearance_stage_cones or [ALL_CONES] * len(self.plan)
-        if len(cones) != len(self.plan):
-            raise ValueError(f"appearance_stage_cones: one cone mask per stage ({len(self.plan)}), got {len(cones)}")
-        self.stage_cones = np.array([[((int(m) & int(p.appearance_cones)) >> s) & 1 for s in range(NSEG)]
-                                     for m in list(cones) + [ALL_CONES]], bool)
+        self.models = wp.zeros(NSEG, dtype=wp.vec4, device=d)
         self.sil_area = wp.zeros(C, dtype=wp.int32, device=d)
         self.chunk_sum = wp.zeros((C, H, kfit.PREFIX_CHUNKS), dtype=wp.int32, device=d)
         # swarm
@@ -292,10 +196,7 @@ class SwarmEngine:
         self.pbest_cam_fit = wp.zeros((P, C), dtype=float, device=d)
         self.pbest_cam_iou = wp.zeros((P, C), dtype=float, device=d)
         self.best_key = wp.zeros(1, dtype=wp.uint64, device=d)
-        self.group_key = wp.zeros(MAX_GROUPS, dtype=wp.uint64, device=d)   # the cooperative groups' bests
-        if p.cooperative_context not in ("global", "groups"):
-            raise ValueError(f"cooperative_context: global or groups (got {p.cooperative_context!r})")
-        self.context = 1 if p.cooperative_context == "groups" else 0
+        self.group_key = wp.zeros(2, dtype=wp.uint64, device=d)   # the cooperative groups' bests
         self.history = wp.zeros(self.K, dtype=float, device=d)
         self.center_prev = wp.zeros(NDOF, dtype=float, device=d)
         self.center_prev2 = wp.zeros(NDOF, dtype=float, device=d)
@@ -331,32 +232,25 @@ class SwarmEngine:
         self._launch(kfit.row_chunk_sums, dim, [self.sil, self.chunk_sum, self.sil_area])
         self._launch(kfit.row_prefix, dim, [self.sil, self.chunk_sum, self.pref])
 
-    def _evaluate(self, stage: int | None = None):
-        """FK, projection, rasterisation/fitness and pbest for the current positions x (``stage``:
-        the plan's stage, for the cones the appearance term scores; None: all cones)."""
-        P, C = self.P, self.C
+    def _evaluate(self):
+        """FK, projection, rasterisation/fitness and pbest for the current positions x."""
+        P, C, a = self.P, self.C, self.config.advanced
         self._launch(kproj.forward_kinematics_chains, (5, P), [self.x, self.body, self.cones_a, self.cones_b,
                                                                self.joints])
         self._launch(kproj.project_trapezoids, (P, C, NSEG),
                      [self.cones_a, self.cones_b, self.body, self.cam_R, self.cam_t, self.cam_K, self.cam_dist,
-                      self.cam_center, float(self.params.min_depth), self.quads, self.quad_ok, self.quad_y,
+                      self.cam_center, float(MIN_DEPTH), self.quads, self.quad_ok, self.quad_y,
                       self.quad_x, self.quad_z])
-        cpb = self.cams_per_block
-        wp.launch_tiled(kfit.rasterize_fitness, dim=[P, (C + cpb - 1) // cpb],
+        wp.launch_tiled(kfit.rasterize_fitness, dim=[P, C],
                         inputs=[self.quads, self.quad_y, self.quad_x, self.quad_z, self.pref, self.dist,
-                                self.sil_area, float(self.params.w1), float(self.params.w2),
-                                float(self.params.coverage),
-                                int(self.params.outline == "rows+columns"), int(self.params.inner_edges),
-                                int(self.params.inner_cones), cpb, self.counts, self.cam_fit,
-                                self.cam_iou],
-                        block_dim=self.block_dim * cpb, device=self.device, stream=self.stream)
-        row = len(self.plan) if stage is None else stage
-        if self.use_appearance and self.stage_cones[row].any():   # a stage that samples no cone: nothing to add
+                                self.sil_area, float(a.w1), float(a.w2), int(a.inner_edges), int(INNER_CONES),
+                                self.counts, self.cam_fit, self.cam_iou],
+                        block_dim=self.block_dim, device=self.device, stream=self.stream)
+        if self.use_appearance:
             wp.launch_tiled(kfit.appearance_fitness, dim=[P, C],
-                            inputs=[self.quads, self.quad_y, self.quad_z, self.image,
-                                    self.models[row],
-                                    int(self.params.appearance_samples), float(self.params.appearance_tau),
-                                    float(self.params.appearance), self.cam_fit],
+                            inputs=[self.quads, self.quad_y, self.quad_z, self.image, self.models,
+                                    int(a.appearance_samples), float(a.appearance_tau),
+                                    float(a.appearance), self.cam_fit],
                             block_dim=self.block_dim, device=self.device, stream=self.stream)
         self._launch(kswarm.update_pbest, P, [self.cam_fit, self.cam_iou, self.cam_valid, self.x, self.handicap,
                                               self.prior_w, self.rest, self.fit, self.pbest, self.pbest_f, self.pbest_cam_fit,
@@ -364,13 +258,13 @@ class SwarmEngine:
 
     @property
     def split(self) -> int:
-        """The first particle of the second group of the first cooperative stage (0: none)."""
-        return next((c[0] for _, c in self.stage_rows if c), 0)
+        """The first particle of the cooperative schedule's second group (0: one group)."""
+        return 0 if self.cut == int(kswarm.NOCUT) else self.cut
 
-    def _global_best(self, k: int, stage: int):
-        if self.stage_rows[stage][1] and self.context == 1:
-            self._launch(kswarm.reset_keys, MAX_GROUPS, [self.group_key])
-            self._launch(kswarm.group_best, self.P, [self.pbest_f, self.stage_cut[stage], self.group_key])
+    def _global_best(self, k: int):
+        if self.split:
+            self._launch(kswarm.reset_keys, 2, [self.group_key])
+            self._launch(kswarm.group_best, self.P, [self.pbest_f, self.cut, self.group_key])
         self._launch(kswarm.reset_best, 1, [self.best_key])
         nblocks = (self.P + self.gb_block - 1) // self.gb_block
         wp.launch_tiled(kswarm.global_best, dim=[nblocks], inputs=[self.pbest_f, self.best_key],
@@ -380,62 +274,44 @@ class SwarmEngine:
 
     def _frame_sequence(self):
         """Everything one frame does, in order; recorded once into the graph."""
-        p, s = self.params, self.stream
+        a, s = self.config.advanced, self.stream
         self._upload_observations()
         self._launch(kswarm.rediversify, self.P, [self.center_prev, self.center_prev2, self.motion, self.sigma,
-                                                  self.sigma_v, self.lo, self.hi, int(p.wide_every),
-                                                  float(p.wide_scale), float(p.trunk_coupling), float(p.hip_coupling),
-                                                  self.masks, self.stage_cut[0], self.rng,
+                                                  self.sigma_v, self.lo, self.hi, int(a.wide_every),
+                                                  float(a.wide_scale), float(a.trunk_coupling),
+                                                  self.masks, self.cut, self.rng,
                                                   self.x, self.v, self.pbest_f])
-        self._hypotheses(0)
+        self._hypotheses()
         self._launch(kswarm.draw_uniforms, (self.P, self.K * 2 * NDOF), [self.rng, self.r])
-        k = 0
-        for stage, (n_it, _) in enumerate(self.plan):
-            row, cut = self.stage_rows[stage][0], self.stage_cut[stage]
-            if stage > 0:
-                self._launch(kswarm.restage, self.P, [row, self.masks, cut, self.sigma, self.sigma_v, self.lo, self.hi,
-                                                      int(p.wide_every), float(p.wide_scale), float(p.trunk_coupling),
-                                                      float(p.hip_coupling), self.best_key,
-                                                      self.pbest, self.rng, self.x, self.v, self.pbest_f])
-                self._hypotheses(stage)
-            for i in range(n_it):
-                if i > 0:
-                    self._launch(kswarm.update_swarm, self.P,
-                                 [k - 1, row, self.masks, cut, float(p.w), float(p.c1), float(p.c2),
-                                  float(p.trunk_coupling), float(p.hip_coupling), self.vmax,
-                                  self.lo, self.hi, self.r, self.best_key, self.group_key, self.context,
-                                  self.pbest, self.x, self.v])
-                self._evaluate(stage)
-                self._global_best(k, stage)
-                k += 1
+        for k in range(self.K):
+            if k > 0:
+                self._launch(kswarm.update_swarm, self.P,
+                             [k - 1, self.masks, self.cut, float(a.w), float(a.c1), float(a.c2),
+                              float(a.trunk_coupling), self.vmax, self.lo, self.hi, self.r, self.best_key,
+                              self.group_key, self.pbest, self.x, self.v])
+            self._evaluate()
+            self._global_best(k)
         self._launch(kswarm.finish_frame, 1, [self.best_key, self.pbest, self.pbest_f, self.handicap,
                                               self.prior_w, self.rest, self.pbest_cam_fit, self.pbest_cam_iou, self.center_prev,
                                               self.center_prev2, self.out])
-        if p.adaptive_spread > 0:
+        if a.adaptive_spread > 0:
             self._launch(kswarm.adapt_spread, NDOF, [self.center_prev, self.center_prev2, self.sigma0, self.sigma_v0,
-                                                     self.vmax0, float(p.adaptive_spread), float(p.adaptive_max),
+                                                     self.vmax0, float(a.adaptive_spread), float(a.adaptive_max),
                                                      self.sigma, self.sigma_v, self.vmax])
         wp.copy(self.h_out, self.out, stream=s)
         wp.copy(self.h_history, self.history, stream=s)
 
-    def _hypotheses(self, stage: int) -> None:
-        """After stage ``stage``'s (re-)diversification: the limb-reset particles (PSOParams.reset_every; none
-        if 0), the forearm resets (PSOParams.forearm_every; none if 0), then the leg-swap particles
-        (PSOParams.swap_every; none if 0)."""
-        p = self.params
-        row, cut = self.stage_rows[stage][0], self.stage_cut[stage]
-        if p.reset_every > 0:
-            self._launch(kswarm.reset_limbs, self.P, [row, self.masks, cut, self.rest, int(p.reset_every),
-                                                      float(p.reset_scale), int(p.reset_uniform),
-                                                      float(p.reset_fraction), self.sigma,
-                                                      self.sigma_v, self.lo,
-                                                      self.hi, self.rng, self.x, self.v])
-        if p.forearm_every > 0:
-            self._launch(kswarm.reset_forearms, self.P, [row, self.masks, cut, int(p.forearm_every),
-                                                         float(p.forearm_margin), self.sigma_v, self.lo, self.hi,
+    def _hypotheses(self) -> None:
+        """After the re-diversification: the limb-reset particles (advanced.limb_reset_every; none if
+        0), then the forearm resets (advanced.forearm_reset_every; none if 0)."""
+        a = self.config.advanced
+        if a.limb_reset_every > 0:
+            self._launch(kswarm.reset_limbs, self.P, [self.masks, self.cut, int(a.limb_reset_every), self.sigma_v,
+                                                      self.lo, self.hi, self.rng, self.x, self.v])
+        if a.forearm_reset_every > 0:
+            self._launch(kswarm.reset_forearms, self.P, [self.masks, self.cut, int(a.forearm_reset_every),
+                                                         float(a.forearm_margin), self.sigma_v, self.lo, self.hi,
                                                          self.rng, self.x, self.v, self.handicap])
-        if p.swap_every > 0:
-            self._launch(kswarm.swap_legs, self.P, [row, self.masks, cut, int(p.swap_every), self.x, self.v])
 
     def _capture(self) -> None:
         try:
@@ -476,11 +352,10 @@ class SwarmEngine:
 
     def set_appearance(self, models, enabled) -> None:
         """The cones' colour models (11, 3) (chromaticity b, g, r; trackerd.track.appearance) and which
-        cones have one (11,) bool. Each stage samples the cones with a model among those it samples
-        (PSOParams.appearance_stage_cones and appearance_cones)."""
-        m = np.zeros((len(self.stage_cones), NSEG, 4), np.float32)
-        m[:, :, :3] = np.asarray(models, np.float32).reshape(NSEG, 3)
-        m[:, :, 3] = np.asarray(enabled, bool).reshape(NSEG) & self.stage_cones
+        cones have one (11,) bool."""
+        m = np.zeros((NSEG, 4), np.float32)
+        m[:, :3] = np.asarray(models, np.float32).reshape(NSEG, 3)
+        m[:, 3] = np.asarray(enabled, bool).reshape(NSEG)
         wp.copy(self.models, wp.array(m, dtype=wp.vec4, device="cpu"), stream=self.stream)
 
     def set_body(self, body: BodyDims) -> None:

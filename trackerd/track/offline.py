@@ -17,7 +17,8 @@ import numpy as np
 from trackerd.model.body import JOINTS
 from trackerd.imaging.processing import ProcessingConfig, build_observation, make_background
 from trackerd.formats.recording import Recording
-from trackerd.track.tracker import Tracker, TrackerConfig, edge_cue_warning
+from trackerd.track.config import TrackerConfig, edge_cue_warning
+from trackerd.track.tracker import Tracker
 
 log = logging.getLogger(__name__)
 
@@ -209,7 +210,7 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
     cams = tracking_cameras(rec, size)
     cfg = tracker_cfg or TrackerConfig()
     if cfg.fps != rec.fps:
-        cfg = TrackerConfig(**{**cfg.__dict__, "fps": float(rec.fps)})
+        cfg = cfg.replace(fps=float(rec.fps))
     if body == "recording":
         if rec.body_dims is None:
             from trackerd.errors import RecordingError
@@ -226,7 +227,7 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
     bar = Progress(total) if progress else None
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    store = (ObservationStore(out_path.parent, (size[1], size[0]), proc.distance_max, images=cfg.appearance > 0)
+    store = (ObservationStore(out_path.parent, (size[1], size[0]), proc.distance_max, images=cfg.advanced.appearance > 0)
              if passes == 2 else None)
     forward = []
     n, t_all, states = 0, time.perf_counter(), {}

@@ -22,7 +22,7 @@ wp.config.enable_backward = False
 NDOF = 26
 NSEG = 11
 
-# the limbs' DOFs in the body's table (trackerd/body.py): four per limb (flex, abduction, twist,
+# the limbs' DOFs in the body's table (trackerd/model/body.py): four per limb (flex, abduction, twist,
 # elbow/knee), left arm, right arm, left leg, right leg in a row from l_shoulder_flex on
 LIMB_DOF0 = wp.constant(_DOF_INDEX["l_shoulder_flex"])
 LIMB_DOFS = wp.constant(_DOF_INDEX["r_shoulder_flex"] - _DOF_INDEX["l_shoulder_flex"])
@@ -30,15 +30,14 @@ LIMB_ABD = wp.constant(_DOF_INDEX["l_shoulder_abd"] - _DOF_INDEX["l_shoulder_fle
 LIMB_TWIST = wp.constant(_DOF_INDEX["l_shoulder_twist"] - _DOF_INDEX["l_shoulder_flex"])
 LIMB_BEND = wp.constant(_DOF_INDEX["l_elbow_flex"] - _DOF_INDEX["l_shoulder_flex"])
 
-# the pelvis's orientation (yaw, pitch, roll in a row), the spine's first DOF (flex, lateral, twist in
-# a row) and the left leg's first DOF, for the pelvis couplings (kernels/swarm.py coupling_of)
+# the pelvis's orientation (yaw, pitch, roll in a row) and the spine's (flex, lateral, twist in a
+# row), for the trunk coupling (kernels/swarm.py coupling_of)
 ROOT_YAW = wp.constant(_DOF_INDEX["root_yaw"])
 ROOT_PITCH = wp.constant(_DOF_INDEX["root_pitch"])
 ROOT_ROLL = wp.constant(_DOF_INDEX["root_roll"])
 TORSO_FLEX = wp.constant(_DOF_INDEX["torso_flex"])
 TORSO_LATERAL = wp.constant(_DOF_INDEX["torso_lateral"])
 TORSO_TWIST = wp.constant(_DOF_INDEX["torso_twist"])
-LEG_DOF0 = wp.constant(_DOF_INDEX["l_hip_flex"])
 assert (_DOF_INDEX["root_pitch"], _DOF_INDEX["root_roll"]) == (_DOF_INDEX["root_yaw"] + 1, _DOF_INDEX["root_yaw"] + 2)
 assert _DOF_INDEX["torso_twist"] == _DOF_INDEX["torso_flex"] + 2 and _DOF_INDEX["torso_flex"] > _DOF_INDEX["root_roll"]
 

@@ -13,7 +13,7 @@ Per merged run [l, r]: model pixels r - l + 1, overlap pref[r + 1] - pref[l], an
 pixels are outline pixels of the model, where the edge distance map is sampled. The block reduces
 its threads' counts with a tile sum (no atomics), and thread 0 writes the camera's fitness
 
-    f1 = (1 - coverage) overlap / model + coverage overlap / silhouette   (the paper: coverage 1/2),
+    f1 = (overlap / model + overlap / silhouette) / 2   (the paper's two directions of overlap),
     f2 = 1 - mean(distance at model outline)
     f  = 1 - f1^w1 * f2^w2.
 
@@ -25,20 +25,12 @@ from __future__ import annotations
 
 import warp as wp
 
-import os
-
 from trackerd.track.kernels.common import NSEG, vec11i
 
-# Benchmark switch (docs/benchmarks.md): TRACKERD_FAST_MATH=1 compiles this module with fast math
-# (approximate division, flush to zero), which moves span ends that fall within rounding of a pixel
-# centre; off by default, so that the kernels match the numpy reference.
-if os.environ.get("TRACKERD_FAST_MATH") == "1":
-    wp.set_module_options({"fast_math": True})
 # Loops over the 11 cones are NOT unrolled (Warp unrolls constant-bound loops of up to 16 trips by
 # default): unrolled, every row's span search is 11 inlined copies of the crossing and insertion
-# code, a kernel too large for the instruction cache. TRACKERD_MAX_UNROLL overrides for benchmarks.
-wp.set_module_options({"max_unroll": int(os.environ.get("TRACKERD_MAX_UNROLL", "1"))})
-
+# code, a kernel too large for the instruction cache.
+wp.set_module_options({"max_unroll": 1})
 
 
 PREFIX_CHUNKS = wp.constant(16)
@@ -230,10 +222,10 @@ def col_outline(quads: wp.array4d(dtype=wp.vec2), quad_x: wp.array3d(dtype=wp.ve
 
 @wp.func
 def camera_fitness(model: float, overlap: float, outline: float, dsum: float, area: float,
-                   w1: float, w2: float, coverage: float) -> float:
+                   w1: float, w2: float) -> float:
     f1 = float(0.0)
     if model > 0.0 and area > 0.0:
-        f1 = (1.0 - coverage) * (overlap / model) + coverage * (overlap / area)
+        f1 = 0.5 * (overlap / model) + 0.5 * (overlap / area)
     f2 = float(0.0)
     if outline > 0.0:
         f2 = wp.max(1.0 - dsum / outline, 0.0)
@@ -291,7 +283,7 @@ def cover(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2), q
           p: int, c: int, s: int, t: float, pt: wp.vec2) -> wp.vec2i:
     """(front, hidden) of the point ``pt`` of cone s at axis parameter t: it lies on another cone
     whose axis is over INNER_MARGIN farther from the camera there; another cone whose axis is that
-    much nearer covers it. Numpy reference: trackerd.track.reference._cover."""
+    much nearer covers it. Numpy reference: trackerd.track.geometry._cover."""
     zs = quad_z[p, c, s]
     z = zs[0] + t * (zs[1] - zs[0])
     front = int(0)
@@ -343,7 +335,7 @@ def inner_sample(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.v
 @wp.func
 def camera_counts(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
                   quad_x: wp.array3d(dtype=wp.vec2), pref: wp.array3d(dtype=wp.int32),
-                  quad_z: wp.array3d(dtype=wp.vec2), dist: wp.array3d(dtype=float), columns: int,
+                  quad_z: wp.array3d(dtype=wp.vec2), dist: wp.array3d(dtype=float),
                   inner: int, inner_mask: int, p: int, c: int, sub: int, lanes: int) -> wp.vec4:
     """This thread's share (rows sub, sub + lanes, ...) of (model, overlap, outline, distance sum)."""
     height = dist.shape[1]
@@ -359,12 +351,11 @@ def camera_counts(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.
         overlap += int(r[1])
         outline += int(r[2])
         dsum += r[3]
-    if columns != 0:
-        cols = model_extent(quad_x, p, c, width)
-        for u in range(cols[0] + sub, cols[1] + 1, lanes):
-            q = col_outline(quads, quad_x, dist, p, c, u, height)
-            outline += int(q[0])
-            dsum += q[1]
+    cols = model_extent(quad_x, p, c, width)
+    for u in range(cols[0] + sub, cols[1] + 1, lanes):
+        q = col_outline(quads, quad_x, dist, p, c, u, height)
+        outline += int(q[0])
+        dsum += q[1]
     if inner > 0:
         for i in range(sub, NSEG * 2 * inner, lanes):
             e = inner_sample(quads, quad_y, quad_z, dist, p, c, i, inner, inner_mask)
@@ -378,47 +369,34 @@ def camera_counts(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.
 def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
                       quad_x: wp.array3d(dtype=wp.vec2), quad_z: wp.array3d(dtype=wp.vec2),
                       pref: wp.array3d(dtype=wp.int32), dist: wp.array3d(dtype=float),
-                      sil_area: wp.array(dtype=wp.int32), w1: float, w2: float, coverage: float, columns: int,
-                      inner: int, inner_mask: int, cams_per_block: int,
+                      sil_area: wp.array(dtype=wp.int32), w1: float, w2: float,
+                      inner: int, inner_mask: int,
                       counts: wp.array3d(dtype=wp.int32), cam_fit: wp.array2d(dtype=float),
                       cam_iou: wp.array2d(dtype=float)):
-    """A block per particle and group of ``cams_per_block`` cameras (launch_tiled, dim [P, groups]):
-    block_dim / cams_per_block threads per (particle, camera) stride over the model's rows (and, with
-    ``columns``, its columns for the outline samples of the edge term). Several cameras per block
-    keep more threads resident per multiprocessor when blocks are small (docs/benchmarks.md)."""
-    p, g, lane = wp.tid()
-    ncam = sil_area.shape[0]
-    lanes = wp.block_dim() // cams_per_block
-    k = lane // lanes
-    c = g * cams_per_block + k
-    acc = wp.vec4(0.0)
-    if c < ncam and k < cams_per_block:
-        acc = camera_counts(quads, quad_y, quad_x, pref, quad_z, dist, columns, inner, inner_mask, p, c,
-                            lane - k * lanes, lanes)
-    for j in range(cams_per_block):
-        part = wp.vec4(0.0)
-        if k == j:
-            part = acc
-        total = wp.tile_sum(wp.tile(part, preserve_type=True))
-        cj = g * cams_per_block + j
-        if lane == j * lanes and cj < ncam:
-            t = total[0]
-            m = int(t[0])
-            o = int(t[1])
-            e = int(t[2])
-            area = sil_area[cj]
-            counts[p, cj, 0] = m
-            counts[p, cj, 1] = o
-            counts[p, cj, 2] = e
-            cam_fit[p, cj] = camera_fitness(float(m), float(o), float(e), t[3], float(area), w1, w2, coverage)
-            union = m + area - o
-            iou = float(0.0)
-            if union > 0:
-                iou = float(o) / float(union)
-            cam_iou[p, cj] = iou
+    """A block per (particle, camera) (launch_tiled, dim [P, C]): its threads stride over the model's
+    rows, then its columns for the outline samples of the edge term, then the inner-edge samples."""
+    p, c, lane = wp.tid()
+    lanes = wp.block_dim()
+    acc = camera_counts(quads, quad_y, quad_x, pref, quad_z, dist, inner, inner_mask, p, c, lane, lanes)
+    total = wp.tile_sum(wp.tile(acc, preserve_type=True))
+    if lane == 0:
+        t = total[0]
+        m = int(t[0])
+        o = int(t[1])
+        e = int(t[2])
+        area = sil_area[c]
+        counts[p, c, 0] = m
+        counts[p, c, 1] = o
+        counts[p, c, 2] = e
+        cam_fit[p, c] = camera_fitness(float(m), float(o), float(e), t[3], float(area), w1, w2)
+        union = m + area - o
+        iou = float(0.0)
+        if union > 0:
+            iou = float(o) / float(union)
+        cam_iou[p, c] = iou
 
 
-# Appearance term (optional, tracker.appearance > 0): each sampled cone (models[s][3] > 0) is
+# Appearance term (optional, tracker.advanced.appearance > 0): each sampled cone (models[s][3] > 0) is
 # sampled on a grid inside its trapezoid, ``along`` points on the axis parameter t in [0.1, 0.9]
 # times three across it. A sample the camera sees (in the image, no cone whose axis is over
 # INNER_MARGIN nearer covers it) scores exp(-|chromaticity - colour|^2 / tau^2) with the cone's
