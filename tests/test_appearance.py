@@ -127,8 +127,8 @@ def test_tracker_learns_the_colours_at_the_start_and_forgets_them_on_reset(scene
 @pytest.mark.parametrize("key,value,expected", [
     ("appearance", -1.0, "a number >= 0"),
     ("appearance_samples", 0, "an integer >= 1"),
-    ("appearance_tau", 0.0, "a number in (0.0, 1.0]"),
-    ("appearance_update", 1.5, "a number in [0.0, 1.0]"),
+    ("appearance_tau", 0.0, "a number in (0, 1]"),
+    ("appearance_update", 1.5, "a number in [0, 1]"),
 ])
 def test_appearance_config_errors_name_the_key(key, value, expected):
     with pytest.raises(ConfigError) as e:

@@ -67,12 +67,39 @@ def test_forward_kinematics_kernel_matches_numpy():
     a = wp.zeros((64, 11), dtype=wp.vec3, device=DEV)
     b = wp.zeros((64, 11), dtype=wp.vec3, device=DEV)
     j = wp.zeros((64, 16), dtype=wp.vec3, device=DEV)
-    wp.launch(kproj.forward_kinematics_chains, dim=(5, 64), inputs=[x, wp.array(body.as_vector().astype(np.float32),
+    # every particle its own body: half the particles a longer-legged, narrower one
+    other = BodyDims(upper_leg_len=0.5, lower_leg_len=0.47, hip_half_width=0.07, shoulder_half_width=0.17)
+    rows = np.tile(body.as_vector(), (64, 1))
+    rows[32:] = other.as_vector()
+    wp.launch(kproj.forward_kinematics_chains, dim=(5, 64), inputs=[x, wp.array(rows.astype(np.float32),
                                                                        dtype=float, device=DEV), a, b, j], device=DEV)
-    fk = forward_kinematics(states, body)
-    assert np.abs(a.numpy() - fk.A).max() < 1e-5
-    assert np.abs(b.numpy() - fk.B).max() < 1e-5
-    assert np.abs(j.numpy() - fk.joints).max() < 1e-5
+    for sl, bd in ((slice(0, 32), body), (slice(32, 64), other)):
+        fk = forward_kinematics(states[sl], bd)
+        assert np.abs(a.numpy()[sl] - fk.A).max() < 1e-5
+        assert np.abs(b.numpy()[sl] - fk.B).max() < 1e-5
+        assert np.abs(j.numpy()[sl] - fk.joints).max() < 1e-5
+
+
+def test_evaluate_bodies_scores_each_pose_with_its_own_body():
+    """evaluate_bodies: the end-to-end reference fitness of each (pose, body) pair; the swarm's body
+    is unchanged afterwards; the true body explains the silhouettes better than a wrong one."""
+    rng = np.random.default_rng(12)
+    truth_body = BodyDims(upper_leg_len=0.49, lower_leg_len=0.47, upper_arm_len=0.32, lower_arm_len=0.30)
+    cams = random_rig(rng, 3)
+    truth = random_states(rng, 1, truth_body, spread=0.3)[0]
+    sils, dists = observations_for(rng, cams, truth_body, truth)
+    bodies = [truth_body, BodyDims(), BodyDims().scaled(0.9), truth_body.scaled(1.1)]
+    eng = SwarmEngine(cams, BodyDims(), paper_config(8, 1), device=DEV, use_graph=False)
+    eng.set_observations(sils, dists)
+    before = eng.evaluate_states(np.tile(truth, (4, 1)))[0]
+    F, iou = eng.evaluate_bodies(np.tile(truth, (4, 1)), np.stack([b.as_vector() for b in bodies]))
+    for k, bd in enumerate(bodies):
+        Fr = ref.fitness(truth[None], bd, cams, sils, dists)[0]
+        assert abs(F[k] - Fr[0]) < 1e-3, (k, F[k], Fr[0])
+    assert F[0] == F.min() and F[0] < F[1] - 0.01
+    assert np.array_equal(eng.evaluate_states(np.tile(truth, (4, 1)))[0], before)
+    with pytest.raises(ValueError, match="as many"):
+        eng.evaluate_bodies(np.tile(truth, (4, 1)), np.stack([b.as_vector() for b in bodies[:3]]))
 
 
 def test_projection_kernel_matches_reference():

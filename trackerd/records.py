@@ -81,6 +81,7 @@ class PoseEstimate:
     particles: int = 0
     gbest_history: list[float] = field(default_factory=list)   # gbest fitness after each PSO iteration
     timings: dict[str, float] = field(default_factory=dict)
+    body_dims: dict[str, float] | None = None   # the body's dimensions (m) on a frame that set a new one
 
     def to_record(self) -> dict:
         from trackerd.model.body import JOINTS
@@ -96,4 +97,6 @@ class PoseEstimate:
             "iterations": self.iterations,
             "particles": self.particles,
             "timings": {k: round(float(v), 3) for k, v in self.timings.items()},
+            **({"body_dims": {k: round(float(v), 5) for k, v in self.body_dims.items()}}
+               if self.body_dims is not None else {}),
         }

@@ -138,6 +138,20 @@ class AdvancedConfig(Struct, forbid_unknown_fields=True, kw_only=True):
     """Cameras that must see a silhouette before the start runs."""
     init_slice: EveryNth = 0
     """At most this many of the start's searches per frame (0: all at once)."""
+    # --- the subject's own body (trackerd.track.bodyfit)
+    body_fit_rounds: Annotated[int, Meta(ge=0, le=8)] = 2
+    """Fits of the body's proportions to the first tracked frames (each on its own window); 0: the
+    start's scaled preset is kept. Only with body "auto" or a preset name (not given dimensions)."""
+    body_fit_window: Annotated[int, Meta(ge=2, le=64)] = 8
+    """Tracked frames per fit."""
+    body_fit_spacing: Count = 3
+    """Every n-th tracked frame joins the window (poses that differ fit better)."""
+    body_fit_range: Annotated[float, Meta(gt=0.0, le=0.5)] = 0.2
+    """Each proportion within 1 +- this of the start's body."""
+    body_fit_population: Annotated[int, Meta(ge=8)] = 48
+    """Candidate bodies per generation of the fit."""
+    body_fit_generations: Count = 8
+    """Generations of the fit's search."""
     # --- lost track
     lost_fitness: NonNegative = 0.6
     """A frame whose best fitness is above this counts towards a lost track."""

@@ -129,7 +129,7 @@ class SwarmEngine:
         arr = lambda a, dt=float: wp.array(np.asarray(a, dtype=f32) if dt is float else a, dtype=dt, device=d)
         pinned = self.is_cuda
         a = self.config.advanced
-        self.body = arr(body.as_vector())
+        self.body = arr(np.tile(body.as_vector(), (P, 1)))     # one row per particle
         self.lo = arr(DOF_LOWER)
         self.hi = arr(DOF_UPPER)
         self.sigma = arr(sampling.sigma)
@@ -359,7 +359,8 @@ class SwarmEngine:
         wp.copy(self.models, wp.array(m, dtype=wp.vec4, device="cpu"), stream=self.stream)
 
     def set_body(self, body: BodyDims) -> None:
-        self._write(self.body, body.as_vector())
+        """Every particle's body dimensions."""
+        self._write(self.body, np.tile(body.as_vector(), (self.P, 1)))
 
     def set_sampling(self, sigma=None, sigma_v=None, vmax=None, motion=None) -> None:
         """New configured spreads (and motion gains); the adaptive spread starts again from them."""
@@ -415,6 +416,25 @@ class SwarmEngine:
                self.counts.numpy()[:n].copy(), self.cam_iou.numpy()[:n].astype(np.float64))
         wp.copy(self.x, wp.array(saved, dtype=float, device="cpu"), stream=self.stream)
         return res
+
+    def evaluate_bodies(self, states, bodies) -> tuple[np.ndarray, np.ndarray]:
+        """Fitness of n <= P poses, each with its own body (n rows of BodyDims.as_vector), with the
+        current observations, in one evaluation: (F (n,), per-camera IoU (n, C)). The swarm's search
+        state and its body are left as they were (the body fit, trackerd.track.bodyfit)."""
+        states = np.atleast_2d(np.asarray(states, dtype=np.float32))
+        bodies = np.atleast_2d(np.asarray(bodies, dtype=np.float32))
+        n = states.shape[0]
+        if n > self.P or bodies.shape[0] != n:
+            raise ValueError(f"{n} states and {bodies.shape[0]} bodies: expected as many, at most {self.P}")
+        saved_body = self.body.numpy().copy()
+        rows = saved_body.copy()
+        rows[:n] = bodies
+        self._write(self.body, rows)
+        try:
+            f, _, _, iou = self.evaluate_states(states)
+        finally:
+            self._write(self.body, saved_body)
+        return f, iou
 
     def projected(self, depth: bool = False):
         """(quads (P, C, 11, 4, 2), ok (P, C, 11)) of the last evaluation, with ``depth`` also the

@@ -2,6 +2,10 @@
 output the best pose; start automatically (trackerd.track.start) and re-initialise when the track
 is lost.
 
+The subject's own body: after the start, a window of tracked frames goes to the body fit
+(trackerd.track.bodyfit) and tracking goes on with the fitted proportions (``advanced.body_fit_*``);
+the estimate of a frame that set a new body carries its dimensions (PoseEstimate.body_dims).
+
 Lost track: fitness above ``advanced.lost_fitness`` for ``advanced.lost_frames`` frames, a non-finite
 pose, or a pelvis outside the capture volume -> state "lost", and the next frame re-initialises.
 """
@@ -17,6 +21,7 @@ from trackerd.model.camera import Camera
 from trackerd.records import Observation, PoseEstimate
 from trackerd.track import appearance as appear
 from trackerd.track.appearance import AppearanceModel
+from trackerd.track.bodyfit import FitFrame, fit_body
 from trackerd.track.config import TrackerConfig
 from trackerd.track.engine import SwarmEngine
 from trackerd.track.start import AutomaticStart, silhouette_center
@@ -46,6 +51,11 @@ class Tracker:
         self.lost_count = 0
         self.last_state: np.ndarray | None = None
         self.appearance: AppearanceModel | None = None   # the cones' colours of the current track
+        self.fits_done = 0
+        self._window: list[FitFrame] = []
+        self._tracked = 0               # tracked frames since the start (the window's spacing)
+        self._new_body = False          # this frame set a new body: its estimate reports the dims
+        self.fit_rng = np.random.default_rng(self.config.seed + 7919)
 
     # ------------------------------------------------------------------ helpers
     def _obs_arrays(self, observations: list[Observation]):
@@ -117,6 +127,8 @@ class Tracker:
         else the track has none until :meth:`learn_appearance`)."""
         self.body = body
         self.engine.set_body(body)
+        self._new_body = True
+        self._window, self._tracked = [], 0
         self._set_appearance(appearance)
         self.initialized = True
         self.lost_count = 0
@@ -202,7 +214,43 @@ class Tracker:
             self.last_state = state
             if self.config.advanced.appearance_update > 0:
                 self.learn_appearance(state, observations)
+            self._collect_for_fit(frame, state, sils, dists, valid, images)
         return self._masked(frame, res, valid, status, t0)
+
+    def _collect_for_fit(self, frame, state, sils, dists, valid, images) -> None:
+        """Put every ``body_fit_spacing``-th tracked frame into the window; a full window is fitted."""
+        a = self.config.advanced
+        if self.body_mode == "fixed" or self.fits_done >= a.body_fit_rounds:
+            return
+        self._tracked += 1
+        if self._tracked % a.body_fit_spacing:
+            return
+        self._window.append(FitFrame(np.array(state, np.float64), [np.array(m) for m in sils],
+                                     [np.array(m) for m in dists], np.array(valid),
+                                     [None if m is None else np.array(m) for m in images]))
+        if len(self._window) < a.body_fit_window:
+            return
+        t0 = time.perf_counter()
+        fit = fit_body(self.engine, self.body, self._window, rng=self.fit_rng,
+                       population=a.body_fit_population, generations=a.body_fit_generations,
+                       scale_range=a.body_fit_range)
+        self._window = []
+        self.fits_done += 1
+        self.engine.set_observations(sils, dists, valid, images)   # the fit replaced this frame's maps
+        log.info("frame %d: body fit %d of %d: fitness %.4f -> %.4f over the window (%.0f ms); %s", frame,
+                 self.fits_done, a.body_fit_rounds, fit.fitness_before, fit.fitness_after,
+                 (time.perf_counter() - t0) * 1e3, ", ".join(f"{k} x{v:.3f}" for k, v in fit.scales.items()))
+        if fit.fitness_after >= fit.fitness_before:
+            return
+        self.body = fit.body
+        self.engine.set_body(fit.body)
+        moved = self.last_state.copy()
+        moved[DOF_INDEX["root_z"]] += fit.dz
+        self.last_state = moved
+        self.engine.set_center(moved)
+        self._new_body = True
+        if self.fits_done >= a.body_fit_rounds:
+            self.body_mode = "fixed"          # a later start (a lost track) keeps the subject's body
 
     def _masked(self, frame, res, valid, status, t0, body=None):
         cf = np.where(valid > 0, res.camera_fitness, np.nan)
@@ -213,8 +261,12 @@ class Tracker:
         state = np.asarray(state, dtype=np.float64)
         body = body or self.body
         joints = forward_kinematics(state, body).joints
+        dims = None
+        if self._new_body and self.initialized:
+            dims = {k: v for k, v in body.to_dict().items() if k != "name"}
+            self._new_body = False
         return PoseEstimate(frame=int(frame), state=state, joints=joints, fitness=float(fit),
                             camera_fitness=[float(v) for v in cam_fit], camera_overlap=[float(v) for v in cam_iou],
                             tracking_state=status, body=body.name, iterations=self.config.iterations,
                             particles=self.config.particles, gbest_history=[float(h) for h in history],
-                            timings={"pso": (time.perf_counter() - t0) * 1000.0})
+                            timings={"pso": (time.perf_counter() - t0) * 1000.0}, body_dims=dims)

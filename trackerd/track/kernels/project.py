@@ -41,13 +41,14 @@ def limb_mid(root: wp.vec3, Ru: wp.mat33, length: float) -> wp.vec3:
 
 
 @wp.kernel
-def forward_kinematics_chains(x: wp.array2d(dtype=float), body: wp.array(dtype=float),
+def forward_kinematics_chains(x: wp.array2d(dtype=float), body: wp.array2d(dtype=float),
                               cones_a: wp.array2d(dtype=wp.vec3), cones_b: wp.array2d(dtype=wp.vec3),
                               joints: wp.array2d(dtype=wp.vec3)):
     """The kinematic chain of trackerd.model.body.forward_kinematics, one thread per (branch, particle):
     branch 0 the trunk (pelvis, torso, head), 1-2 the arms, 3-4 the legs. Each thread's serial chain
     is a third of the whole (a single serial chain per particle took ~40 us per launch on an H100,
-    latency-bound); consecutive threads share the branch, so warps do not diverge."""
+    latency-bound); consecutive threads share the branch, so warps do not diverge. Each particle has
+    its own body dimensions (row p of ``body``, BodyDims.as_vector), so one launch can compare bodies."""
     chain, p = wp.tid()
     e3 = wp.vec3(0.0, 0.0, 1.0)
     p0 = wp.vec3(x[p, 0], x[p, 1], x[p, 2])
@@ -62,10 +63,10 @@ def forward_kinematics_chains(x: wp.array2d(dtype=float), body: wp.array(dtype=f
             i0 = 22
             cone = 9
             jnt = 13
-        hip = p0 + R0 * wp.vec3(0.0, side * body[B_HIP_HALF], 0.0)
+        hip = p0 + R0 * wp.vec3(0.0, side * body[p, B_HIP_HALF], 0.0)
         Ru = R0 * rot_y(-x[p, i0]) * rot_x(side * x[p, i0 + 1]) * rot_z(side * x[p, i0 + 2])
-        kn = limb_mid(hip, Ru, body[B_ULEG])
-        an = limb_mid(kn, Ru * rot_y(x[p, i0 + 3]), body[B_LLEG])
+        kn = limb_mid(hip, Ru, body[p, B_ULEG])
+        an = limb_mid(kn, Ru * rot_y(x[p, i0 + 3]), body[p, B_LLEG])
         cones_a[p, cone] = hip
         cones_b[p, cone] = kn
         cones_a[p, cone + 1] = kn
@@ -74,13 +75,13 @@ def forward_kinematics_chains(x: wp.array2d(dtype=float), body: wp.array(dtype=f
         joints[p, jnt + 1] = kn
         joints[p, jnt + 2] = an
     else:
-        lumbar = p0 + R0 * (e3 * body[B_PELVIS_LEN])
+        lumbar = p0 + R0 * (e3 * body[p, B_PELVIS_LEN])
         Rt = R0 * rot_y(x[p, 6]) * rot_x(x[p, 7]) * rot_z(x[p, 8])
-        tl = body[B_TORSO_LEN]
+        tl = body[p, B_TORSO_LEN]
         if chain == 0:
             neck = lumbar + Rt * (e3 * tl)
-            head = neck + (Rt * rot_y(x[p, 9])) * (e3 * body[B_HEAD_LEN])
-            cones_a[p, 0] = p0 - R0 * (e3 * body[B_PELVIS_BELOW])
+            head = neck + (Rt * rot_y(x[p, 9])) * (e3 * body[p, B_HEAD_LEN])
+            cones_a[p, 0] = p0 - R0 * (e3 * body[p, B_PELVIS_BELOW])
             cones_b[p, 0] = lumbar
             cones_a[p, 1] = lumbar
             cones_b[p, 1] = neck
@@ -100,10 +101,10 @@ def forward_kinematics_chains(x: wp.array2d(dtype=float), body: wp.array(dtype=f
                 i0 = 14
                 cone = 5
                 jnt = 7
-            sh = lumbar + Rt * wp.vec3(0.0, side * body[B_SHOULDER_HALF], tl - body[B_SHOULDER_DROP])
+            sh = lumbar + Rt * wp.vec3(0.0, side * body[p, B_SHOULDER_HALF], tl - body[p, B_SHOULDER_DROP])
             Ru = Rt * shoulder_rot(x[p, i0], x[p, i0 + 1], x[p, i0 + 2], side)
-            el = limb_mid(sh, Ru, body[B_UARM])
-            wr = limb_mid(el, Ru * rot_y(-x[p, i0 + 3]), body[B_LARM])
+            el = limb_mid(sh, Ru, body[p, B_UARM])
+            wr = limb_mid(el, Ru * rot_y(-x[p, i0 + 3]), body[p, B_LARM])
             cones_a[p, cone] = sh
             cones_b[p, cone] = el
             cones_a[p, cone + 1] = el
@@ -114,7 +115,7 @@ def forward_kinematics_chains(x: wp.array2d(dtype=float), body: wp.array(dtype=f
 
 
 @wp.func
-def cone_radius(body: wp.array(dtype=float), s: int, end: int) -> float:
+def cone_radius(body: wp.array2d(dtype=float), p: int, s: int, end: int) -> float:
     # radii pairs (r1, r2) in trackerd.model.body.SEGMENTS order; left/right limbs share dimensions
     base = B_PELVIS_R1
     if s == 1:
@@ -129,7 +130,7 @@ def cone_radius(body: wp.array(dtype=float), s: int, end: int) -> float:
         base = B_ULEG_R1
     elif s == 8 or s == 10:
         base = B_LLEG_R1
-    return body[base + end]
+    return body[p, base + end]
 
 
 @wp.func
@@ -152,7 +153,7 @@ def project_point(X: wp.vec3, R: wp.mat33, t: wp.vec3, K: wp.mat33, k1: float, k
 
 @wp.kernel
 def project_trapezoids(cones_a: wp.array2d(dtype=wp.vec3), cones_b: wp.array2d(dtype=wp.vec3),
-                       body: wp.array(dtype=float), cam_R: wp.array(dtype=wp.mat33),
+                       body: wp.array2d(dtype=float), cam_R: wp.array(dtype=wp.mat33),
                        cam_t: wp.array(dtype=wp.vec3), cam_K: wp.array(dtype=wp.mat33),
                        cam_dist: wp.array2d(dtype=float), cam_center: wp.array(dtype=wp.vec3),
                        min_depth: float,
@@ -165,8 +166,8 @@ def project_trapezoids(cones_a: wp.array2d(dtype=wp.vec3), cones_b: wp.array2d(d
     p, c, s = wp.tid()
     A = cones_a[p, s]
     B = cones_b[p, s]
-    r1 = cone_radius(body, s, 0)
-    r2 = cone_radius(body, s, 1)
+    r1 = cone_radius(body, p, s, 0)
+    r2 = cone_radius(body, p, s, 1)
     C = cam_center[c]
     M = 0.5 * (A + B)
     side = wp.cross(B - A, M - C)

@@ -1,0 +1,74 @@
+"""The body fit (trackerd.track.bodyfit) on Warp's CPU device: silhouettes of a subject whose
+proportions differ from the start's body, the poses known; the fit must move the proportions towards
+the subject's and never end worse than it began."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from trackerd.model.body import DOF_INDEX, BodyDims
+from trackerd.track.bodyfit import GROUPS, FitFrame, apply_scales, fit_body
+from trackerd.track.config import paper_config
+from trackerd.track.engine import SwarmEngine
+
+from test_kernels import DEV, observations_for, random_rig, random_states
+
+TRUE_SCALES = {"upper_leg": 1.12, "lower_leg": 0.92, "upper_arm": 1.10, "shoulder_width": 0.88}
+
+
+def _scene(seed=3, frames=5):
+    rng = np.random.default_rng(seed)
+    start = BodyDims()
+    truth = apply_scales(start, [TRUE_SCALES.get(g, 1.0) for g in GROUPS], name="subject")
+    cams = random_rig(rng, 4, 128, 96)
+    window = []
+    for _ in range(frames):
+        state = random_states(rng, 1, truth, spread=0.5)[0]
+        state[:2] = rng.uniform(-0.2, 0.2, 2)
+        state[2] = truth.standing_root_height()
+        for knee in ("l_knee_flex", "r_knee_flex"):      # bent knees show where the knee is
+            state[DOF_INDEX[knee]] = rng.uniform(0.5, 1.2)
+        sils, dists = observations_for(rng, cams, truth, state, blobs=False)
+        window.append(FitFrame(state, sils, dists, np.ones(4, np.int32), [None] * 4))
+    return rng, start, truth, cams, window
+
+
+def test_apply_scales_scales_only_the_groups_fields():
+    b = BodyDims()
+    s = np.ones(len(GROUPS))
+    s[GROUPS.index("upper_leg")] = 1.2
+    out = apply_scales(b, s)
+    assert out.upper_leg_len == pytest.approx(1.2 * b.upper_leg_len)
+    assert out.lower_leg_len == b.lower_leg_len and out.hip_half_width == b.hip_half_width
+    assert out.height == pytest.approx(out.model_height())
+
+
+def test_fit_moves_the_proportions_towards_the_subjects():
+    rng, start, truth, cams, window = _scene()
+    eng = SwarmEngine(cams, start, paper_config(48, 1), device=DEV, use_graph=False)
+    fit = fit_body(eng, start, window, rng=rng, population=48, generations=12)
+    assert fit.fitness_after < fit.fitness_before - 0.01
+    for g, want in TRUE_SCALES.items():     # each proportion at least a quarter of the way there
+        got = fit.scales[g]
+        assert np.log(got) / np.log(want) > 0.25, (g, got, want)
+    for g in ("upper_arm", "shoulder_width"):  # the arms' and shoulders' within 3 %
+        assert abs(np.log(fit.scales[g] / TRUE_SCALES[g])) < 0.03, (g, fit.scales[g])
+    leg = lambda b: b.upper_leg_len + b.lower_leg_len
+    assert leg(fit.body) == pytest.approx(leg(truth), rel=0.02)
+    # the swarm's own body is what it was (the fit scores candidates beside it)
+    assert np.allclose(eng.body.numpy()[0], start.as_vector().astype(np.float32))
+
+
+def test_fit_of_the_right_body_stays_put():
+    rng, start, truth, cams, window = _scene(seed=5, frames=3)
+    eng = SwarmEngine(cams, truth, paper_config(32, 1), device=DEV, use_graph=False)
+    fit = fit_body(eng, truth, window, rng=rng, population=32, generations=4)
+    assert fit.fitness_after <= fit.fitness_before
+    assert all(abs(np.log(v)) < 0.05 for v in fit.scales.values()), fit.scales
+
+
+def test_fit_needs_frames():
+    rng, start, truth, cams, window = _scene(frames=1)
+    eng = SwarmEngine(cams, start, paper_config(8, 1), device=DEV, use_graph=False)
+    with pytest.raises(ValueError, match="no frames"):
+        fit_body(eng, start, [], rng=rng)
