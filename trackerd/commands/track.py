@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 
-from trackerd import schema
 from trackerd.commands import json_option
 
 
@@ -29,8 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start", type=int, default=0, help="first frame")
     p.add_argument("--frames", type=int, default=None, help="number of frames")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--tracker", default=None, metavar="JSON",
-                   help='tracker settings as a JSON object, e.g. \'{"advanced": {"appearance": 0}}\' (docs/configuration.md)')
+    p.add_argument("--tracker", default=None, help="JSON object of extra TrackerConfig fields")
     p.add_argument("--processing", default=None,
                    help="JSON object of extra image-processing fields (the config file's imaging keys), "
                         "e.g. '{\"edge_method\": \"silhouette+canny\"}'")
@@ -47,31 +45,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from trackerd.track.offline import default_tracking_size, track_recording
-    from trackerd.imaging.processing import ProcessingConfig
+    from trackerd.track.offline import TrackOptions, track_with_options
     from trackerd.formats.recording import Recording
-    from trackerd.track.tracker import TrackerConfig
     rec = Recording.open(args.recording)
-    extra = json_option(args.tracker, "--tracker", "tracker settings")
-    proc_extra = json_option(args.processing, "--processing", "image-processing fields")
-    cfg = TrackerConfig.from_dict(schema.merge({"particles": args.particles, "iterations": args.iterations,
-                                                "seed": args.seed, "fps": float(rec.fps)}, extra),
-                                  source="command line")
-    has_plates = all(rec.background(i) is not None for i in range(len(rec.entries)))
-    method = args.background or ("plate" if has_plates else "median")
-    proc = ProcessingConfig.from_dict({"tracking_size": args.size or default_tracking_size(rec),
-                                       "background": method, **proc_extra}, source="--processing")
+    opts = TrackOptions(particles=args.particles, iterations=args.iterations, seed=args.seed, device=args.device,
+                        body=args.body, size=args.size, background=args.background, start=args.start,
+                        frames=args.frames, passes=args.passes,
+                        tracker=json_option(args.tracker, "--tracker", "tracker settings"),
+                        processing=json_option(args.processing, "--processing", "image-processing fields"))
     viewer = None
     if getattr(args, "rerun", None):
         from trackerd.model.body import get_body
         from trackerd.track.offline import tracking_cameras
         from trackerd.outputs.viewer import viewer_from_args
         vb = get_body("medium") if args.body in ("auto", "recording") else get_body(args.body)
-        viewer = viewer_from_args(args, tracking_cameras(rec, proc.tracking_size), vb)
+        viewer = viewer_from_args(args, tracking_cameras(rec, opts.configs(rec)[1].tracking_size), vb)
     try:
-        summary = track_recording(rec, args.out, cfg, proc, device=args.device, body=args.body,
-                                  start=args.start, frames=args.frames, viewer=viewer, progress=not args.quiet,
-                                  passes=args.passes)
+        summary = track_with_options(rec, args.out, opts, viewer=viewer, progress=not args.quiet)
     finally:
         if viewer is not None:
             viewer.close()

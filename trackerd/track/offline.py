@@ -9,11 +9,12 @@ import logging
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from trackerd import schema
 from trackerd.model.body import JOINTS
 from trackerd.imaging.processing import ProcessingConfig, build_observation, make_background
 from trackerd.formats.recording import Recording
@@ -276,6 +277,54 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
     el = time.perf_counter() - t_all
     return {"frames": n, "seconds": el, "fps": n / el if el > 0 else 0.0, "states": states,
             "body": result_body, "output": str(out_path)}
+
+
+@dataclass(frozen=True)
+class TrackOptions:
+    """What decides the poses of ``trackerd track`` besides the recording: its options, with its
+    defaults. ``trackerd track`` and every task of ``trackerd batch`` run :func:`track_with_options`
+    on these, so that both give the same poses for the same seed and device.
+
+    ``tracker`` (tracker settings, nested as in the config file's tracker section) and
+    ``processing`` (extra image-processing fields) override the fields above them, as ``--tracker``
+    and ``--processing`` do."""
+
+    particles: int = 300
+    iterations: int = 10
+    seed: int = 0
+    device: str = "cpu"
+    body: str = "auto"
+    size: tuple[int, int] | None = None
+    background: str | None = None
+    start: int = 0
+    frames: int | None = None
+    tracker: dict = field(default_factory=dict)
+    processing: dict = field(default_factory=dict)
+    passes: int = 1
+
+    def configs(self, rec: Recording, source: str = "command line") -> tuple[TrackerConfig, ProcessingConfig]:
+        """The tracker's and the image processing's configuration for ``rec``; ConfigError names
+        ``source`` (the tracker's fields) or ``--processing``."""
+        cfg = TrackerConfig.from_dict(schema.merge({"particles": self.particles, "iterations": self.iterations,
+                                                    "seed": self.seed, "fps": float(rec.fps)}, self.tracker),
+                                      source=source)
+        has_plates = all(rec.background(i) is not None for i in range(len(rec.entries)))
+        method = self.background or ("plate" if has_plates else "median")
+        proc = ProcessingConfig.from_dict({"tracking_size": self.size or default_tracking_size(rec),
+                                           "background": method, **self.processing},
+                                          source="--processing" if source == "command line" else source)
+        return cfg, proc
+
+
+def track_with_options(recording, out_path, options: TrackOptions, *, viewer=None, progress: bool = True,
+                       observer=None) -> dict:
+    """``trackerd track``: track ``recording`` (a folder or a :class:`Recording`) with ``options``
+    into ``out_path`` (:func:`track_recording`, whose summary it returns)."""
+    rec = recording if isinstance(recording, Recording) else Recording.open(recording)
+    cfg, proc = options.configs(rec)
+    return track_recording(rec, out_path, cfg, proc, device=options.device, body=options.body, start=options.start,
+                           frames=options.frames, viewer=viewer, progress=progress, observer=observer,
+                           passes=options.passes)
 
 
 def _pose_line(est, fps: float, which: str | None) -> str:
