@@ -15,7 +15,7 @@ log = logging.getLogger(__name__)
 __all__ = ["run_plan"]
 
 
-def run_plan(plan: Plan, runner: Runner, *, after_result: Callable[[BatchTask], None] | None = None
+def run_plan(plan: Plan, runner: Runner | None, *, after_result: Callable[[BatchTask], None] | None = None
              ) -> tuple[Outcome, dict]:
     """Run the plan's unfinished tasks (seed by seed, so that a batch stopped early has its first
     seeds on every recording), store each result (trackerd.batch.plan.write_result) and each failure
@@ -43,6 +43,8 @@ def run_plan(plan: Plan, runner: Runner, *, after_result: Callable[[BatchTask], 
         failures[task.id] = write_failure(task, line, detail, attempts)
         log.error("%s: failed (%s attempts): %s", task.label, attempts or "?", line)
 
+    if jobs and runner is None:
+        raise ValueError(f"run_plan: {len(jobs)} tasks to run and no runner")
     outcome = runner.run(track_task, jobs, on_result, on_failure, blobs) if jobs else Outcome()
     _, _, doc = write_summary(plan, failures, outcome, skipped)
     return outcome, doc

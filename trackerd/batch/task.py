@@ -33,7 +33,7 @@ def load_kernels_once(device: str) -> None:
     import warp as wp
 
     from trackerd.track.engine import load_kernels, resolve_device
-    wp.config.quiet = True
+    wp.config.log_level = logging.WARNING      # no start-up banner from every worker
     dev = resolve_device(device)
     cache = Path(wp.config.kernel_cache_dir)
     cache.mkdir(parents=True, exist_ok=True)
@@ -63,7 +63,7 @@ def track_task(payload: dict, ctx) -> dict:
     """Track one task: ``payload`` holds ``recording`` (a folder the worker can read, unless the
     job ships it) and ``options`` (TrackOptions fields). Returns {"record": ..., "poses": bytes}."""
     import warp as wp
-    wp.config.quiet = True
+    wp.config.log_level = logging.WARNING
     from trackerd import __version__
     from trackerd.formats.recording import Recording
     from trackerd.track.offline import TrackOptions, evaluate, track_with_options

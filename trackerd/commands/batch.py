@@ -1,5 +1,6 @@
 """``trackerd batch RECORDINGS... --out DIR``: every (recording, configuration, seed) tracked as
-``trackerd track`` tracks it, as Ray tasks on this machine or a cluster, resumable (docs/batch.md)."""
+``trackerd track`` tracks it, on a pool of worker processes here or as Ray tasks on this machine or a
+cluster, resumable (docs/batch.md)."""
 from __future__ import annotations
 
 import argparse
@@ -18,6 +19,7 @@ def _gpus(text: str) -> float:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from trackerd.batch.plan import parse_seeds
+    from trackerd.batch.runner import BACKENDS
     p.add_argument("recordings", nargs="+", metavar="RECORDING", help="recording folders (or their manifest.yaml)")
     p.add_argument("--out", "-o", required=True, help="output folder: runs/ per task, summary.json, summary.md")
     p.add_argument("--config", default=None, metavar="C.yaml",
@@ -30,12 +32,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=None, help="frames per track, for configurations that set none")
     p.add_argument("--device", default="cpu", help="Warp device of every task: cpu or cuda:0 (a task's GPU, as Ray "
                    "assigns it, is its cuda:0)")
+    p.add_argument("--backend", choices=BACKENDS, default="auto",
+                   help="local: worker processes on this machine; ray: Ray tasks (pip install 'trackerd[batch]'); "
+                        "auto (default): ray when --address is given or Ray is installed, else local")
     p.add_argument("--address", default=None, metavar="auto|HOST:PORT",
                    help="join a running Ray cluster (ray start --head); default: a local Ray on this machine")
     p.add_argument("--gpus-per-task", type=_gpus, default=None, metavar="F",
-                   help="GPUs each task takes: 0.25 runs four tasks per card (default: 1 with a cuda device, else 0)")
+                   help="ray: GPUs each task takes, 0.25 runs four tasks per card (default: 1 with a cuda device, else 0)")
     p.add_argument("--cpus-per-task", type=float, default=1.0, help="CPUs each task takes (default 1)")
-    p.add_argument("--cpus", type=int, default=None, help="CPUs of the local Ray (default: all of this machine's)")
+    p.add_argument("--cpus", type=int, default=None,
+                   help="CPUs of this machine to use (local: CPUs / cpus-per-task workers; ray: the local Ray's CPUs); "
+                        "default all")
     p.add_argument("--ship", choices=("auto", "always", "never"), default="auto",
                    help="send recordings with their tasks: auto (those up to 64 MB, when joining a cluster), "
                         "always, never (workers read the folders where they are)")
@@ -46,9 +53,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from trackerd.batch.execute import run_plan
     from trackerd.batch.plan import Configuration, load_configurations, plan_batch, tracker_configurations
-    from trackerd.batch.runner import Runner, require_ray
+    from trackerd.batch.runner import open_runner
     from trackerd.errors import ConfigError
-    require_ray()       # before any work: a missing extra is named at once
     if args.frames is not None and args.frames < 1:
         raise ConfigError("--frames", "(value)", "a number of frames >= 1", args.frames)
     confs = (load_configurations(args.config) if args.config else []) + tracker_configurations(args.tracker)
@@ -61,16 +67,21 @@ def run(args) -> int:
     gpus = args.gpus_per_task
     if gpus is None:
         gpus = 1.0 if args.device.startswith("cuda") else 0.0
+    # before any work: a bad choice of backend (or a missing Ray) is named at once
+    runner = open_runner(args.backend, address=args.address, cpus=args.cpus, cpus_per_task=args.cpus_per_task,
+                         gpus_per_task=gpus, progress=not args.quiet)
     ship = {"always": "always", "never": "never"}.get(args.ship, "small" if args.address else "never")
     plan = plan_batch(args.recordings, confs, args.seeds, args.device, args.out, frames=args.frames, ship=ship,
                       force=args.force)
     todo = len(plan.todo)
     print(f"{len(plan.tasks)} tasks ({len(plan.recordings)} recordings x {len(confs)} configurations x "
-          f"{len(args.seeds)} seeds on {args.device}): {len(plan.tasks) - todo} finished before, {todo} to run",
-          flush=True)
-    with Runner(address=args.address, cpus=args.cpus, cpus_per_task=args.cpus_per_task, gpus_per_task=gpus,
-                progress=not args.quiet) if todo else _NoRunner() as runner:
-        outcome, doc = run_plan(plan, runner)
+          f"{len(args.seeds)} seeds on {args.device}): {len(plan.tasks) - todo} finished before, {todo} to run"
+          + (f" ({runner.name})" if todo else ""), flush=True)
+    if todo:
+        with runner:
+            outcome, doc = run_plan(plan, runner)
+    else:       # nothing to run: no workers started, the summary written again
+        outcome, doc = run_plan(plan, None)
     from trackerd.batch.summary import markdown
     print(markdown(doc), end="")
     print(f"summary: {plan.out / 'summary.json'}, {plan.out / 'summary.md'}")
@@ -79,12 +90,3 @@ def run(args) -> int:
         return 130
     return 1 if doc["tasks"]["failed"] else 0
 
-
-class _NoRunner:
-    """Nothing to run (every task finished before): no Ray started."""
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return None
