@@ -117,10 +117,13 @@ def test_changed_or_partial_result_is_tracked_again(batch, recordings, tmp_path)
 
 def test_killed_task_is_retried_and_completes(recordings, tmp_path, monkeypatch):
     monkeypatch.setenv(FAULT_ENV, "exit:2")      # each first attempt's worker process ends at frame 2
+    (tmp_path / "tmp").mkdir()
+    monkeypatch.setenv("TMPDIR", str(tmp_path / "tmp"))     # the workers' temporary folders
     plan = plan_batch(recordings[:1], [Configuration("tiny", {"tracker": _tracker()})], [1], "cpu", tmp_path)
     with open_runner("local", cpus=1, progress=False) as runner:
         outcome, doc = run_plan(plan, runner)
     assert (outcome.done, outcome.failed, outcome.retried) == (1, 0, 1)
+    assert list((tmp_path / "tmp").iterdir()) == []     # the killed worker's folder removed by the retry
     for t in plan.tasks:
         rec = finished_record(t)
         assert rec is not None and rec["attempt"] == 2
@@ -187,6 +190,7 @@ def test_configuration_errors_name_file_and_key(tmp_path, recordings):
         open_runner("local", address="auto")
 
 
+@pytest.mark.slow
 def test_ray_backend(recordings, tmp_path, monkeypatch):
     """A local Ray cluster of 2 CPU workers: 3 recordings x 2 seeds equal trackerd track; a rerun
     skips all six; a task whose worker is killed mid-way is retried and the batch completes."""
@@ -206,3 +210,38 @@ def test_ray_backend(recordings, tmp_path, monkeypatch):
         assert _poses(t.folder / "poses.jsonl") == _poses(
             _track(Path(t.recording), t.key["seed"], tmp_path / f"{t.id}.jsonl"))
     assert plan_batch(recordings, conf, SEEDS, "cpu", tmp_path / "out").todo == []
+
+
+def test_shipped_recording_tracks_the_same(batch, recordings, tmp_path):
+    """A recording sent with its task (unpacked by the worker) gives the poses of the folder read in place."""
+    _, out = batch
+    conf = [Configuration("tiny", {"tracker": _tracker()})]
+    plan = plan_batch(recordings[:1], conf, [1], "cpu", tmp_path, ship="always")
+    with open_runner("local", cpus=1, progress=False) as runner:
+        outcome, _ = run_plan(plan, runner)
+    assert outcome.done == 1 and finished_record(plan.tasks[0])["shipped"] is True
+    here = plan_batch(recordings[:1], conf, [1], "cpu", out).tasks[0]
+    assert here.record is not None and not here.record["shipped"]
+    assert _poses(plan.tasks[0].folder / "poses.jsonl") == _poses(here.folder / "poses.jsonl")
+
+
+def test_config_file_configurations(recordings, tmp_path):
+    """Configurations from a YAML file, one of two passes: each equals trackerd track with those options."""
+    conf = tmp_path / "batch.yaml"
+    tiny = json.dumps(_tracker())
+    conf.write_text(f"configurations:\n  one: {{frames: 3, tracker: {tiny}}}\n"
+                    f"  two_pass: {{frames: 3, passes: 2, tracker: {tiny}}}\n")
+    out = tmp_path / "out"
+    assert main(["batch", str(recordings[1]), "--out", str(out), "--config", str(conf), "--seeds", "4",
+                 "--backend", "local", "--cpus", "1", "--quiet"]) == 0
+    rows = {r["configuration"]: r for r in json.loads((out / "summary.json").read_text())["recordings"]}
+    for label, extra in (("one", []), ("two_pass", ["--passes", "2"])):
+        (meta,) = out.glob(f"runs/*/{label}.*/seed4.cpu/task.json")
+        mine = _poses(meta.parent / "poses.jsonl")
+        ref = tmp_path / f"{label}.jsonl"
+        assert main(["track", str(recordings[1]), "--out", str(ref), "--seed", "4", "--frames", "3", "--tracker", tiny,
+                     "--quiet", *extra]) == 0
+        assert mine == _poses(ref)
+        assert rows[label]["frames"] == [3]
+        assert rows[label]["from_backward"] == sum(line.get("pass") == "backward" for line in mine)
+    assert {line["pass"] for line in mine} <= {"forward", "backward"}

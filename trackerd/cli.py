@@ -13,7 +13,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("demo", "synthesize a 4-camera recording from the bundled CMU clip and track it live"),
     "synth": ("synth", "render a synthetic multi-camera recording with ground truth from a BVH clip"),
     "track": ("track", "track a recording offline, frame by frame, into poses.jsonl"),
-    "batch": ("batch", "track many recordings x configurations x seeds as Ray tasks, resumable"),
+    "batch": ("batch", "track many recordings x configurations x seeds (local processes or Ray), resumable"),
     "eval": ("evaluate", "joint position error of poses.jsonl against a recording's ground truth"),
     "calib": ("calib", "convert or show calibration files"),
     "run": ("run", "run the daemon (the systemd service) from a configuration file"),

@@ -25,14 +25,18 @@ def _row(plan: Plan, cid: str, label: str, failures: dict) -> dict:
     tasks = [t for t in plan.tasks if t.key["recording"] == cid and t.configuration == label]
     recs = [t.record for t in tasks if t.record is not None]
     states: dict[str, int] = {}
+    from_backward = 0
     for r in recs:
         for k, v in r["states"].items():
-            states[k] = states.get(k, 0) + int(v)
+            if k == "from_backward":          # passes 2: frames whose pose came from the backward pass
+                from_backward += int(v)
+            else:
+                states[k] = states.get(k, 0) + int(v)
     row = {"recording": info.name, "path": info.path, "content_id": cid, "configuration": label,
            "config_hash": tasks[0].key["configuration"] if tasks else None,
            "seeds": [t.key["seed"] for t in tasks], "done": [t.key["seed"] for t in tasks if t.record is not None],
            "failed": [t.key["seed"] for t in tasks if t.id in failures],
-           "frames": sorted({r["frames"] for r in recs}), "states": states,
+           "frames": sorted({r["frames"] for r in recs}), "states": states, "from_backward": from_backward,
            "mean_fitness": _mean(r["fitness"]["mean"] for r in recs),
            "seconds_per_track": _mean(r["seconds"] for r in recs), "fps": _mean(r["fps"] for r in recs),
            "accuracy": None}

@@ -20,7 +20,7 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-__all__ = ["track_task", "load_kernels_once"]
+__all__ = ["track_task", "load_kernels_once", "remove_stale_folders"]
 
 
 def load_kernels_once(device: str) -> None:
@@ -43,6 +43,33 @@ def load_kernels_once(device: str) -> None:
             load_kernels(dev)
         finally:
             fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+TMP_PREFIX = "trackerd-batch-"
+
+
+def remove_stale_folders(root: str | None = None) -> list[Path]:
+    """Remove the temporary folders (``trackerd-batch-<pid>-...`` in ``root``, default the system's)
+    of tasks whose worker process is gone: a worker killed mid-task leaves its folder behind, a
+    shipped recording in it included. Returns the folders removed."""
+    import re
+    import shutil
+    root = Path(root or tempfile.gettempdir())
+    removed = []
+    for p in root.glob(f"{TMP_PREFIX}*-*"):
+        m = re.fullmatch(rf"{TMP_PREFIX}(\d+)-.+", p.name)
+        if m is None or not p.is_dir():
+            continue
+        try:
+            os.kill(int(m.group(1)), 0)
+            continue                         # that process is alive: its task is running
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            continue                         # alive, another user's
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p)
+    return removed
 
 
 def _fitness(poses: Path) -> dict:
@@ -74,7 +101,8 @@ def track_task(payload: dict, ctx) -> dict:
     options = TrackOptions(**opts)
     t0 = time.perf_counter()
     load_kernels_once(options.device)
-    with tempfile.TemporaryDirectory(prefix="trackerd-batch-") as tmp:
+    remove_stale_folders()
+    with tempfile.TemporaryDirectory(prefix=f"{TMP_PREFIX}{os.getpid()}-") as tmp:
         tmp = Path(tmp)
         where = payload["recording"]
         if ctx.blob is not None:
