@@ -6,7 +6,9 @@ The outcome of one run is chaotic in the seed (docs/accuracy.md), so configurati
 distributions over seeds. On a GPU one 207-frame run of 300 x 10 takes about a second, so a sweep of
 dozens of configurations x a dozen seeds fits one device call; ``--time-limit`` stops starting runs
 in time and every finished run is already in ``--out`` (one JSON line each; a rerun skips the
-(label, seed) pairs it finds there).
+(label, seed) pairs it finds there). With ``--workers`` > 1 the runs go to trackerd batch's runner
+(trackerd.batch.runner: local worker processes, or Ray tasks with ``--backend ray``), each retried
+once if it fails.
 
 A ``--run LABEL=JSON`` holds ``tracker`` (TrackerConfig fields, as ``trackerd track --tracker``),
 ``processing`` (image-processing fields, as ``--processing``), ``body`` (as ``--body``, default
@@ -27,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import statistics
 import sys
 import time
@@ -87,8 +88,9 @@ def _observations(recording: str, processing: dict, frames: int | None):
     return _CACHE[key]
 
 
-def run_one(task: dict) -> dict:
-    """Track (and evaluate) one (label, seed); a task past its deadline comes back ``skipped``."""
+def run_one(task: dict, ctx=None) -> dict:
+    """Track (and evaluate) one (label, seed); a task past its deadline comes back ``skipped``.
+    ``ctx``: the batch runner's TaskContext, when a worker of trackerd.batch runs it."""
     if task["deadline"] and time.time() > task["deadline"]:
         return {**_ident(task), "skipped": True}
     import warp as wp
@@ -241,11 +243,6 @@ def plot_grid(rows: list[dict], path: Path, title: str) -> Path:
     return path
 
 
-def _init_worker():
-    import logging
-    logging.basicConfig(level=logging.ERROR)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("recording")
@@ -254,7 +251,13 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=parse_seeds, default=parse_seeds("1-10"))
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--frames", type=int, default=None, help="only the first N frames")
-    ap.add_argument("--workers", type=int, default=1, help="processes sharing the device (1: this one)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="runs at once sharing the device (1: one after another in this process; more: worker "
+                         "processes of trackerd batch's runner, --backend)")
+    ap.add_argument("--backend", choices=("local", "ray"), default="local",
+                    help="with --workers > 1 or --address: local worker processes, or Ray tasks taking "
+                         "1/workers of a GPU each with a cuda device (docs/batch.md)")
+    ap.add_argument("--address", default=None, help="with --backend ray: the Ray cluster to join")
     ap.add_argument("--time-limit", type=float, default=0.0, help="start no run after this many seconds (0: no limit)")
     ap.add_argument("--summary", action="store_true", help="print the table of --out and exit")
     ap.add_argument("--plot-grid", type=Path, metavar="PNG",
@@ -276,31 +279,39 @@ def main(argv=None) -> int:
               "device": args.device, "deadline": deadline}
              for seed in args.seeds for label, spec in args.run if (label, seed) not in have]
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    new, skipped = [], 0
+    skipped, failed = [0], []
     with open(args.out, "a", encoding="utf-8") as fh:
-        if args.workers > 1:
-            pool = mp.get_context("spawn").Pool(args.workers, initializer=_init_worker)
-            results = pool.imap_unordered(run_one, tasks)
-        else:
-            pool, results = None, map(run_one, tasks)
-        for r in results:
+        def store(r: dict) -> int:
             if r.get("skipped"):
-                skipped += 1
-                continue
+                skipped[0] += 1
+                return 0
             fh.write(json.dumps(r) + "\n")
             fh.flush()
-            new.append(r)
             print(f"{r['label']} seed {r['seed']}: {r['forward']['mean_mm']:.1f} mm"
                   + (f", merged {r['merged']['mean_mm']:.1f}" if "merged" in r else "") + f" ({r['seconds']:.1f} s)",
                   flush=True)
-        if pool is not None:
-            pool.close()
-            pool.join()
-    if skipped:
-        print(f"{skipped} runs not started (--time-limit)")
+            return r["frames"]
+
+        if args.workers > 1 or args.address or args.backend == "ray":
+            from trackerd.batch.runner import Job, open_runner
+            jobs = [Job(f"{t['label']}/{t['seed']}", f"{t['label']} seed {t['seed']}", t) for t in tasks]
+            gpus = 1.0 / args.workers if args.backend == "ray" and args.device.startswith("cuda") else 0.0
+            with open_runner(args.backend, address=args.address, cpus=args.workers if not args.address else None,
+                             gpus_per_task=gpus, progress=False, label="sweep") as runner:
+                outcome = runner.run(run_one, jobs, lambda job, r, attempt: store(r),
+                                     lambda job, line, detail, attempts: failed.append(f"{job.label}: {line}"))
+            if outcome.interrupted:
+                print("interrupted: the finished runs are in --out; run the same command again to go on")
+        else:
+            for t in tasks:
+                store(run_one(t))
+    if skipped[0]:
+        print(f"{skipped[0]} runs not started (--time-limit)")
+    for line in failed:
+        print(f"failed twice: {line}")
     labels = {label for label, _ in args.run}
     print(summarize([r for r in load_done(args.out) if r["label"] in labels]))
-    return 0
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

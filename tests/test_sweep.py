@@ -213,3 +213,18 @@ def test_grid_cells_and_plot_from_sweep_rows(tmp_path, capsys):
     (tmp_path / "none.jsonl").write_text(json.dumps(row("other", 1, 10.0)) + "\n")
     with pytest.raises(SystemExit, match="no rows labelled grid_"):
         mod.main(["rec", "--out", str(tmp_path / "none.jsonl"), "--summary", "--plot-grid", str(png)])
+
+
+def test_sweep_on_the_batch_runners_worker_processes(rec_dir, tmp_path, monkeypatch):
+    """--workers 2 runs on trackerd batch's local runner: the same rows as one after another here."""
+    monkeypatch.syspath_prepend(str(ROOT / "scripts"))     # the workers import the script by name
+    import accuracy_sweep as mod
+    tiny = {k: v for k, v in tiny_tracker(0).items() if k != "seed"}
+    run = ["--run", "one=" + json.dumps({"tracker": tiny, "processing": {"tracking_size": list(SIZE)}})]
+    rows = {}
+    for workers in (1, 2):
+        out = tmp_path / f"w{workers}.jsonl"
+        assert mod.main([str(rec_dir), "--out", str(out), "--seeds", "1-2", "--frames", "3", "--workers",
+                         str(workers), *run]) == 0
+        rows[workers] = {r["seed"]: (r["forward"], r["frames"]) for r in map(json.loads, out.read_text().splitlines())}
+    assert sorted(rows[2]) == [1, 2] and rows[2] == rows[1]
