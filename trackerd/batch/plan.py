@@ -30,6 +30,7 @@ from pathlib import Path
 
 import yaml
 
+from trackerd import schema
 from trackerd.errors import ConfigError, RecordingError
 
 log = logging.getLogger(__name__)
@@ -151,7 +152,7 @@ def load_configurations(path: str | Path) -> list[Configuration]:
 
 
 def tracker_configurations(texts: list[str]) -> list[Configuration]:
-    """``--tracker JSON`` or ``--tracker LABEL=JSON`` (extra TrackerConfig fields, as ``trackerd
+    """``--tracker JSON`` or ``--tracker LABEL=JSON`` (tracker settings, as ``trackerd
     track --tracker``), one configuration each, labelled tracker1, tracker2, ... when unnamed."""
     out = []
     for k, text in enumerate(texts, 1):
@@ -163,9 +164,9 @@ def tracker_configurations(texts: list[str]) -> list[Configuration]:
         try:
             d = json.loads(js)
         except json.JSONDecodeError as e:
-            raise ConfigError("--tracker", label, "a JSON object of TrackerConfig fields", str(e)) from None
+            raise ConfigError("--tracker", label, "a JSON object of tracker settings", str(e)) from None
         if not isinstance(d, dict):
-            raise ConfigError("--tracker", label, "a JSON object of TrackerConfig fields", d)
+            raise ConfigError("--tracker", label, "a JSON object of tracker settings", d)
         out.append(Configuration(label, _check_options({"tracker": d}, "--tracker", label), "--tracker"))
     return out
 
@@ -299,11 +300,11 @@ def config_hash(rec, conf: Configuration, options) -> str:
     """Hash of what the configuration resolves to on ``rec`` (seed and device left out): the same
     options under another label hash alike; a changed default of the tracker changes it."""
     cfg, proc = options.configs(rec, source=f"{conf.source} ({conf.label})")
-    tracker = {k: v for k, v in asdict(cfg).items() if k != "seed"}
+    tracker = {k: v for k, v in cfg.to_dict().items() if k != "seed"}
     body = options.body
     if body not in ("auto", "recording") and Path(body).is_file():
         body = {"file": body, "sha256": _digest(Path(body))}
-    doc = {"tracker": tracker, "processing": asdict(proc), "body": body, "start": options.start,
+    doc = {"tracker": tracker, "processing": schema.to_builtins(proc), "body": body, "start": options.start,
            "frames": options.frames, "passes": options.passes}
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 

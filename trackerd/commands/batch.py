@@ -26,7 +26,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="batch configurations: 'configurations: {LABEL: {tracker: {...}, processing: {...}, "
                         "passes: 2, ...}}' (the options of trackerd track; docs/batch.md)")
     p.add_argument("--tracker", action="append", default=[], metavar="JSON",
-                   help="a configuration of extra TrackerConfig fields, as trackerd track --tracker "
+                   help="a configuration of tracker settings, as trackerd track --tracker "
                         "(LABEL=JSON to name it); repeat for several")
     p.add_argument("--seeds", type=parse_seeds, default=[0], help="seeds, e.g. 1-8 or 1,3,5 (default 0, as trackerd track)")
     p.add_argument("--frames", type=int, default=None, help="frames per track, for configurations that set none")
