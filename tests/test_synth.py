@@ -15,7 +15,9 @@ from trackerd.cli import EXIT_INPUT, main
 from trackerd.errors import BVHError, ConfigError
 from trackerd.formats.recording import Recording
 from trackerd.sim.retarget import bvh_joint_positions, fit_body, resample_positions, retarget
-from trackerd.sim.synth import BodyRenderer, Palette, _ray_cone, make_rig, synthesize
+from trackerd.sim.cones import BodyRenderer, Palette, ray_cone
+from trackerd.sim.rig import make_rig
+from trackerd.sim.synth import synthesize
 
 CLIP = Path(__file__).resolve().parent.parent / "trackerd" / "data" / "cmu_131_01.bvh"
 SIZE = (256, 144)
@@ -203,13 +205,13 @@ def test_ray_cone_intersection():
     A, B = np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])
     O = np.array([5.0, 0.0, 0.5])
     D = np.array([[-1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
-    t, n = _ray_cone(O, D, A, B, 0.2, 0.1)
+    t, n = ray_cone(O, D, A, B, 0.2, 0.1)
     assert t[0] == pytest.approx(5.0 - 0.15)      # radius at mid-height is 0.15
     # from below the cap is hit first
-    t, n = _ray_cone(np.array([0.0, 0.05, -3.0]), np.array([[0.0, 0.0, 1.0]]), A, B, 0.2, 0.1)
+    t, n = ray_cone(np.array([0.0, 0.05, -3.0]), np.array([[0.0, 0.0, 1.0]]), A, B, 0.2, 0.1)
     assert t[0] == pytest.approx(3.0) and np.allclose(n[0], [0, 0, -1])
     # a miss above the narrow end
-    t, _ = _ray_cone(np.array([5.0, 0.0, 1.05]), np.array([[-1.0, 0.0, 0.0]]), A, B, 0.2, 0.1)
+    t, _ = ray_cone(np.array([5.0, 0.0, 1.05]), np.array([[-1.0, 0.0, 0.0]]), A, B, 0.2, 0.1)
     assert np.isinf(t[0])
 
 
