@@ -1,10 +1,9 @@
 """``trackerd bench``: the paper's Table I grid on CPU and GPU, particle/resolution sweeps, and the shipped
-defaults beside them (``--defaults``)."""
+defaults beside them (``--defaults``); ``trackerd bench accuracy``: the accuracy suite
+(trackerd/bench/accuracy.py, docs/accuracy.md)."""
 from __future__ import annotations
 
 import argparse
-
-from trackerd.bench.pso import main_bench
 
 
 def _size(s: str):
@@ -26,9 +25,55 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--defaults", action="store_true",
                    help="also time the shipped tracker (every default term) at 4 cameras beside the paper's swarm")
     p.add_argument("--json", default="bench.json", help="write all results here (default bench.json)")
+    sub = p.add_subparsers(dest="suite", metavar="SUITE", help="accuracy: the accuracy suite (without: the PSO grid)")
+    add_accuracy_arguments(sub.add_parser(
+        "accuracy", prog="trackerd bench accuracy",
+        description="the accuracy suite: the CMU clips x subjects x clothing x camera layouts x the cone and "
+                    "capsule renderers x seeds (design and split in trackerd/bench/accuracy.py)"))
+
+
+def add_accuracy_arguments(p: argparse.ArgumentParser) -> None:
+    from trackerd.bench.accuracy import CLIPS
+    from trackerd.sim.clothing import STYLES
+    from trackerd.sim.rig import LAYOUTS
+    from trackerd.sim.subject import SUBJECTS
+    p.add_argument("--mocap", default=None, help="folder of the CMU clips (default: shared/data/mocap, found in or "
+                   "above the working directory, or $TRACKERD_MOCAP)")
+    p.add_argument("--clips", default=",".join(CLIPS), help=f"comma list of clips (default {','.join(CLIPS)})")
+    p.add_argument("--renderers", default=None, help="comma list of cones, capsules (default both)")
+    p.add_argument("--split", default="all", help="all (default), tuning or held-aside")
+    p.add_argument("--subjects", default=None, help=f"only these subject presets ({', '.join(SUBJECTS)})")
+    p.add_argument("--clothing", default=None, help=f"only these clothing styles of the capsule renders "
+                   f"({', '.join(STYLES)})")
+    p.add_argument("--layouts", default=None, help=f"only these camera layouts ({', '.join(LAYOUTS)})")
+    p.add_argument("--frames", type=int, default=None, help="frames per clip from its start (default: the whole clip)")
+    p.add_argument("--size", default="480x270", help="image size WIDTHxHEIGHT (default 480x270)")
+    p.add_argument("--cameras", type=int, default=4, help="cameras per render, 1..8 (default 4)")
+    p.add_argument("--fps", type=float, default=25.0, help="frame rate of the renders (default 25)")
+    p.add_argument("--seeds", default="1-8", help="tracker seeds, e.g. 1-8 or 1,3 (default 1-8)")
+    p.add_argument("--particles", type=int, default=300)
+    p.add_argument("--iterations", type=int, default=10)
+    p.add_argument("--tracker", default=None, help="JSON object of extra TrackerConfig fields (as trackerd track)")
+    p.add_argument("--processing", default=None, help="JSON object of extra image-processing fields")
+    p.add_argument("--body", default="auto", help="the tracker's body, as trackerd track --body (default auto)")
+    p.add_argument("--device", default="cpu", help="Warp device: cpu, cuda:0, ... (default cpu)")
+    p.add_argument("--workers", type=int, default=1, help="processes rendering and tracking (default 1: this one)")
+    p.add_argument("--renders", default="accuracy-renders",
+                   help="folder of the cached renders (default accuracy-renders)")
+    p.add_argument("--format", choices=("mp4", "png"), default="mp4", help="media of the renders (default mp4)")
+    p.add_argument("--time-limit", type=float, default=0.0,
+                   help="start no track after this many seconds (0: no limit); a rerun goes on from the runs file")
+    p.add_argument("--render-only", action="store_true", help="fill the render cache and stop")
+    p.add_argument("--json", default="accuracy.json", help="the suite document (default accuracy.json; finished "
+                   "runs also go to JSON.runs.jsonl as they end)")
+
+
 
 
 def run(args) -> int:
+    if getattr(args, "suite", None) == "accuracy":
+        return run_accuracy(args)
+    from trackerd.bench.pso import main_bench
     import warp as wp
     wp.init()
     devices = []
@@ -46,4 +91,37 @@ def run(args) -> int:
     print()
     print(doc["environment"])
     print(doc["markdown"])
+    return 0
+
+
+def run_accuracy(args) -> int:
+    from trackerd.bench.accuracy import (CLIPS, SuiteSettings, design, parse_names, parse_seeds, run_suite,
+                                         tables_markdown)
+    from trackerd.commands import json_option
+    from trackerd.commands.synth import parse_size
+    from trackerd.errors import ConfigError
+    from trackerd.sim.clothing import STYLES
+    from trackerd.sim.rig import LAYOUTS
+    from trackerd.sim.subject import SUBJECTS
+    from trackerd.sim.synth import BODY_RENDERERS
+    clips = [c.strip() for c in args.clips.split(",") if c.strip()]
+    if not clips:
+        raise ConfigError(None, "--clips", f"a comma list of clips (such as {','.join(CLIPS)})", args.clips)
+    combos = design(clips, parse_names(args.renderers, BODY_RENDERERS, "--renderers"),
+                    parse_names(args.subjects, list(SUBJECTS), "--subjects"),
+                    parse_names(args.clothing, STYLES, "--clothing"),
+                    parse_names(args.layouts, list(LAYOUTS), "--layouts"), args.split)
+    settings = SuiteSettings(cameras=args.cameras, size=parse_size(args.size), fps=args.fps, frames=args.frames,
+                             seeds=tuple(parse_seeds(args.seeds)), particles=args.particles,
+                             iterations=args.iterations, tracker=json_option(args.tracker, "--tracker",
+                                                                             "TrackerConfig fields"),
+                             processing=json_option(args.processing, "--processing", "image-processing fields"),
+                             body=args.body, device=args.device, fmt=args.format)
+    doc = run_suite(combos, settings, renders=args.renders, out_json=args.json, mocap=args.mocap,
+                    workers=args.workers, time_limit=args.time_limit, render_only=args.render_only)
+    print()
+    print(tables_markdown(doc))
+    print()
+    state = "complete" if doc["complete"] else f"{doc['missing_runs']} runs missing (rerun to go on)"
+    print(f"{len(doc['runs'])} runs, {state}; {doc['wall_seconds']:.0f} s; wrote {args.json}")
     return 0

@@ -18,6 +18,8 @@ def run(args) -> int:
     print()
     print(f"frames evaluated: {acc.frames}")
     print(f"mean joint error: {acc.mean_mm:.1f} mm; frames over 100 mm: {100 * acc.frames_over_100mm:.1f} %")
+    print(f"13 joints (neck, shoulders, elbows, wrists, hips, knees, ankles): mean {acc.core_mean_mm:.1f} mm; "
+          f"joint positions over 100 mm: {100 * acc.core_over_100mm:.1f} %")
     print(f"after the first second: mean {acc.after_first_second_mean_mm:.1f} mm, max frame "
           f"{acc.max_after_first_second_mm:.1f} mm, frames over 100 mm: {100 * acc.after_first_second_over_100mm:.1f} %")
     if args.json:

@@ -286,6 +286,12 @@ def _pose_line(est, fps: float, which: str | None) -> str:
     return json.dumps(rec_line) + "\n"
 
 
+# The 13 joints whose definitions other tools share (their mean is the "13-joint error" of docs/accuracy.md):
+# pelvis, lumbar and head_top are left out, as points other skeletons place differently.
+CORE_JOINTS = ["neck", "l_shoulder", "r_shoulder", "l_elbow", "r_elbow", "l_wrist", "r_wrist", "l_hip", "r_hip",
+               "l_knee", "r_knee", "l_ankle", "r_ankle"]
+
+
 @dataclass
 class Accuracy:
     frames: int
@@ -296,11 +302,14 @@ class Accuracy:
     after_first_second_mean_mm: float
     after_first_second_over_100mm: float
     max_after_first_second_mm: float
+    core_mean_mm: float           # mean over CORE_JOINTS and frames
+    core_over_100mm: float        # fraction of the CORE_JOINTS positions (joints x frames) off by more than 100 mm
 
     def table(self) -> str:
         lines = ["| joint | mean error (mm) |", "|---|---|"]
         lines += [f"| {j} | {v:.1f} |" for j, v in self.per_joint_mm.items()]
         lines.append(f"| **all** | **{self.mean_mm:.1f}** |")
+        lines.append(f"| **13 joints** | **{self.core_mean_mm:.1f}** |")
         return "\n".join(lines)
 
     def to_dict(self) -> dict:
@@ -308,7 +317,9 @@ class Accuracy:
                 "frames_over_100mm": self.frames_over_100mm,
                 "after_first_second_mean_mm": self.after_first_second_mean_mm,
                 "after_first_second_over_100mm": self.after_first_second_over_100mm,
-                "max_after_first_second_mm": self.max_after_first_second_mm}
+                "max_after_first_second_mm": self.max_after_first_second_mm,
+                "core_joints": list(CORE_JOINTS), "core_mean_mm": self.core_mean_mm,
+                "core_over_100mm": self.core_over_100mm}
 
 
 def evaluate(recording, poses_path) -> Accuracy:
@@ -340,9 +351,11 @@ def accuracy_of(rec: Recording, frames, joints, source=None) -> Accuracy:
     frame_err = err.mean(axis=1)
     first = np.asarray(fr) >= int(round(rec.fps))
     after = frame_err[first] if first.any() else frame_err
+    core = err[:, [JOINTS.index(j) for j in CORE_JOINTS]]
     return Accuracy(frames=len(fr), mean_mm=float(err.mean()),
                     per_joint_mm={j: float(err[:, i].mean()) for i, j in enumerate(JOINTS)},
                     frame_mm=frame_err, frames_over_100mm=float((frame_err > 100).mean()),
                     after_first_second_mean_mm=float(after.mean()),
                     after_first_second_over_100mm=float((after > 100).mean()),
-                    max_after_first_second_mm=float(after.max()))
+                    max_after_first_second_mm=float(after.max()),
+                    core_mean_mm=float(core.mean()), core_over_100mm=float((core > 100).mean()))
