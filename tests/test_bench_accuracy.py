@@ -19,7 +19,7 @@ from trackerd.cli import EXIT_INPUT, main  # noqa: E402
 from trackerd.errors import ConfigError  # noqa: E402
 from trackerd.formats.recording import Recording  # noqa: E402
 from trackerd.track.offline import CORE_JOINTS, evaluate, track_recording  # noqa: E402
-from trackerd.track.tracker import TrackerConfig  # noqa: E402
+from trackerd.track.config import TrackerConfig  # noqa: E402
 
 try:
     MOCAP = find_mocap()
@@ -68,6 +68,7 @@ def test_design_and_split():
     (["--cameras", "9"], "--cameras"),
     (["--size", "big"], "--size"),
     (["--tracker", "{particles"], "--tracker"),
+    (["--tracker", '{"advanced": {"init_round": 1}}'], "init_round"),
     (["--clips", "cmu_999_01"], "--clips"),
     (["--mocap", "/nonexistent"], "--mocap"),
     (["--workers", "0"], "--workers"),

@@ -212,10 +212,12 @@ class SuiteSettings:
 
 
 def tracker_config(settings: SuiteSettings, seed: int, fps: float, source: str = "--tracker"):
-    """The TrackerConfig of one run: the settings' budget and overrides, the run's seed."""
-    from trackerd.track.tracker import TrackerConfig
-    return TrackerConfig.from_dict({"particles": settings.particles, "iterations": settings.iterations,
-                                    **(settings.tracker or {}), "seed": seed, "fps": float(fps)}, source=source)
+    """The TrackerConfig of one run: the settings' budget, their overrides (merged as trackerd track
+    merges --tracker), the run's seed and the recording's frame rate."""
+    from trackerd import schema
+    from trackerd.track.config import TrackerConfig
+    doc = schema.merge({"particles": settings.particles, "iterations": settings.iterations}, settings.tracker or {})
+    return TrackerConfig.from_dict(schema.merge(doc, {"seed": seed, "fps": float(fps)}), source=source)
 
 
 # ----------------------------------------------------------------------------- render
@@ -393,6 +395,7 @@ def run_suite(combos: list[Combination], settings: SuiteSettings, *, renders: st
               render_only: bool = False, progress=print) -> dict:
     """Render (cached) and track ``combos`` with ``settings``; write and return the suite document."""
     settings.validate()
+    tracker_config(settings, settings.seeds[0], settings.fps)     # a bad --tracker fails before any render
     if workers < 1:
         raise ConfigError(None, "--workers", "at least 1 worker process", workers)
     if time_limit < 0:
