@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from trackerd.errors import InputError, TrackerdError
@@ -36,12 +37,52 @@ def _top_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog="commands:\n" + "\n".join(f"  {k:8s} {v[1]}" for k, v in COMMANDS.items()))
     p.add_argument("--version", action="store_true", help="print the version and exit")
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    p.add_argument("-v", "--verbose", action="count", default=0,
+                   help="more output: -v adds Warp's start-up banner, module loads and driver warnings, -vv debug logging")
     p.add_argument("command", nargs="?", choices=list(COMMANDS), metavar="COMMAND")
     return p
 
 
+EXIT_PIPE = 141   # 128 + SIGPIPE: what a shell reports for a writer whose reader went away
+
+
+def _stdout_to_devnull() -> None:
+    """The reader of stdout is gone (``trackerd ... | head -1``): point descriptor 1 at /dev/null so
+    the output still buffered, and the interpreter's flush at exit, go nowhere instead of raising
+    again (the recipe of the Python docs, "Note on SIGPIPE")."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError):
+        pass
+
+
+class _LogHandler(logging.StreamHandler):
+    """The console log handler: a closed pipe silences the console instead of printing a
+    "Logging error" traceback for every later record (logging runs in every pipeline thread)."""
+
+    def handleError(self, record: logging.LogRecord) -> None:
+        if isinstance(sys.exc_info()[1], BrokenPipeError):
+            _stdout_to_devnull()
+            return
+        super().handleError(record)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one ``trackerd`` command; returns its exit status. A closed stdout (``| head``) ends any
+    command quietly with status 141."""
+    try:
+        try:
+            return _main(argv)
+        finally:
+            sys.stdout.flush()   # surface a closed pipe here (also after --help), not at interpreter exit
+    except BrokenPipeError:
+        _stdout_to_devnull()
+        return EXIT_PIPE
+
+
+def _main(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     top = _top_parser()
     # split: global options, command, command's options
@@ -56,8 +97,11 @@ def main(argv: list[str] | None = None) -> int:
     if ns.command is None:
         top.print_help()
         return 2
-    logging.basicConfig(level=logging.DEBUG if ns.verbose > 1 else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stdout)
+    from trackerd.warp_setup import set_verbose
+    set_verbose(ns.verbose > 0)
+    handler = _LogHandler(sys.stdout)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(level=logging.DEBUG if ns.verbose > 1 else logging.INFO, handlers=[handler])
     mod = importlib.import_module(f"trackerd.commands.{COMMANDS[ns.command][0]}")
     sub = argparse.ArgumentParser(prog=f"trackerd {ns.command}", description=COMMANDS[ns.command][1])
     mod.add_arguments(sub)

@@ -75,7 +75,9 @@ def run(args) -> int:
         return run_accuracy(args)
     from trackerd.bench.pso import main_bench
     import warp as wp
-    wp.init()
+
+    from trackerd.warp_setup import init_warp
+    init_warp()
     devices = []
     for d in [s.strip() for s in args.devices.split(",") if s.strip()]:
         if d != "cpu" and not wp.is_cuda_available():

@@ -20,6 +20,7 @@ from trackerd.model.body import DOF_LOWER, DOF_UPPER, NDOF, NSEG, BodyDims, neut
 from trackerd.model.camera import Camera
 from trackerd.errors import DeviceError
 from trackerd.track.config import INNER_CONES, TrackerConfig, cooperative_masks, prior_weights
+from trackerd.warp_setup import init_warp
 from trackerd.track.kernels import fitness as kfit
 from trackerd.track.kernels import project as kproj
 from trackerd.track.kernels import swarm as kswarm
@@ -33,7 +34,7 @@ KERNEL_MODULES = (kproj, kfit, kswarm)
 
 def resolve_device(name: str):
     """The Warp device for ``name`` ("cpu", "cuda", "cuda:N"); DeviceError if it is not there."""
-    wp.init()
+    init_warp()
     try:
         dev = wp.get_device(name)
     except Exception as e:  # warp raises RuntimeError/ValueError for unknown devices
