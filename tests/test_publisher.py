@@ -249,7 +249,7 @@ def test_close_is_fast_and_flushes(ctx):
 def test_nonlocal_bind_needs_allow_remote(ep):
     with pytest.raises(ConfigError) as ei:
         Publisher(ep)
-    assert ei.value.field == "publish.endpoint" and "allow_remote" in str(ei.value)
+    assert ei.value.field == "publisher.endpoint" and "allow_remote" in str(ei.value)
     assert check_endpoint(ep, allow_remote=True) is False
     Publisher(ep, allow_remote=True)        # accepted (not started: no wildcard listener in tests)
 

@@ -2,12 +2,15 @@
 ``NAME.key_secret`` secret, mode 0600) with ``zmq.auth.create_certificates``.
 
 Make one pair for the daemon (``--name server``; its secret file goes into the daemon's config as
-``publish.curve.server_secret_key``) and one per subscriber; copy each subscriber's public ``.key``
-into the daemon's ``authorized_keys`` directory and give the subscriber the server's public key.
+``publisher.curve.server_secret_key``) and one per subscriber; copy each subscriber's public ``.key``
+into the daemon's ``publisher.curve.authorized_keys`` directory and give the subscriber the server's
+public key. The command prints both steps with this pair's paths, the daemon's part as the YAML to
+put in its configuration.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import re
 from pathlib import Path
@@ -51,11 +54,24 @@ def keygen(directory: Path, name: str = "server", force: bool = False) -> tuple[
     return Path(p), Path(s)
 
 
+def hint(pub: Path, sec: Path) -> str:
+    """What to do with the pair: the daemon's configuration (YAML, valid as it stands) and the
+    subscriber's command line."""
+    pub, sec = Path(pub).absolute(), Path(sec).absolute()
+    clients = pub.parent / "authorized_keys"
+    return (f"if this pair is the daemon's, put this in its configuration (copy each subscriber's public .key "
+            f"into {clients}):\n"
+            f"publisher:\n"
+            f"  curve:\n"
+            f"    server_secret_key: {json.dumps(str(sec))}\n"
+            f"    authorized_keys: {json.dumps(str(clients))}\n"
+            f"if it is a subscriber's, copy {pub.name} into the daemon's authorized_keys folder and run:\n"
+            f"  trackerd listen ENDPOINT --curve-server-key SERVER.key --curve-client-key {sec}")
+
+
 def run(args) -> int:
     pub, sec = keygen(args.dir, args.name, args.force)
     print(f"public key: {pub}")
     print(f"secret key: {sec}  (keep private)")
-    print("daemon: publish.curve.server_secret_key = <server>.key_secret, publish.curve.authorized_keys = "
-          "a directory with each client's .key; clients: trackerd listen --curve-server-key <server>.key "
-          "--curve-client-key <client>.key_secret")
+    print(hint(pub, sec))
     return 0

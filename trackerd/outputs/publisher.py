@@ -22,6 +22,7 @@ Design (docs/protocol.md, ecosystem-notes §3):
 from __future__ import annotations
 
 import collections
+import errno
 import ipaddress
 import itertools
 import json
@@ -49,7 +50,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_ENDPOINT = "tcp://127.0.0.1:5555"
 _LOCAL_HOSTS = {"localhost", "127.0.0.1", "::1"}
-_FIELD = "publish.endpoint"
+_FIELD = "publisher.endpoint"
 
 
 class BindError(TrackerdError, OSError):
@@ -122,21 +123,21 @@ class CurveConfig:
         import zmq.auth
 
         if not zmq.has("curve") or zmq.zmq_version_info() < (4, 3, 2):
-            raise ConfigError(None, "publish.curve", "libzmq >= 4.3.2 built with CURVE (CVE-2019-13132)",
+            raise ConfigError(None, "publisher.curve", "libzmq >= 4.3.2 built with CURVE (CVE-2019-13132)",
                               zmq.zmq_version())
         f = Path(self.server_secret_key)
         if not f.is_file():
-            raise ConfigError(f, "publish.curve.server_secret_key", "an existing secret key file", "not found")
+            raise ConfigError(f, "publisher.curve.server_secret_key", "an existing secret key file", "not found")
         try:
             public, secret = zmq.auth.load_certificate(f)
         except (ValueError, OSError) as e:
-            raise ConfigError(f, "publish.curve.server_secret_key", "a ZeroMQ certificate file", str(e)) from None
+            raise ConfigError(f, "publisher.curve.server_secret_key", "a ZeroMQ certificate file", str(e)) from None
         if not secret or not public:
-            raise ConfigError(f, "publish.curve.server_secret_key",
+            raise ConfigError(f, "publisher.curve.server_secret_key",
                               "a secret key file (NAME.key_secret), not a public one", "no secret-key")
         d = Path(self.authorized_keys)
         if not d.is_dir():
-            raise ConfigError(d, "publish.curve.authorized_keys", "a directory of client public key files", "not a directory")
+            raise ConfigError(d, "publisher.curve.authorized_keys", "a directory of client public key files", "not a directory")
         n = 0
         for kf in sorted(d.glob("*.key")):
             try:
@@ -147,7 +148,7 @@ class CurveConfig:
                 raise ConfigError(kf, "public-key", "a public key", "none")
             n += 1
         if n == 0:
-            raise ConfigError(d, "publish.curve.authorized_keys", "at least one client public key (*.key)", "none")
+            raise ConfigError(d, "publisher.curve.authorized_keys", "at least one client public key (*.key)", "none")
         return public, secret, n
 
 
@@ -251,11 +252,11 @@ class Publisher:
                  sndbuf: int | None = None, context: zmq.Context | None = None):
         self.local = check_endpoint(endpoint, allow_remote)
         if not (isinstance(hwm, int) and hwm > 0):
-            raise ConfigError(None, "publish.hwm", "a positive integer", hwm)
+            raise ConfigError(None, "publisher.hwm", "a positive integer", hwm)
         if not (isinstance(queue_size, int) and queue_size > 0):
-            raise ConfigError(None, "publish.queue_size", "a positive integer", queue_size)
+            raise ConfigError(None, "publisher.queue_size", "a positive integer", queue_size)
         if source not in protocol.SOURCES:
-            raise ConfigError(None, "publish.source", f"one of {protocol.SOURCES}", source)
+            raise ConfigError(None, "publisher.source", f"one of {protocol.SOURCES}", source)
         self._curve_keys = curve.load() if curve is not None else None
         self.curve = curve
         self.requested_endpoint = endpoint
@@ -409,7 +410,12 @@ class Publisher:
             try:
                 sock.bind(self.requested_endpoint)
             except zmq.ZMQError as e:
-                raise BindError(f"cannot bind {self.requested_endpoint}: {e}") from None
+                hint = ""
+                if e.errno == errno.EADDRINUSE:
+                    hint = (" (another program, or a second trackerd, holds that port: choose another with "
+                            "--endpoint on the command line or publisher.endpoint in the configuration, e.g. "
+                            "tcp://127.0.0.1:5556, or tcp://127.0.0.1:* for any free port)")
+                raise BindError(f"cannot bind {self.requested_endpoint}: {e}{hint}") from None
             self._endpoint = sock.getsockopt(zmq.LAST_ENDPOINT).decode()
         except BaseException:
             self._teardown(ctx, auth, sock, mon)
