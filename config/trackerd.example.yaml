@@ -54,7 +54,7 @@ timing:
   deadline_ms: 100               # end-to-end (capture -> published) budget per frame set
 
 rerun:
-  mode: serve                    # the operator runs: rerun rerun+http://rig:9876/proxy
+  mode: serve                    # the operator runs: rerun rerun+http://rig:9876/relay
   port: 9876
   memory_limit: 512MiB
 

@@ -37,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--save", metavar="FILE.rrd", help="write the stream to an .rrd file instead")
     g.add_argument("--serve", nargs="?", const="127.0.0.1:9876", metavar="[HOST:]PORT",
                    help="host a rerun gRPC server (default 127.0.0.1:9876); viewers run "
-                        "'rerun rerun+http://HOST:PORT/proxy'")
+                        "'rerun rerun+http://HOST:PORT/relay'")
     g.add_argument("--connect", nargs="?", const=DEFAULT_CONNECT_URL, metavar="URL",
                    help=f"push to a running viewer (default {DEFAULT_CONNECT_URL})")
     p.add_argument("--allow-remote", action="store_true",
@@ -58,6 +58,14 @@ def _sink(args) -> tuple[str, str | None]:
     if args.serve:
         if args.serve.startswith(("tcp://", "ipc://", "inproc://")):
             raise InputError(None, "--serve", "[HOST:]PORT (put --serve after the ZeroMQ endpoint)", args.serve)
+        from trackerd.outputs.viewer import _check_port_free, _is_loopback, parse_serve_address
+
+        # checked here, before anything is started: the viewer itself is only made with the first pose
+        host, port = parse_serve_address(args.serve)
+        if not _is_loopback(host) and not args.allow_remote:
+            raise InputError(None, "--serve", "a loopback address (127.0.0.1, ::1), or --allow-remote to let "
+                                              "other hosts connect (unencrypted, unauthenticated)", host)
+        _check_port_free(host, port)
         return "serve", args.serve
     if args.connect:
         if args.connect.startswith(("tcp://", "ipc://", "inproc://")):
@@ -67,7 +75,7 @@ def _sink(args) -> tuple[str, str | None]:
     if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         # rerun's spawned viewer would fail to open a window, and the stream would go nowhere.
         raise InputError(None, "--spawn", "a desktop session (DISPLAY or WAYLAND_DISPLAY set); on a headless "
-                                          "host use --serve (then: rerun rerun+http://HOST:9876/proxy) or --save FILE.rrd")
+                                          "host use --serve (then: rerun rerun+http://HOST:9876/relay) or --save FILE.rrd")
     return "spawn", None
 
 

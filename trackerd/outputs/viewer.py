@@ -59,7 +59,7 @@ log = logging.getLogger(__name__)
 
 SINKS = ("save", "spawn", "connect", "serve", "memory")
 DEFAULT_SERVE_PORT = 9876
-DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
+DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/relay"
 LOOPBACK = ("127.0.0.1", "::1", "localhost")
 
 # Class ids of the annotation context. 0 is left undefined: segmentation images draw it transparent.
@@ -372,7 +372,7 @@ class RerunViewer:
         elif sink == "connect":
             url = str(target) if target else DEFAULT_CONNECT_URL
             if not url.startswith(("rerun://", "rerun+http://", "rerun+https://")):
-                raise ConfigError(None, "rerun connect", "a viewer URL rerun+http://HOST:PORT/proxy", url)
+                raise ConfigError(None, "rerun connect", "a viewer URL rerun+http://HOST:PORT/relay", url)
             self.rec.set_sinks(rr.GrpcSink(url))
             self.rec.send_blueprint(bp)
             self.uri = url
@@ -392,7 +392,7 @@ class RerunViewer:
         elif sink == "spawn":
             port = int(target) if target else DEFAULT_SERVE_PORT
             self.rec.spawn(port=port, default_blueprint=bp)
-            self.uri = f"rerun+http://127.0.0.1:{port}/proxy"
+            self.uri = f"rerun+http://127.0.0.1:{port}/relay"
 
     def _log_static(self) -> None:
         rr = self._rr
@@ -740,7 +740,7 @@ def add_rerun_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rerun", nargs="+", action=_RerunAction, default=None, metavar="MODE",
                         help="log live to rerun: 'spawn' (local viewer), 'connect [URL]' (default "
                              f"{DEFAULT_CONNECT_URL}), 'save FILE.rrd', 'serve [[HOST:]PORT]' (default "
-                             "127.0.0.1:9876; viewers run: rerun rerun+http://HOST:PORT/proxy)")
+                             "127.0.0.1:9876; viewers run: rerun rerun+http://HOST:PORT/relay)")
     parser.add_argument("--rerun-swarm", action="store_true",
                         help="with --rerun: also log the PSO swarm and gbest per iteration")
 
