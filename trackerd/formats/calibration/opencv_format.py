@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -33,14 +34,30 @@ def _cv_open(text: str, source):
     try:
         fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
         ok = fs.isOpened() and fs.root().isMap()
-    except Exception as e:  # cv2.error, or SystemError wrapping it on parse errors
-        raise CalibrationError(source, "file", "a well-formed OpenCV FileStorage document (YAML, JSON or XML)",
-                               str(e).strip().splitlines()[-1][:200] if str(e).strip() else type(e).__name__) \
-            from None
+    except Exception as e:  # cv2.error, or a SystemError whose cause is the cv2.error of the parser
+        raise CalibrationError(source, "file", "an OpenCV FileStorage calibration (YAML, JSON or XML holding "
+                                               "a map with the cameras)", _cv_parse_error(e)) from None
     if not ok:
         raise CalibrationError(source, "file", "an OpenCV FileStorage document whose top level is a map",
                                "something else")
     return fs
+
+
+_CV_PARSE = re.compile(r"\((?P<code>-?\d+):(?P<kind>[^)]*)\).*?'\((?P<line>\d+)\):\s*(?P<what>[^']*)'", re.S)
+
+
+def _cv_parse_error(e: BaseException) -> str:
+    """OpenCV's parse error as "<kind> at line N: <what>" (the binding raises a SystemError whose
+    message says nothing; the parser's ``cv2.error`` is its cause)."""
+    cv = e
+    while cv is not None and type(cv).__name__ != "error":
+        cv = cv.__cause__ or cv.__context__
+    text = str(cv if cv is not None else e)
+    m = _CV_PARSE.search(text)
+    if m:
+        return f"{m['kind'].strip().lower() or 'parse error'} at line {m['line']}: {m['what'].strip()}"
+    last = text.strip().splitlines()[-1] if text.strip() else type(e).__name__
+    return last[:200]
 
 
 def _cv_child(node, keys: tuple[str, ...]):
