@@ -243,6 +243,13 @@ def resolve_fps(poses: PoseFile, fps: float | None) -> float:
 
 
 # ============================================================================ output helpers
+def _umask() -> int:
+    """The process's umask (read by setting it, then putting it back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def _atomic_write_text(path: Path, text: str) -> Path:
     """Write ``text`` to a temporary sibling and rename it over ``path`` (never a half-written file)."""
     path = Path(path)
@@ -251,6 +258,8 @@ def _atomic_write_text(path: Path, text: str) -> Path:
         raise InputError(path, "(output)", "a path inside an existing directory", str(parent))
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
     try:
+        # mkstemp makes the file 0600; the export gets the permissions any new file gets (the umask)
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
             f.write(text)
         os.replace(tmp, path)
