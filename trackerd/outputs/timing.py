@@ -57,7 +57,8 @@ def _is_wait(stage: str) -> bool:
 
 
 class TimingLog:
-    """Appends the per-frame timing records of one run to ``path`` (thread-safe).
+    """Appends the per-frame timing records of one run to ``path`` (thread-safe); the run's header
+    goes in with its first frame, so a run without frames leaves the file as it was.
 
     ``period_ms`` is the camera frame period; ``deadline_ms`` the end-to-end latency budget (default:
     the period). ``fsync=True`` also forces every line to disk (slower; survives power loss, not only
@@ -78,15 +79,26 @@ class TimingLog:
         self.deadline_misses = 0
         self.overruns = 0
         self._lock = threading.Lock()
+        self._cut_line = False
         if self.path.exists() and self.path.stat().st_size > 0:
             self._check_appendable()
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        # The header is written with the first frame: a run that never publishes (a start that
+        # fails on a busy port, a stop before the first pose) adds no empty run to the log.
+        self._header = {"type": "header", "format": FORMAT, "version": VERSION, "period_ms": self.period_ms,
+                        "deadline_ms": self.deadline_ms, "t_wall": time.time(), "t_monotonic": time.monotonic(),
+                        "pid": os.getpid(), "info": dict(info or {})}
+        self._f = None
+        self._closed = False
+
+    def _open(self) -> None:
+        """Open the file and write the run's header (with the lock held)."""
         # buffering=0: each write() is one system call with the whole line (no partial lines from a
         # buffer flushed halfway when the process dies).
         self._f = open(self.path, "ab", buffering=0)
-        self._write({"type": "header", "format": FORMAT, "version": VERSION, "period_ms": self.period_ms,
-                     "deadline_ms": self.deadline_ms, "t_wall": time.time(), "t_monotonic": time.monotonic(),
-                     "pid": os.getpid(), "info": dict(info or {})})
+        if self._cut_line:            # a previous run was killed mid-line: terminate the fragment
+            self._f.write(b"\n")
+        self._put(self._header)
 
     def _check_appendable(self) -> None:
         with open(self.path, "rb") as f:
@@ -102,19 +114,23 @@ class TimingLog:
         if not ok:
             raise InputError(self.path, "line 1", f"a {FORMAT} header (refusing to append to another file)",
                              first[:80].decode("utf-8", "replace"))
-        if last != b"\n":   # a previous run was killed mid-line: terminate the fragment
-            with open(self.path, "ab") as f:
-                f.write(b"\n")
+        self._cut_line = last != b"\n"
+
+    def _put(self, rec: dict) -> None:
+        view = memoryview((json.dumps(rec, separators=(",", ":"), allow_nan=False) + "\n").encode())
+        while view:
+            n = self._f.write(view)
+            view = view[n:]
+        if self.fsync:
+            os.fsync(self._f.fileno())
 
     def _write(self, rec: dict) -> None:
-        data = (json.dumps(rec, separators=(",", ":"), allow_nan=False) + "\n").encode()
         with self._lock:
-            view = memoryview(data)
-            while view:
-                n = self._f.write(view)
-                view = view[n:]
-            if self.fsync:
-                os.fsync(self._f.fileno())
+            if self._closed:
+                raise ValueError(f"{self.path}: the timing log is closed")
+            if self._f is None:
+                self._open()
+            self._put(rec)
 
     def record(self, *, frame: int, seq: int, spans: dict[str, tuple[float, float]],
                t_capture: float | None = None, t_publish: float | None = None,
@@ -156,7 +172,8 @@ class TimingLog:
 
     def close(self) -> None:
         with self._lock:
-            if not self._f.closed:
+            self._closed = True
+            if self._f is not None and not self._f.closed:
                 if self.fsync:
                     os.fsync(self._f.fileno())
                 self._f.close()
