@@ -23,7 +23,8 @@ which the manager also keeps (last, max, mean).
 
 Camera health is in :meth:`AcquisitionManager.camera_status`: ``ok``, ``lagging`` (missed the last set
 on timeout), ``silent`` (no frame for ``silent_after_ms``), ``eos``, ``error``; each transition is
-logged (warning for lagging/silent/error).
+logged (warning for lagging/silent/error). A source held back by the pipeline (on-demand reading
+waiting for a credit, e.g. behind a long automatic start) is not silent.
 """
 from __future__ import annotations
 
@@ -197,6 +198,8 @@ class AcquisitionManager:
 
     def _update_state(self, c: int, now: float):
         s = self.sources[c]
+        if getattr(s, "held", False):   # waiting for the pipeline to take a frame (on-demand reading)
+            self._last_seen[c] = now
         if self._done(c):
             self._set_state(c, "error" if s.error else "eos")
         elif now - self._last_seen[c] > self.silent_after:

@@ -162,6 +162,7 @@ class FrameSource(abc.ABC):
         # source with pacing "max" reads its next frame only after taking a credit here, so frames
         # are read when the pipeline can take them instead of queueing up behind its slowest stage
         self.gate: threading.Semaphore | None = None
+        self.held = False           # waiting for a credit: the pipeline is busy, the camera is not silent
         self.abandoned = False
         self.last_received: float | None = None
         self._last_stamp: Any = None
@@ -281,10 +282,16 @@ class FrameSource(abc.ABC):
         g = self.gate
         if g is None:
             return True
-        while not self._stop.is_set():
-            if g.acquire(timeout=0.1):
-                return True
-        return False
+        if g.acquire(blocking=False):
+            return True
+        self.held = True
+        try:
+            while not self._stop.is_set():
+                if g.acquire(timeout=0.1):
+                    return True
+            return False
+        finally:
+            self.held = False
 
     def _pace(self, t_rel: float, speed: float, period: float) -> bool:
         """Wait until ``t0 + t_rel / speed``; False if stopped meanwhile."""

@@ -491,6 +491,10 @@ class Pipeline:
         s = self.stats()
         lat = "-" if s.latency_ms_last is None else f"{s.latency_ms_last:.0f} ms (p50 {s.latency_ms_p50:.0f})"
         ncam = len(self.rig.cameras) if self.rig else 0
+        start = getattr(self.trackers[0], "start_progress", None) if self.trackers else None
+        if start is not None:       # the automatic start runs for many frame times on a CPU: say so
+            return (f"tracking {ncam} cameras on {'+'.join(self.devices)}: automatic start, search {start[0]} of "
+                    f"{start[1]}, poses {s.published}, drops {s.drops_total}")
         return (f"tracking {ncam} cameras on {'+'.join(self.devices)}: {s.fps:.1f} fps, latency {lat}, "
                 f"poses {s.published}, drops {s.drops_total}")
 

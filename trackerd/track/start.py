@@ -128,6 +128,11 @@ class AutomaticStart:
         self.advanced = a
         self.device = device
         self._engine: SwarmEngine | None = None
+        self.done = 0               # searches run (the daemon's status line shows the start's progress)
+
+    def planned(self, n_bodies: int, body_mode: str) -> int:
+        """The searches of :meth:`searches` for ``n_bodies`` candidate bodies (the scale may stop early)."""
+        return n_bodies * self.advanced.init_headings + 3 + (0 if body_mode == "fixed" else 2)
 
     def engine(self, body: BodyDims) -> SwarmEngine:
         if self._engine is None:
@@ -138,6 +143,7 @@ class AutomaticStart:
         return self._engine
 
     def _search(self, eng: SwarmEngine, body: BodyDims, start: np.ndarray, rounds: int, sigma_scale=1.0):
+        self.done += 1
         eng.set_body(body)
         sig = start_sigma() * sigma_scale
         eng.set_sampling(sigma=sig, sigma_v=0.25 * sig, vmax=sig)

@@ -46,6 +46,7 @@ class Tracker:
         self.engine = SwarmEngine(self.cameras, self.body, self.config, device=device)
         self.start = AutomaticStart(self.cameras, self.config, device)
         self._start = None          # the automatic start in progress (init_slice > 0), a generator
+        self._start_total: int | None = None   # searches the start in progress plans (progress)
         self._start_center = self._start_obs = None
         self.initialized = False
         self.lost_count = 0
@@ -86,6 +87,14 @@ class Tracker:
                 images.append(None)
         return sils, dists, valid, images
 
+    @property
+    def start_progress(self) -> tuple[int, int] | None:
+        """(searches done, searches planned) while an automatic start is in progress, else None: the
+        daemon's status line shows it (a start takes many frame times on a CPU)."""
+        if self._start_total is None or self.initialized:
+            return None
+        return min(self.start.done, self._start_total), self._start_total
+
     def initialize(self, sils, dists, valid, observations) -> tuple | None:
         """Automatic start on this frame: (FrameResult, body, finished), or None when the person can't
         be located. With ``init_slice`` > 0 each frame runs at most that many of the start's searches
@@ -103,6 +112,8 @@ class Tracker:
             bodies = [get_body(n) for n in a.init_bodies] if self.body_mode == "auto" else [self.body]
             self._start = self.start.searches(eng, bodies, self.body_mode, lambda: self._start_center,
                                               lambda: self._start_obs)
+            self._start_total, self.start.done = self.start.planned(len(bodies), self.body_mode), 0
+            log.info("automatic start: %d searches (body and heading, front/back, scale)", self._start_total)
         n = 0
         while a.init_slice == 0 or n < a.init_slice:
             try:
