@@ -1,9 +1,14 @@
 # Replay a recording through the daemon exactly as if it were live (same threads, queues, publisher).
 # The recording folder (trackerd synth / trackerd record output) supplies the cameras, calibration
-# and background plates. Equivalent command line:
-#   trackerd replay ../recordings/demo --lossless --poses poses.jsonl --timing timing.jsonl
+# and background plates. Relative paths are relative to this file: the recording below is the one
+# `trackerd demo` writes, so from the repository root:
+#   trackerd demo                                   # writes ./trackerd-demo/recording (and tracks it)
+#   trackerd run -c config/replay.example.yaml --check
+#   trackerd run -c config/replay.example.yaml
+# Equivalent command line:
+#   trackerd replay trackerd-demo/recording -c config/replay.example.yaml
 
-recording: ../recordings/demo
+recording: ../trackerd-demo/recording
 
 sources:
   pacing: realtime               # release frames on their timestamps ("max": as fast as possible)

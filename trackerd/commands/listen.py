@@ -3,13 +3,17 @@
 Every message is validated with :func:`trackerd.outputs.protocol.decode`: a malformed one is logged with the
 decoder's error text, counted, and skipped. Gaps in the publisher's ``seq`` are printed as dropped
 messages (a fresh subscriber misses what was sent before it joined; that is not counted). With
-``--jsonl`` each pose is appended as the same record ``trackerd track`` writes to poses.jsonl.
+``--jsonl`` each pose is written as the same record ``trackerd track`` writes to poses.jsonl, by the
+rule of every poses file (an existing file needs ``--overwrite`` or ``--append``;
+trackerd.outputs.posefile). Ctrl-C and SIGTERM end it the same way: the summary, exit status 0.
 """
 from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +22,7 @@ import zmq
 
 from trackerd.errors import InputError
 from trackerd.outputs.protocol import MAX_PAYLOAD, TOPICS, decode, pose_record
+from trackerd.outputs.posefile import PoseTarget, add_mode_arguments, mode_from_args
 from trackerd.outputs.publisher import DEFAULT_ENDPOINT, JsonlWriter
 
 log = logging.getLogger("trackerd.listen")
@@ -29,7 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("endpoint", nargs="?", default=DEFAULT_ENDPOINT,
                    help=f"the daemon's publish endpoint (default {DEFAULT_ENDPOINT})")
     p.add_argument("--jsonl", type=Path, metavar="FILE",
-                   help="append each pose to FILE as a poses.jsonl record (same shape as `trackerd track`)")
+                   help="write each pose to FILE as a poses.jsonl record (same shape as `trackerd track`); "
+                        "an existing FILE needs --overwrite or --append")
+    add_mode_arguments(p, "--jsonl")
     p.add_argument("--count", type=int, default=0, metavar="N", help="exit after N poses (default: run until Ctrl-C)")
     p.add_argument("--topic", action="append", choices=sorted(TOPICS.values()),
                    help="topic to print (repeatable; default: pose)")
@@ -87,10 +94,16 @@ def _fmt_pose(m: dict) -> str:
 
 
 def listen(endpoint: str, *, topics=("pose",), count: int = 0, timeout: float | None = None,
-           jsonl: Path | None = None, curve=None, quiet: bool = False, out=None,
+           jsonl: Path | PoseTarget | None = None, curve=None, quiet: bool = False, out=None,
            context: zmq.Context | None = None) -> tuple[int, ListenStats]:
-    """The body of the command; returns (exit status, counters)."""
+    """The body of the command; returns (exit status, counters). ``jsonl``: the poses file (a path is
+    appended to). In the main thread SIGTERM ends it like Ctrl-C: the summary, status 0."""
     out = out or sys.stdout
+    target = jsonl if isinstance(jsonl, PoseTarget) or jsonl is None else PoseTarget(jsonl, "append", "--jsonl")
+    stop = threading.Event()
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, lambda signum, frame: stop.set())
     ctx = context or zmq.Context()
     sock = ctx.socket(zmq.SUB)
     sock.setsockopt(zmq.LINGER, 0)
@@ -104,7 +117,6 @@ def listen(endpoint: str, *, topics=("pose",), count: int = 0, timeout: float | 
     for t in topics:
         sock.setsockopt(zmq.SUBSCRIBE, t.encode())
     st = ListenStats()
-    writer = JsonlWriter(jsonl) if jsonl else None
     last_seq: int | None = None
     status = 0
     try:
@@ -113,13 +125,17 @@ def listen(endpoint: str, *, topics=("pose",), count: int = 0, timeout: float | 
         sock.close(linger=0)
         if context is None:
             ctx.term()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
         raise InputError(None, "endpoint", "a ZeroMQ endpoint such as tcp://127.0.0.1:5555", f"{endpoint} ({e})") from None
+    writer = JsonlWriter(target.write_path) if target is not None else None
     last_msg = time.monotonic()
+    ended = False
     try:
         if not quiet:
             print(f"listening on {endpoint} (topics: {', '.join(topics)}{', CURVE' if curve else ''}); "
                   "Ctrl-C to stop", file=out, flush=True)
-        while count <= 0 or st.poses < count:
+        while (count <= 0 or st.poses < count) and not stop.is_set():
             if not sock.poll(200):
                 if timeout is not None and time.monotonic() - last_msg > timeout:
                     print(f"no message from {endpoint} for {timeout:g} s", file=out)
@@ -161,14 +177,21 @@ def listen(endpoint: str, *, topics=("pose",), count: int = 0, timeout: float | 
                 print(_fmt_pose(m), file=out)
             if writer is not None:
                 writer.write(pose_record(m))
+        ended = True
     except KeyboardInterrupt:
-        status = 0
+        status, ended = 0, True
     finally:
         sock.close(linger=0)
         if context is None:
             ctx.term()
         if writer is not None:
             writer.close()
+            if ended:                 # Ctrl-C, SIGTERM, --count, --timeout: each is an end of the stream
+                target.commit()
+            else:
+                target.abandon()
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     print(f"received {st.poses} poses, {st.dropped} dropped (seq gaps), {st.bad} bad messages"
           + (f", {st.restarts} publisher restarts" if st.restarts else ""), file=out)
     out.flush()
@@ -178,6 +201,7 @@ def listen(endpoint: str, *, topics=("pose",), count: int = 0, timeout: float | 
 def run(args) -> int:
     curve = _curve_keys(args.curve_server_key, args.curve_client_key)
     topics = tuple(dict.fromkeys(args.topic or ["pose"]))
-    status, _ = listen(args.endpoint, topics=topics, count=args.count, timeout=args.timeout, jsonl=args.jsonl,
+    target = PoseTarget(args.jsonl, mode_from_args(args), "--jsonl") if args.jsonl else None
+    status, _ = listen(args.endpoint, topics=topics, count=args.count, timeout=args.timeout, jsonl=target,
                        curve=curve, quiet=args.quiet)
     return status

@@ -3,17 +3,27 @@ live (same threads, ring buffer, publisher, timing log), optionally on top of a 
 
 ``--lossless`` tracks every frame set in order (the readers wait for the tracker); without it the
 replay is live: frames are released on their timestamps and when the tracker falls behind the latest
-frame set wins and the overwritten ones are counted as drops.
+frame set wins and the overwritten ones are counted as drops. A live replay whose tracker cannot keep
+the recording's pace says so once, early, with the measured rate and what to change (:class:`PaceCheck`).
+
+``--poses OUT`` follows the rule of every poses file (trackerd.outputs.posefile): an existing OUT
+needs ``--overwrite`` (the new file replaces it when the replay ends) or ``--append``; a Ctrl-C or
+SIGTERM is the normal end of a replay (exit 0, as for the daemon). A camera that ends before the
+others is left out of the frame sets after its end, and the replay goes on until the last camera
+ends (the same rule as ``trackerd track``).
 """
 from __future__ import annotations
 
 import argparse
 import logging
 import sys
+import threading
+import time
 from pathlib import Path
 
 from trackerd import schema
 from trackerd.commands import json_option
+from trackerd.outputs.posefile import PoseTarget, add_mode_arguments, mode_from_args
 
 log = logging.getLogger("trackerd.replay")
 
@@ -70,11 +80,14 @@ def add_replay_arguments(parser, *, recording: bool = True) -> None:
                         help="tracking resolution, e.g. 480x270")
     parser.add_argument("--body", default=None, metavar="PRESET", help="body preset (or 'recording')")
     parser.add_argument("--height", default=None, metavar="M|auto", help="subject height in metres, or auto")
-    parser.add_argument("--poses", default=None, metavar="OUT.jsonl", help="write every pose to this file")
+    parser.add_argument("--poses", default=None, metavar="OUT.jsonl",
+                        help="write every pose to this file; an existing one needs --overwrite or --append")
+    add_mode_arguments(parser, "--poses")
     parser.add_argument("--timing", default=None, metavar="LOG.jsonl", help="write the WCET timing log here")
     parser.add_argument("--deadline-ms", type=float, default=None, help="end-to-end latency budget")
     parser.add_argument("--endpoint", default=None, metavar="ZMQ",
-                        help="publisher endpoint (default tcp://127.0.0.1:5555; tcp://127.0.0.1:* picks a port)")
+                        help="publisher endpoint (default tcp://127.0.0.1:5555, which a second instance "
+                             "finds taken; tcp://127.0.0.1:* picks a free port)")
     parser.add_argument("--record-input", default=None, metavar="DIR", help="also record the raw input here")
     add_rerun_argument(parser)
 
@@ -86,7 +99,8 @@ def _rerun_doc(spec) -> dict | None:
     if mode == "save":
         return {"mode": "save", "path": str(Path(target).absolute())}
     if mode == "connect":
-        return {"mode": "connect", **({"address": target} if target else {"address": "rerun+http://127.0.0.1:9876/proxy"})}
+        from trackerd.outputs.viewer import DEFAULT_CONNECT_URL
+        return {"mode": "connect", "address": target or DEFAULT_CONNECT_URL}
     if mode == "serve":
         from trackerd.outputs.viewer import parse_serve_address
         host, port = parse_serve_address(target)
@@ -173,7 +187,91 @@ def replay_doc(args, base: dict | None = None, recording=None) -> dict:
     return doc
 
 
-def print_summary(res, cfg, out=sys.stdout) -> None:
+class PaceCheck:
+    """``on_estimate`` of a live replay: once the tracker has produced ``window`` estimates after the
+    automatic start, compares their rate with the rate the frame sets arrive at, and when the
+    tracker is slower says so, once, with both rates, the share of frame sets a live replay drops,
+    and what to change. Called in the evaluation thread."""
+
+    def __init__(self, arrival_fps: float, what: str, *, window: int = 5, margin: float = 0.9):
+        self.arrival_fps = float(arrival_fps)
+        self.what = what
+        self.window = max(2, int(window))
+        self.margin = margin
+        self.times: list[float] = []
+        self.rate: float | None = None       # estimates per second, once measured
+        self._lock = threading.Lock()
+
+    def __call__(self, est, fs=None) -> None:
+        if self.rate is not None or est.tracking_state == "initializing":
+            return
+        with self._lock:
+            self.times.append(time.monotonic())
+            if len(self.times) < self.window:
+                return
+            span = self.times[-1] - self.times[0]
+            self.rate = (len(self.times) - 1) / span if span > 0 else float("inf")
+        if self.rate < self.margin * self.arrival_fps:
+            drop = 100.0 * (1.0 - self.rate / self.arrival_fps)
+            log.warning("the tracker keeps up with %.1f frame sets/s (%s); the recording delivers %.1f/s, so this "
+                        "live replay tracks the newest frame set and drops the others (about %.0f %%). To track "
+                        "every frame set: --lossless (slower than real time); to keep the pace: fewer particles or "
+                        "iterations (e.g. --particles 100 --iterations 5), a smaller --tracking-size, or a GPU "
+                        "(--device cuda)", self.rate, self.what, self.arrival_fps, drop)
+
+
+def pace_check_for(cfg):
+    """The ``on_ready`` hook that arms a :class:`PaceCheck` for a live, real-time replay, and the
+    check itself (None, None when the replay is lossless or as fast as possible)."""
+    if cfg.lossless or cfg.sources.pacing != "realtime":
+        return None, None
+    check = PaceCheck(0.0, "")
+
+    def on_ready(pipe) -> None:
+        trk = pipe.trackers[0].config
+        check.arrival_fps = 1000.0 / pipe.frame_period_ms * cfg.sources.speed
+        check.what = f"{trk.particles} particles x {trk.iterations} iterations on {'+'.join(pipe.devices)}"
+
+    return check, on_ready
+
+
+def poses_target(args) -> PoseTarget | None:
+    """The ``--poses`` file by the poses-file rule, checked before anything starts; ``args.poses`` is
+    pointed at the file the pipeline writes (``OUT.partial`` with ``--overwrite``)."""
+    if args.poses is None:
+        return None
+    target = PoseTarget(args.poses, mode_from_args(args), "--poses")
+    args.poses = str(target.write_path)
+    return target
+
+
+def finish_poses(target: PoseTarget | None, res) -> Path | None:
+    """Put the poses in place after a replay that ended (end of stream, --frames, a stop signal);
+    after a failure leave an earlier file as it was. Returns the poses file to report."""
+    if target is None:
+        return None
+    if res is not None and res.reason != "failed":
+        return target.commit()
+    kept = target.abandon()
+    if kept is not None:
+        log.error("the replay failed: %s is as it was; this run's poses are in %s", target.path, kept)
+    return kept
+
+
+def run_replay(cfg, target: PoseTarget | None, viewer_options=None):
+    """run_pipeline with the pace check and the poses-file rule; returns (RunResult, poses file)."""
+    from trackerd.daemon.runner import run_pipeline
+
+    check, on_ready = pace_check_for(cfg)
+    res = None
+    try:
+        res = run_pipeline(cfg, viewer_options=viewer_options, on_estimate=check, on_ready=on_ready)
+    finally:
+        poses = finish_poses(target, res)
+    return res, poses
+
+
+def print_summary(res, cfg, out=sys.stdout, poses: Path | None = None) -> None:
     """The end-of-run report: counts, drops (and where), the timing summary, where the files are."""
     st = res.stats
     print(f"\nreplay finished ({res.reason}): {st.produced} frame sets produced, {st.tracked} tracked, "
@@ -190,8 +288,9 @@ def print_summary(res, cfg, out=sys.stdout) -> None:
         except Exception as e:  # noqa: BLE001 - the summary is a report, never a failure
             print(f"(timing summary unavailable: {e})", file=out)
         print(f"timing log: {cfg.timing.log}", file=out)
-    if cfg.publisher.poses_jsonl is not None:
-        print(f"poses: {cfg.publisher.poses_jsonl}", file=out)
+    poses = poses if poses is not None else cfg.publisher.poses_jsonl
+    if poses is not None:
+        print(f"poses: {poses}", file=out)
     if res.endpoint:
         print(f"published on: {res.endpoint}", file=out)
 
@@ -202,14 +301,14 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     from trackerd.config import config_from_dict, read_config_doc
-    from trackerd.daemon.runner import run_pipeline
 
     base, base_dir, source = {}, Path.cwd(), "<trackerd replay arguments>"
     if args.config:
         base = read_config_doc(args.config)
         base_dir = Path(args.config).resolve().parent
         source = args.config
+    target = poses_target(args)
     cfg = config_from_dict(replay_doc(args, base), source=source, base_dir=base_dir)
-    res = run_pipeline(cfg, viewer_options={"show_swarm": True} if getattr(args, "rerun_swarm", False) else None)
-    print_summary(res, cfg)
+    res, poses = run_replay(cfg, target, {"show_swarm": True} if getattr(args, "rerun_swarm", False) else None)
+    print_summary(res, cfg, poses=poses)
     return res.exit_code

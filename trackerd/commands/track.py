@@ -1,9 +1,28 @@
-"""``trackerd track RECORDING --out poses.jsonl``: offline, frame by frame, with a progress bar."""
+"""``trackerd track RECORDING --out poses.jsonl``: offline, frame by frame, with a progress bar.
+
+The poses go to ``poses.jsonl.partial`` and become ``poses.jsonl`` when every frame is tracked; an
+existing ``poses.jsonl`` needs ``--overwrite`` or ``--append`` (trackerd.outputs.posefile). Stopped
+by Ctrl-C or SIGTERM, the command leaves an earlier ``poses.jsonl`` as it was, keeps the stopped
+run's poses in ``poses.jsonl.partial``, says so and exits 130 (SIGINT) or 143 (SIGTERM).
+"""
 from __future__ import annotations
 
 import argparse
+import signal
+import sys
+import threading
 
 from trackerd.commands import json_option
+from trackerd.outputs.posefile import PoseTarget, add_mode_arguments, mode_from_args
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C's KeyboardInterrupt (the default action of
+    SIGTERM would end the process without closing the poses file)."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
 
 
 def _size(s: str):
@@ -16,7 +35,9 @@ def _size(s: str):
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", help="recording folder (or its manifest.yaml)")
-    p.add_argument("--out", "-o", default="poses.jsonl", help="poses file to write (JSONL)")
+    p.add_argument("--out", "-o", default="poses.jsonl",
+                   help="poses file to write (JSONL); an existing one needs --overwrite or --append")
+    add_mode_arguments(p, "--out")
     p.add_argument("--particles", type=int, default=300)
     p.add_argument("--iterations", type=int, default=10)
     p.add_argument("--device", default="cpu", help="Warp device: cpu, cuda:0, ...")
@@ -53,18 +74,42 @@ def run(args) -> int:
                         frames=args.frames, passes=args.passes,
                         tracker=json_option(args.tracker, "--tracker", "tracker settings"),
                         processing=json_option(args.processing, "--processing", "image-processing fields"))
+    _, proc = opts.configs(rec)                 # bad settings are named before the output is looked at
+    target = PoseTarget(args.out, mode_from_args(args), "--out", staged=True)   # refused before anything starts
     viewer = None
     if getattr(args, "rerun", None):
         from trackerd.model.body import get_body
         from trackerd.track.offline import tracking_cameras
         from trackerd.outputs.viewer import viewer_from_args
         vb = get_body("medium") if args.body in ("auto", "recording") else get_body(args.body)
-        viewer = viewer_from_args(args, tracking_cameras(rec, opts.configs(rec)[1].tracking_size), vb)
+        viewer = viewer_from_args(args, tracking_cameras(rec, proc.tracking_size), vb)
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main else None
     try:
-        summary = track_with_options(rec, args.out, opts, viewer=viewer, progress=not args.quiet)
+        summary = track_with_options(rec, target, opts, viewer=viewer, progress=not args.quiet)
+    except KeyboardInterrupt as e:
+        return _stopped(target, e)
     finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
         if viewer is not None:
             viewer.close()
     print(f"tracked {summary['frames']} frames in {summary['seconds']:.1f} s ({summary['fps']:.1f} fps), "
           f"body {summary['body']}, states {summary['states']} -> {summary['output']}")
     return 0
+
+
+def _stopped(target: PoseTarget, e: KeyboardInterrupt) -> int:
+    """The message and exit status of a run stopped by a signal (the files are already in place)."""
+    out, partial = target.path, target.partial
+    name = "SIGTERM" if isinstance(e, Terminated) else "SIGINT"
+    kept = (f"{out} is as it was" if out.exists() else f"{out} was not written")
+    if partial.exists():
+        with open(partial, "rb") as f:
+            n = f.read().count(b"\n")
+        got = f"the {n} poses this run tracked are in {partial}"
+    else:
+        got = "this run tracked no pose"
+    lead = "\n" if sys.stderr.isatty() else ""
+    print(f"{lead}trackerd track: stopped by {name}: {kept}; {got}", file=sys.stderr)
+    return 143 if isinstance(e, Terminated) else 130

@@ -6,10 +6,11 @@ files, paths that escape the folder, cameras absent from the calibration, frame 
 match the calibration -- and raises :class:`~trackerd.errors.RecordingError` naming the manifest, the
 key and what was expected. Heavy things (background images, ground truth) load on first use.
 
-End of stream (:meth:`Recording.iter_frames`): frame sets are yielded while *every* camera delivers a
-frame; iteration stops at the first index where any camera has none (the shortest stream), or at the
-manifest's ``frames`` if given. A camera that ends before ``frames`` is logged as a warning naming
-the camera and the index.
+End of stream (:meth:`Recording.iter_frames`): by default frame sets are yielded while *every*
+camera delivers a frame (the shortest stream); the trackers (``trackerd track``, and ``replay``
+through the daemon's acquisition) go on until the *last* camera ends, a camera that ended earlier
+missing from the sets after (``until_last``). Both stop at the manifest's ``frames`` if given. A
+camera that ends early is logged as a warning naming the camera and the index.
 """
 from __future__ import annotations
 
@@ -393,32 +394,45 @@ class Recording:
         return np.array([r["state"] for r in gt], dtype=np.float64)
 
     # ------------------------------------------------------------------ frames
-    def iter_frames(self, start: int = 0, stop: int | None = None) -> Iterator[list[np.ndarray]]:
+    def iter_frames(self, start: int = 0, stop: int | None = None,
+                    until_last: bool = False) -> Iterator[list[np.ndarray | None]]:
         """Yield per-frame lists of BGR images (one per camera, manifest order) from frame ``start``.
 
-        Stops at the first index where any camera has no frame, at ``stop``, or at ``frames``.
+        Ends at ``stop``, at the manifest's ``frames``, or when the cameras run out of frames: by
+        default at the first index where any camera has none (every list is complete); with
+        ``until_last`` at the index where the last camera has none, a camera that ended earlier
+        giving None from then on (the tracking rule: ``trackerd track`` and ``replay`` go on without
+        it). A camera that ends before the others or before ``frames`` is logged as a warning naming
+        the camera and the index.
         """
         end = self.frames
         if stop is not None:
             end = stop if end is None else min(end, stop)
         readers = [_Reader(e) for e in self.entries]
+        ended: set[int] = set()
         try:
             for r in readers:
                 r.skip(start)
             i = start
             while end is None or i < end:
-                imgs = [r.read() for r in readers]
-                missing = [self.entries[k].name for k, im in enumerate(imgs) if im is None]
-                if missing:
+                imgs = [None if k in ended else r.read() for k, r in enumerate(readers)]
+                new = [k for k, im in enumerate(imgs) if im is None and k not in ended]
+                if new:
+                    names = ", ".join(self.entries[k].name for k in new)
+                    last = len(ended) + len(new) == len(imgs)
                     if self.frames is not None and i < self.frames:
-                        log.warning("%s: camera(s) %s ended at frame %d before the manifest's %d frames",
-                                    self.manifest_path, ", ".join(missing), i, self.frames)
-                    elif len(missing) < len(imgs):
-                        log.warning("%s: camera(s) %s ended at frame %d; the others have more frames",
-                                    self.manifest_path, ", ".join(missing), i)
-                    return
+                        log.warning("%s: camera(s) %s ended at frame %d before the manifest's %d frames%s",
+                                    self.manifest_path, names, i, self.frames,
+                                    "; the frame sets go on without it" if until_last and not last else "")
+                    elif not last:
+                        log.warning("%s: camera(s) %s ended at frame %d; the others have more frames%s",
+                                    self.manifest_path, names, i,
+                                    " (the frame sets go on without it)" if until_last else "")
+                    ended.update(new)
+                    if not until_last or last:
+                        return
                 for k, (im, e) in enumerate(zip(imgs, self.entries)):
-                    if (im.shape[1], im.shape[0]) != (e.camera.width, e.camera.height):
+                    if im is not None and (im.shape[1], im.shape[0]) != (e.camera.width, e.camera.height):
                         raise RecordingError(e.media, f"frame {i}",
                                              f"{e.camera.width}x{e.camera.height} pixels",
                                              f"{im.shape[1]}x{im.shape[0]}")

@@ -16,8 +16,9 @@ import numpy as np
 
 from trackerd import schema
 from trackerd.model.body import JOINTS
-from trackerd.imaging.processing import ProcessingConfig, build_observation, make_background
+from trackerd.imaging.processing import ProcessingConfig, build_observation, empty_observation, make_background
 from trackerd.formats.recording import Recording
+from trackerd.outputs.posefile import PoseTarget
 from trackerd.track.config import TrackerConfig, edge_cue_warning
 from trackerd.track.tracker import Tracker
 
@@ -68,11 +69,16 @@ class Progress:
 
 def recording_observations(rec: Recording, proc: ProcessingConfig, start: int = 0, stop: int | None = None):
     """Yield (frame index, images, observations, processing ms) for frames ``start`` to ``stop`` of
-    ``rec``, each camera's background model kept across frames (the recording's plates, if any)."""
+    ``rec``, each camera's background model kept across frames (the recording's plates, if any).
+    The frames go on until the recording's last camera ends; a camera that ended earlier has None
+    for its image and an invalid observation from then on (as the daemon's acquisition marks it)."""
     backgrounds = [make_background(proc, rec.background(i), source=e.media) for i, e in enumerate(rec.entries)]
-    for i, images in enumerate(rec.iter_frames(start, stop)):
+    shapes = [(proc.tracking_size[1], proc.tracking_size[0]) if proc.tracking_size else (c.height, c.width)
+              for c in rec.cameras]
+    for i, images in enumerate(rec.iter_frames(start, stop, until_last=True)):
         t0 = time.perf_counter()
-        obs = [build_observation(im, bg, proc) for im, bg in zip(images, backgrounds)]
+        obs = [build_observation(im, bg, proc) if im is not None else empty_observation(shape)
+               for im, bg, shape in zip(images, backgrounds, shapes)]
         yield start + i, images, obs, (time.perf_counter() - t0) * 1e3
 
 
@@ -194,18 +200,28 @@ class ObservationStore:
 def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = None,
                     processing: ProcessingConfig | None = None, device: str = "cpu", body="auto",
                     start: int = 0, frames: int | None = None, viewer=None, progress: bool = True,
-                    observer=None, passes: int = 1) -> dict:
+                    observer=None, passes: int = 1, mode: str = "overwrite") -> dict:
     """Track ``recording`` frame by frame into ``out_path`` (JSONL). Returns a summary dict.
+
+    ``out_path``: a path, or a :class:`~trackerd.outputs.posefile.PoseTarget` (a command that checked
+    it before starting anything; ``mode`` is then its own). The poses go line by line to
+    ``out_path.partial``, which becomes ``out_path`` in one rename once
+    every frame is tracked (trackerd.outputs.posefile): ``mode`` "new" refuses an existing
+    ``out_path``, "overwrite" replaces it then, "append" adds the new poses after its own. A run that
+    stops early (an exception, Ctrl-C, SIGTERM) leaves ``out_path`` as it was and its poses in
+    ``out_path.partial``.
 
     ``passes`` 2: after the forward pass (written to ``out_path`` as it goes, as with one pass) a
     backward pass runs over the same observations, from where the forward pass ended, back to the
     first frame (:func:`backward_pass`). It goes on from the forward estimate wherever that fits
     better, and per frame the estimate of lower fitness is kept (:func:`merge_by_fitness`); then
-    ``out_path`` is replaced in one step by those estimates, each with the ``pass`` it came from.
+    the file is rewritten in one step with those estimates, each with the ``pass`` it came from.
     Twice the tracking time; docs/accuracy.md, Session 5."""
     if passes not in (1, 2):
         raise ValueError(f"passes must be 1 or 2, not {passes!r}")
     rec = recording if isinstance(recording, Recording) else Recording.open(recording)
+    target = out_path if isinstance(out_path, PoseTarget) else PoseTarget(out_path, mode, "--out", staged=True)
+    out_path = target.path
     proc = processing or ProcessingConfig(tracking_size=default_tracking_size(rec))
     size = proc.tracking_size or (rec.cameras[0].width, rec.cameras[0].height)
     cams = tracking_cameras(rec, size)
@@ -226,14 +242,12 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
     if stop is not None:
         total = frames if total is None else min(total, frames)
     bar = Progress(total) if progress else None
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
     store = (ObservationStore(out_path.parent, (size[1], size[0]), proc.distance_max, images=cfg.advanced.appearance > 0)
              if passes == 2 else None)
     forward = []
     n, t_all, states = 0, time.perf_counter(), {}
     try:
-        with open(out_path, "w", encoding="utf-8") as fh:
+        with open(target.partial, "w", encoding="utf-8") as fh:
             for idx, images, obs, ms in recording_observations(rec, proc, start, stop):
                 t1 = time.perf_counter()
                 est = tracker.step(obs, idx)
@@ -266,11 +280,15 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
             with open(tmp, "w", encoding="utf-8") as fh:
                 for m, f in zip(merged, forward):
                     fh.write(_pose_line(m, rec.fps, "forward" if m is f else "backward"))
-            os.replace(tmp, out_path)
+            os.replace(tmp, target.partial)
             states = {}
             for m in merged:
                 states[m.tracking_state] = states.get(m.tracking_state, 0) + 1
             states["from_backward"] = sum(m is not f for m, f in zip(merged, forward))
+        target.commit()
+    except BaseException:
+        target.abandon()
+        raise
     finally:
         if store is not None:
             store.close()
