@@ -770,8 +770,8 @@ def test_sigkill_at_a_random_point_leaves_valid_lines_and_restart_works(recordin
     n1 = len(_all_lines_json(tmp_path / "poses.jsonl"))     # every line written is valid JSON
     first = read_log(tmp_path / "timing.jsonl")
     assert n1 >= 1 and len(first.frames) >= n1 - 1
-    # restart on the same files: appends (a new timing-log run), every line still valid
-    proc = _replay_proc(recording, tmp_path, ["--frames", "6", "--speed", "max"])
+    # restart on the same files with --append: appends (a new timing-log run), every line still valid
+    proc = _replay_proc(recording, tmp_path, ["--frames", "6", "--speed", "max", "--append"])
     out = proc.communicate(timeout=45)[0]
     assert proc.returncode == 0, out[-3000:]
     recs = _all_lines_json(tmp_path / "poses.jsonl")

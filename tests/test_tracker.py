@@ -206,7 +206,7 @@ def test_track_command_takes_processing_and_inner_edge_options(tmp_path, capsys)
     rows = [json.loads(line) for line in out.read_text().splitlines()]
     assert [r["frame"] for r in rows] == [0, 1, 2] and all(np.isfinite(r["fitness"]) for r in rows)
     # --passes 2: the same three frames, each from the pass that fitted it better
-    assert main(["track", str(rec), "--out", str(out), "--quiet", "--tracker", tracker, "--passes", "2",
+    assert main(["track", str(rec), "--out", str(out), "--quiet", "--overwrite", "--tracker", tracker, "--passes", "2",
                  "--processing", '{"edge_method": "silhouette+canny", "canny_dilate": 3}']) == 0
     two = [json.loads(line) for line in out.read_text().splitlines()]
     assert [r["frame"] for r in two] == [0, 1, 2] and {r["pass"] for r in two} <= {"forward", "backward"}

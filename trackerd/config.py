@@ -139,7 +139,7 @@ class TimingConfig:
 class RerunConfig:
     mode: str = "off"                       # off | save | serve | connect | spawn
     path: Path | None = None                # save: the .rrd file
-    address: str | None = None              # connect: rerun+http://host:9876/proxy
+    address: str | None = None              # connect: rerun+http://host:9876/relay
     port: int = 9876                        # serve: gRPC port
     bind: str = "127.0.0.1"                 # serve: bind address (non-loopback needs allow_remote)
     allow_remote: bool = False
@@ -590,7 +590,7 @@ def _rerun(v: _Validator, value) -> RerunConfig:
     if r.mode == "save" and r.path is None:
         raise v.err("rerun.path", "the .rrd file to save into (rerun.mode: save)", None)
     if r.mode == "connect" and not r.address:
-        raise v.err("rerun.address", "the viewer address, e.g. rerun+http://host:9876/proxy (mode: connect)",
+        raise v.err("rerun.address", "the viewer address, e.g. rerun+http://host:9876/relay (mode: connect)",
                     None)
     if r.mode == "serve" and r.bind not in _LOOPBACK_HOSTS and not r.allow_remote:
         raise v.err("rerun.bind", "a loopback address unless rerun.allow_remote is true", r.bind)

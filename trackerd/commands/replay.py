@@ -6,8 +6,9 @@ replay is live: frames are released on their timestamps and when the tracker fal
 frame set wins and the overwritten ones are counted as drops. A live replay whose tracker cannot keep
 the recording's pace says so once, early, with the measured rate and what to change (:class:`PaceCheck`).
 
-``--poses OUT`` follows the rule of every poses file (trackerd.outputs.posefile): an existing OUT
-needs ``--overwrite`` (the new file replaces it when the replay ends) or ``--append``; a Ctrl-C or
+``--poses OUT`` (or the ``-c`` configuration's ``publisher.poses_jsonl``) follows the rule of every
+poses file (trackerd.outputs.posefile): an existing OUT needs ``--overwrite`` (the new file replaces
+it when the replay ends) or ``--append``; a Ctrl-C or
 SIGTERM is the normal end of a replay (exit 0, as for the daemon). A camera that ends before the
 others is left out of the frame sets after its end, and the replay goes on until the last camera
 ends (the same rule as ``trackerd track``).
@@ -245,6 +246,18 @@ def poses_target(args) -> PoseTarget | None:
     return target
 
 
+def config_poses_target(args, doc: dict, base_dir: Path) -> PoseTarget | None:
+    """The same rule for a poses file that the ``-c`` configuration names (``publisher.poses_jsonl``,
+    relative to the configuration's folder); ``doc`` is pointed at the file the pipeline writes."""
+    pub = doc.get("publisher")
+    name = pub.get("poses_jsonl") if isinstance(pub, dict) else None
+    if not isinstance(name, (str, Path)) or not str(name):
+        return None             # absent, or a wrong type that the configuration check reports
+    target = PoseTarget(Path(base_dir) / name, mode_from_args(args), "publisher.poses_jsonl")
+    doc["publisher"] = {**pub, "poses_jsonl": str(target.write_path)}
+    return target
+
+
 def finish_poses(target: PoseTarget | None, res) -> Path | None:
     """Put the poses in place after a replay that ended (end of stream, --frames, a stop signal);
     after a failure leave an earlier file as it was. Returns the poses file to report."""
@@ -308,7 +321,10 @@ def run(args) -> int:
         base_dir = Path(args.config).resolve().parent
         source = args.config
     target = poses_target(args)
-    cfg = config_from_dict(replay_doc(args, base), source=source, base_dir=base_dir)
+    doc = replay_doc(args, base)
+    if target is None:
+        target = config_poses_target(args, doc, base_dir)
+    cfg = config_from_dict(doc, source=source, base_dir=base_dir)
     res, poses = run_replay(cfg, target, {"show_swarm": True} if getattr(args, "rerun_swarm", False) else None)
     print_summary(res, cfg, poses=poses)
     return res.exit_code

@@ -13,7 +13,10 @@
   its own poses in ``OUT.partial``.
 * The streams (``replay``, ``demo``, ``listen``) write a new file, or append, line by line as the
   poses arrive, so it can be followed while they run; for them a Ctrl-C or SIGTERM is the normal end
-  of the run.
+  of the run. ``replay -c CONFIG`` applies the rule to the configuration's
+  ``publisher.poses_jsonl`` as to ``--poses``.
+* The daemon (``trackerd run``, a service that systemd restarts) appends to its configured
+  ``publisher.poses_jsonl``: a restart goes on in the same file.
 
 Every line is complete: a writer killed mid-line leaves at most one cut last line, which the next
 appending writer terminates and the readers skip.
