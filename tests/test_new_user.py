@@ -251,24 +251,38 @@ def test_a_live_replay_that_cannot_keep_the_pace_says_so_once(monkeypatch, caplo
     clock = _FakeClock()
     monkeypatch.setattr(replay.time, "monotonic", clock)
     check = replay.PaceCheck(25.0, "300 particles x 10 iterations on cpu", window=4)
+    check.t_ready = clock.t
     est = SimpleNamespace(tracking_state="initializing")
-    check(est)                                           # the automatic start is not measured
-    est.tracking_state = "tracking"
     with caplog.at_level("WARNING", logger="trackerd.replay"):
+        clock.t += 20.0
+        check(est)                                       # the automatic start: 20 s, 500 frame sets
+        est.tracking_state = "tracking"
         for _ in range(12):
             clock.t += 0.5
             check(est)
     warns = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
-    assert len(warns) == 1
-    assert "2.0 frame sets/s" in warns[0] and "25.0/s" in warns[0]
-    assert "--lossless" in warns[0] and "particles" in warns[0] and "GPU" in warns[0]
+    assert len(warns) == 2
+    assert "automatic start took 20.0 s" in warns[0] and "500 frame periods" in warns[0] and "--lossless" in warns[0]
+    assert "2.0 frame sets/s" in warns[1] and "25.0/s" in warns[1]
+    assert "--lossless" in warns[1] and "particles" in warns[1] and "GPU" in warns[1]
     caplog.clear()
     fast = replay.PaceCheck(25.0, "x", window=4)
+    fast.t_ready = clock.t
     with caplog.at_level("WARNING", logger="trackerd.replay"):
         for _ in range(6):
             clock.t += 0.03
             fast(est)
-    assert fast.rate is not None and not caplog.records
+    assert fast.rate is not None and fast.start_s is not None and not caplog.records
+    # said while the start is still running: the timer armed when the sources start
+    caplog.clear()
+    monkeypatch.undo()
+    early = replay.PaceCheck(25.0, "x", start_sets=5)
+    with caplog.at_level("WARNING", logger="trackerd.replay"):
+        early.arm(lambda: (3, 37))
+        time.sleep(1.5)
+        early(SimpleNamespace(tracking_state="initializing"))       # the start ends later: no second word
+    warns = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warns) == 1 and "has been running for" in warns[0] and "search 3 of 37" in warns[0]
     # armed for live real-time replays only
     cfg = SimpleNamespace(lossless=False, sources=SimpleNamespace(pacing="realtime", speed=1.0))
     assert replay.pace_check_for(cfg)[0] is not None

@@ -189,25 +189,72 @@ def replay_doc(args, base: dict | None = None, recording=None) -> dict:
 
 
 class PaceCheck:
-    """``on_estimate`` of a live replay: once the tracker has produced ``window`` estimates after the
-    automatic start, compares their rate with the rate the frame sets arrive at, and when the
-    tracker is slower says so, once, with both rates, the share of frame sets a live replay drops,
-    and what to change. Called in the evaluation thread."""
+    """``on_estimate`` of a live replay: says once, early, when the tracker cannot keep the pace at
+    which the frame sets arrive (``arrival_fps``), with the measured rates and what to change.
+    Called in the evaluation thread.
 
-    def __init__(self, arrival_fps: float, what: str, *, window: int = 5, margin: float = 0.9):
+    Two causes, one warning each: the automatic start (from ``t_ready``, when the sources started,
+    to the first estimate) taking longer than ``start_sets`` frame periods, and, once ``window``
+    estimates after the start are measured, a tracking rate below ``margin`` times the arrival rate.
+    """
+
+    def __init__(self, arrival_fps: float, what: str, *, window: int = 5, margin: float = 0.9,
+                 start_sets: int = 10):
         self.arrival_fps = float(arrival_fps)
         self.what = what
         self.window = max(2, int(window))
         self.margin = margin
+        self.start_sets = start_sets
+        self.t_ready: float | None = None    # time.monotonic() when the sources started
+        self.start_s: float | None = None    # the first estimate's delay after t_ready, once seen
+        self.start_warned = False
+        self.timer: threading.Timer | None = None
         self.times: list[float] = []
-        self.rate: float | None = None       # estimates per second, once measured
+        self.rate: float | None = None       # estimates per second after the start, once measured
         self._lock = threading.Lock()
 
-    def __call__(self, est, fs=None) -> None:
-        if self.rate is not None or est.tracking_state == "initializing":
+    def _warn_start(self, seconds: float, running: bool, progress=None) -> None:
+        """The start's warning (with the lock held), once."""
+        if self.start_warned:
             return
+        self.start_warned = True
+        done = f" (search {progress[0]} of {progress[1]})" if progress else ""
+        log.warning("the automatic start %s %.1f s%s, %d frame periods of this recording (%.1f frame sets/s): "
+                    "a live replay drops the frame sets that arrive meanwhile. To track every frame set: "
+                    "--lossless; to spread the start over frames: --tracker '{\"init_slice\": 2}' (%s)",
+                    "has been running for" if running else "took", seconds, done,
+                    int(seconds * self.arrival_fps), self.arrival_fps, self.what)
+
+    def arm(self, progress=None) -> None:
+        """Start the clock (the sources have started) and a timer that warns while the start is
+        still running after ``start_sets`` frame periods; ``progress()`` gives (done, planned)."""
+        self.t_ready = time.monotonic()
+        if self.arrival_fps <= 0:
+            return
+
+        def fire() -> None:
+            with self._lock:
+                if self.start_s is None:
+                    self._warn_start(time.monotonic() - self.t_ready, True, progress() if progress else None)
+
+        self.timer = threading.Timer(max(1.0, self.start_sets / self.arrival_fps), fire)
+        self.timer.daemon = True
+        self.timer.start()
+
+    def cancel(self) -> None:
+        if self.timer is not None:
+            self.timer.cancel()
+
+    def __call__(self, est, fs=None) -> None:
+        now = time.monotonic()
         with self._lock:
-            self.times.append(time.monotonic())
+            if self.start_s is None and self.t_ready is not None:
+                self.start_s = now - self.t_ready
+                if self.arrival_fps > 0 and self.start_s * self.arrival_fps > self.start_sets:
+                    self._warn_start(self.start_s, False)
+            if self.rate is not None or est.tracking_state == "initializing":
+                return
+            self.times.append(now)
             if len(self.times) < self.window:
                 return
             span = self.times[-1] - self.times[0]
@@ -232,6 +279,7 @@ def pace_check_for(cfg):
         trk = pipe.trackers[0].config
         check.arrival_fps = 1000.0 / pipe.frame_period_ms * cfg.sources.speed
         check.what = f"{trk.particles} particles x {trk.iterations} iterations on {'+'.join(pipe.devices)}"
+        check.arm(lambda: getattr(pipe.trackers[0], "start_progress", None))
 
     return check, on_ready
 
@@ -280,6 +328,8 @@ def run_replay(cfg, target: PoseTarget | None, viewer_options=None):
     try:
         res = run_pipeline(cfg, viewer_options=viewer_options, on_estimate=check, on_ready=on_ready)
     finally:
+        if check is not None:
+            check.cancel()
         poses = finish_poses(target, res)
     return res, poses
 

@@ -286,8 +286,11 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
                 states[m.tracking_state] = states.get(m.tracking_state, 0) + 1
             states["from_backward"] = sum(m is not f for m, f in zip(merged, forward))
         target.commit()
-    except BaseException:
-        target.abandon()
+    except BaseException as e:
+        kept = target.abandon()
+        if kept is not None and not isinstance(e, KeyboardInterrupt):     # a stop is reported by the command
+            log.error("tracking failed: %s is as it was; the %d poses of this run are in %s",
+                      out_path, target.lines_written(), kept)
         raise
     finally:
         if store is not None:
