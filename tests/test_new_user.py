@@ -296,11 +296,13 @@ def test_the_status_line_shows_the_automatic_start(rec):
     from trackerd.formats.recording import Recording
     from trackerd.imaging.processing import ProcessingConfig
     from trackerd.track.offline import recording_observations, tracking_cameras
-    from trackerd.track.tracker import Tracker, TrackerConfig
+    from trackerd.track.config import TrackerConfig
+    from trackerd.track.tracker import Tracker
 
     r = Recording.open(rec)
     proc = ProcessingConfig(tracking_size=SIZE)
-    cfg = TrackerConfig(**{**tiny_tracker(1), "init_slice": 3})
+    t = tiny_tracker(1)
+    cfg = TrackerConfig.from_dict({**t, "advanced": {**t["advanced"], "init_slice": 3}})
     trk = Tracker(tracking_cameras(r, SIZE), "auto", cfg, device="cpu")
     assert trk.start_progress is None
     seen = []
@@ -314,7 +316,7 @@ def test_the_status_line_shows_the_automatic_start(rec):
     assert [p[0] for p in started] == sorted(p[0] for p in started)
     assert trk.start_progress is None                   # done: the usual line again
     stats = SimpleNamespace(latency_ms_last=None, latency_ms_p50=None, fps=0.0, published=0, drops_total=0)
-    trk._start_total, trk.initialized, trk._start_done = 12, False, 3
+    trk._start_total, trk.initialized, trk.start.done = 12, False, 3
     fake = SimpleNamespace(stats=lambda: stats, rig=SimpleNamespace(cameras=[0, 1, 2]), devices=["cpu"],
                            trackers=[trk])
     line = Pipeline.status_line(fake)
@@ -419,7 +421,7 @@ def test_the_demo_runs_the_tracker_as_meant_and_the_readme_says_what_it_prints(t
     import trackerd.sim.synth as synth
     from trackerd.commands.demo import clip_frames
     from trackerd.config import build_tracker_config
-    from trackerd.track.tracker import TrackerConfig
+    from trackerd.track.config import TrackerConfig
 
     asked = {}
     real = synth.synthesize

@@ -221,7 +221,7 @@ class PaceCheck:
         done = f" (search {progress[0]} of {progress[1]})" if progress else ""
         log.warning("the automatic start %s %.1f s%s, %d frame periods of this recording (%.1f frame sets/s): "
                     "a live replay drops the frame sets that arrive meanwhile. To track every frame set: "
-                    "--lossless; to spread the start over frames: --tracker '{\"init_slice\": 2}' (%s)",
+                    "--lossless; to spread the start over frames: --tracker '{\"advanced\": {\"init_slice\": 2}}' (%s)",
                     "has been running for" if running else "took", seconds, done,
                     int(seconds * self.arrival_fps), self.arrival_fps, self.what)
 
