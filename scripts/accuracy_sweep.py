@@ -19,7 +19,7 @@ where the forward one ended and goes on from the forward estimate wherever that 
 ``trackerd track --passes 2``; without it, the backward pass is independent, from its own
 automatic start on the last frame).
 
-Example (the figures of docs/accuracy.md, Session 5)::
+Example (the method of docs/accuracy.md)::
 
     python scripts/accuracy_sweep.py /tmp/acc_rec --device cuda:0 --seeds 1-12 --out sweep.jsonl \\
         --run 'default={}' --run 'slow_arms={"tracker": {"speed": {"arms": 3.0}}}' --workers 4
@@ -226,7 +226,7 @@ def plot_grid(rows: list[dict], path: Path, title: str) -> Path:
             err = [[m - min(v) for m, (_, v) in zip(y, pts)], [max(v) - m for m, (_, v) in zip(y, pts)]]
             ax.errorbar(x, y, yerr=err, fmt="-o", capsize=3, color=f"C{n}",
                         label=f"{lv} {'particles' if x_is_k else 'iterations'}")
-        ax.axhline(30, color="k", lw=0.8, ls=":", label="target mean 30 mm")
+        ax.axhline(30, color="k", lw=0.8, ls=":", label="30 mm")
         ax.axhline(55, color="grey", lw=0.8, ls="-.", label="paper < 55 mm (real data, 300x20)")
         ax.set_xscale("linear" if x_is_k else "log")
         ax.set_xticks(xs)

@@ -95,9 +95,9 @@ elif [ "$PART" = mini ]; then
   for N in max slice2; do echo "== $N"; grep "replay finished\|end_to_end  \|deadline misses" $OUT/daemon_$N.log; grep -A3 end_to_end_ms $OUT/daemon_$N.log | head -4; done
   grep "ms" $OUT/bench_inner8.log | head -3
 elif [ "$PART" = accuracy ]; then
-  # many seeds of many tracker configurations on recording REC (docs/accuracy.md, Session 7): the
-  # defaults, the forearm resets, two passes, the old defaults and the paper's fitness, and the
-  # Fig. 10 grid; the lists of Session 7 are in docs/bench/gpu_accuracy_s7/runs*.txt (RUNS_FILE)
+  # many seeds of many tracker configurations on recording REC (docs/accuracy.md): the defaults,
+  # two passes, the paper's fitness and the Fig. 10 grid; RUNS_FILE: a file of --run LABEL=JSON lines
+  # in place of this list
   RUNS=(
     --run 'default={}'
     --run 'default_2pass={"passes":2,"adopt":true}'

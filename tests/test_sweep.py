@@ -172,19 +172,33 @@ def test_two_pass_tracking_writes_the_merged_estimates(rec_dir, tmp_path):
         track_recording(rec, out, cfg, passes=3)
 
 
-def test_summary_flags_tracks_that_do_not_depend_on_the_seed():
-    """The rows of two real GPU sweeps (docs/bench/gpu_accuracy_s7): before the engine's stream
-    waited for its allocations, 6 processes sharing the card gave every seed after a process's first
-    run the same track; after the fix, none."""
+def test_summary_flags_tracks_that_do_not_depend_on_the_seed(tmp_path):
+    """Rows of a sweep in which the swarm's random numbers did not depend on the seed (every seed of
+    a label after a process's first run gave the same track, as a CUDA stream race in the engine's
+    set-up once did): the summary names those seeds; rows of a healthy sweep raise no warning, even
+    where two seeds share a mean error by chance but not the fitness."""
     mod = _sweep_module()
-    bench = ROOT / "docs" / "bench" / "gpu_accuracy_s7"
-    before = mod.load_done(bench / "sweep1_before_fix.jsonl")
-    after = mod.load_done(bench / "sweep1.jsonl")
+
+    def row(label, seed, mm, fitness):
+        return {"label": label, "seed": seed, "spec": {}, "seconds": 1.0,
+                "forward": {"mean_mm": mm, "after_mean_mm": mm, "after_max_mm": mm, "after_over_100": 0.0,
+                            "mean_fitness": fitness}}
+
+    broken = [row("reset4", s, 236.47, 0.36018) for s in range(1, 13)]
+    broken += [row("swap8", 1, 61.2, 0.2301)] + [row("swap8", s, 88.05, 0.2534) for s in range(2, 13)]
+    broken += [row("default", s, 50.0 + s, 0.2 + s / 1000) for s in range(1, 13)]
+    healthy = [row("reset4", s, 50.0 + s, 0.2 + s / 1000) for s in range(1, 13)]
+    healthy += [row("swap8", 1, 55.0, 0.21), row("swap8", 2, 55.0, 0.22)]
+    before, after = tmp_path / "broken.jsonl", tmp_path / "healthy.jsonl"
+    for path, rows in ((before, broken), (after, healthy)):
+        path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    before, after = mod.load_done(before), mod.load_done(after)
+    assert len(before) == 36 and len(after) == 14
     flagged = mod.seed_independent(before)
-    assert flagged["reset4"] == list(range(1, 13))          # all twelve seeds: 236.47 mm, fitness 0.36018
-    assert 1 not in flagged["swap8"] and flagged["swap8"] == list(range(2, 13))
+    assert flagged == {"reset4": list(range(1, 13)), "swap8": list(range(2, 13))}
     assert mod.seed_independent(after) == {}
     assert "WARNING: different seeds gave the same forward track" in mod.summarize(before)
+    assert "reset4 (seeds 1, 2, 3" in mod.summarize(before)
     assert "WARNING" not in mod.summarize(after)
 
 

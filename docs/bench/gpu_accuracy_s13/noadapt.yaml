@@ -1,2 +1,0 @@
-tracker:
-  adaptive_spread: 0.0
