@@ -19,7 +19,7 @@ calibration:
   path: /etc/trackerd/calibration.toml   # Pose2Sim/anipose TOML, OpenCV YAML, Qualisys .qca.txt, ...
 
 body:
-  preset: medium                 # config/bodies/*.yaml
+  preset: medium                 # a preset of trackerd/data/bodies/*.yaml, or "auto"
   height: 1.78                   # metres; null = the preset's; "auto" = estimated at initialisation
 
 tracker:                         # the PSO (docs/configuration.md, "tracker")
@@ -33,7 +33,7 @@ devices:
   use: [cuda:0]                  # one evaluation thread per device
   fallback_to_cpu: false         # no GPU -> exit with the reason (systemd restarts later)
 
-processing:                      # image processing (trackerd.processing.ProcessingConfig fields)
+processing:                      # image processing (docs/configuration.md, "processing")
   tracking_size: [480, 270]      # frames are resized to this before segmentation
   background: plate              # empty-scene plates made with `trackerd plate`
   threshold: 30

@@ -214,7 +214,7 @@ class AcquisitionManager:
     def _drain(self) -> None:
         # At most ``queue_size`` frames per camera are held here: the rest stay in the source's own
         # bounded queue, so a replay reader blocks (back-pressure) and a live one drops its oldest,
-        # instead of this list growing without bound while the ring is full (soak: +200 MB/1000 sets).
+        # instead of this list growing without bound while the ring is full (scripts/soak.py checks it).
         for c, s in enumerate(self.sources):
             cap = max(2, s.queue.maxlen)
             while True:

@@ -62,8 +62,8 @@ _MAX_CONSECUTIVE_ERRORS = 25  # estimation failures in a row after which the pip
 def _freeze_heap() -> None:
     """Collect once, then move every object alive after start-up (the imported modules, the kernels'
     host state, the buffers) into the garbage collector's permanent generation. A full collection
-    must otherwise walk all of them while it holds the GIL, which stops every pipeline thread (14.9 ms
-    in a 60-frame CPU replay on the 2-core machine; docs/benchmarks.md). Objects made while tracking
+    must otherwise walk all of them while it holds the GIL, which stops every pipeline thread (about
+    15 ms in a 60-frame CPU replay on the 2-core development machine). Objects made while tracking
     are still collected as usual."""
     gc.collect()
     gc.freeze()

@@ -1,6 +1,6 @@
 """ZeroMQ pose publisher: one thread owns the socket, the tracker hands estimates over a bounded queue.
 
-Design (docs/protocol.md, ecosystem-notes §3):
+Design (docs/protocol.md):
 
 * The tracker thread calls :meth:`Publisher.publish`, which only does ``put_nowait`` on a bounded
   ``queue.Queue``: it never blocks. When the queue is full (the publisher thread is stalled, e.g. by
@@ -17,7 +17,7 @@ Design (docs/protocol.md, ecosystem-notes §3):
   is valid JSON), a :class:`~trackerd.outputs.timing.TimingLog` record per published frame, and CURVE
   encryption with an allow-list of client public keys (``trackerd keygen``).
 * Binding anything but loopback / ipc / inproc requires ``allow_remote=True`` and is logged as a
-  warning (checklist I1: no wildcard listener by default).
+  warning (no wildcard listener by default).
 """
 from __future__ import annotations
 

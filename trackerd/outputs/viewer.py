@@ -2,7 +2,7 @@
 
 :class:`RerunViewer` owns an explicit :class:`rerun.RecordingStream` and **one logging thread** fed by a
 bounded queue. :meth:`RerunViewer.submit` never blocks: when the queue is full the item is dropped and
-counted (the tracker must never wait for a viewer; reliability checklist E6). All per-frame logging,
+counted (the tracker must never wait for a viewer; docs/reliability.md). All per-frame logging,
 including ``set_time`` (which is per thread in rerun), happens on that thread; the static data (view
 coordinates, annotation context, camera frusta, blueprint) is logged once at construction.
 

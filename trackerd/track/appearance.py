@@ -1,7 +1,7 @@
 """The appearance model: each cone's colour, learned from the frames once the pose is known.
 
 The silhouette and its outline hold a forearm in front of the torso, or turned about its upper arm,
-only weakly (docs/accuracy.md, Session 8); its colour against the shirt (skin, a sleeve of another
+only weakly; its colour against the shirt (skin, a sleeve of another
 colour) does. When the automatic start has found the pose, every cone is sampled at the points the
 fitness kernel scores (:func:`trackerd.track.geometry.appearance_points`: a grid inside its projected
 trapezoid) in every camera; the samples another cone hides, or that fall outside the silhouette, are
@@ -11,9 +11,9 @@ not the hue) of the rest is the cone's colour. A cone with fewer than ``min_samp
 (kernels/fitness.py appearance_fitness) then scores each particle's samples against these colours.
 
 Nothing is learned offline and no weights ship: the model is the person's own clothes, learned in
-the first frame of each track and, with ``update`` > 0 (the tracker's default since session 15),
-followed from frame to frame: the start's pose often has a forearm wrong, and colours learned there
-alone would hold it wrong for the whole track (docs/accuracy.md, Session 15).
+the first frame of each track and, with ``update`` > 0 (``tracker.advanced.appearance_update``, 0.05
+by default), followed from frame to frame: the start's pose often has a forearm wrong, and colours
+learned there alone would hold it wrong for the whole track (docs/accuracy.md, Known limits).
 """
 from __future__ import annotations
 

@@ -117,8 +117,7 @@ def backward_pass(tracker: Tracker, forward: list, reversed_seq, adopt: bool = T
     where they fit better unless ``adopt`` is false. With ``body`` (the forward tracker's) and a
     forward pass that ends tracking, the backward pass starts from the forward pass's last pose
     with that body rather than from an automatic start of its own: a second start can settle on
-    the front/back mirror of the pose, which fits about as well and is far off (docs/accuracy.md,
-    Session 5). ``appearance``: the forward track's cone colours (tracker.appearance), kept for the
+    the front/back mirror of the pose, which fits about as well and is far off. ``appearance``: the forward track's cone colours (tracker.appearance), kept for the
     backward pass when it starts from the forward pass's last pose. Returns (backward estimates,
     per-frame merge), both in forward order. ``on_estimate(k, est)`` is called after each frame
     (progress)."""
@@ -202,7 +201,7 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
     first frame (:func:`backward_pass`). It goes on from the forward estimate wherever that fits
     better, and per frame the estimate of lower fitness is kept (:func:`merge_by_fitness`); then
     ``out_path`` is replaced in one step by those estimates, each with the ``pass`` it came from.
-    Twice the tracking time; docs/accuracy.md, Session 5."""
+    Twice the tracking time."""
     if passes not in (1, 2):
         raise ValueError(f"passes must be 1 or 2, not {passes!r}")
     rec = recording if isinstance(recording, Recording) else Recording.open(recording)

@@ -115,8 +115,7 @@ def line_spans(quads: wp.array4d(dtype=wp.vec2), ext: wp.array3d(dtype=wp.vec2),
     The trapezoid is convex, so the union of its two triangles' spans on a line is the span between
     the crossings of its four edges (the shared diagonal is interior). The spans are kept sorted by
     insertion into one packed array (half the local-memory traffic of two; a sorting network with
-    constant indices, all in registers, was measured slower on the H200 at 1000 and 10,000
-    particles: docs/benchmarks.md)."""
+    constant indices, all in registers, is slower on the H200 at 1000 and 10,000 particles)."""
     a = 1 - axis                # the coordinate along the line
     spans = vec11i()
     n = int(0)

@@ -46,8 +46,8 @@ def forward_kinematics_chains(x: wp.array2d(dtype=float), body: wp.array2d(dtype
                               joints: wp.array2d(dtype=wp.vec3)):
     """The kinematic chain of trackerd.model.body.forward_kinematics, one thread per (branch, particle):
     branch 0 the trunk (pelvis, torso, head), 1-2 the arms, 3-4 the legs. Each thread's serial chain
-    is a third of the whole (a single serial chain per particle took ~40 us per launch on an H100,
-    latency-bound); consecutive threads share the branch, so warps do not diverge. Each particle has
+    is a third of the whole (a single serial chain per particle is latency-bound, about 40 us per
+    launch on an H100); consecutive threads share the branch, so warps do not diverge. Each particle has
     its own body dimensions (row p of ``body``, BodyDims.as_vector), so one launch can compare bodies."""
     chain, p = wp.tid()
     e3 = wp.vec3(0.0, 0.0, 1.0)
