@@ -117,10 +117,11 @@ def backward_pass(tracker: Tracker, forward: list, reversed_seq, adopt: bool = T
     where they fit better unless ``adopt`` is false. With ``body`` (the forward tracker's) and a
     forward pass that ends tracking, the backward pass starts from the forward pass's last pose
     with that body rather than from an automatic start of its own: a second start can settle on
-    the front/back mirror of the pose, which fits about as well and is far off. ``appearance``: the forward track's cone colours (tracker.appearance), kept for the
-    backward pass when it starts from the forward pass's last pose. Returns (backward estimates,
-    per-frame merge), both in forward order. ``on_estimate(k, est)`` is called after each frame
-    (progress)."""
+    the front/back mirror of the pose, which fits about as well and is far off. ``appearance``: the
+    forward track's cone colours (tracker.appearance), kept for the backward pass when it starts
+    from the forward pass's last pose. Returns (backward estimates, per-frame merge), both in
+    forward order. ``on_estimate(k, est)`` is called after each frame (progress).
+    """
     if body is not None and forward and forward[-1].tracking_state == "tracking":
         tracker.start_at(forward[-1].state, body, appearance)
     back = []
