@@ -19,7 +19,7 @@ RUN pip install /src
 # compile the CPU kernels portably and the CUDA kernels ahead of time (NVRTC is inside warp-lang)
 ENV WARP_CACHE_PATH=/opt/warp-cache
 RUN python -c "import warp as wp; wp.config.cpu_compiler_flags=''; wp.init(); \
-from trackerd import pso; [wp.compile_aot_module(m, arch=[80, 86, 89, 90]) for m in pso.KERNEL_MODULES]" || true
+from trackerd.track.engine import KERNEL_MODULES; [wp.compile_aot_module(m, arch=[80, 86, 89, 90]) for m in KERNEL_MODULES]"
 
 FROM base
 RUN useradd --system --uid 10001 --create-home --home-dir /var/lib/trackerd trackerd \
@@ -27,7 +27,7 @@ RUN useradd --system --uid 10001 --create-home --home-dir /var/lib/trackerd trac
 COPY --from=build /opt/venv /opt/venv
 COPY --from=build --chown=trackerd:trackerd /opt/warp-cache /var/cache/trackerd/warp
 COPY config /opt/trackerd/config
-ENV WARP_CACHE_PATH=/var/cache/trackerd/warp TRACKERD_BODIES=/opt/trackerd/config/bodies \
+ENV WARP_CACHE_PATH=/var/cache/trackerd/warp \
     NVIDIA_VISIBLE_DEVICES=all NVIDIA_DRIVER_CAPABILITIES=compute,utility
 USER trackerd
 WORKDIR /var/lib/trackerd

@@ -23,8 +23,9 @@ body:
   height: 1.78                   # metres; null = the preset's; "auto" = estimated at initialisation
 
 tracker:                         # the PSO (docs/configuration.md, "tracker")
-  particles: 300
+  particles: 300                 # the budget on a CPU device, and with budget: fixed
   iterations: 10
+  budget: auto                   # on a GPU: the largest budget whose frame time fits half the frame period
   seed: 0
   advanced:                      # the search's finer settings; the defaults are the measured ones
     init_slice: 2                # the automatic start spread over frames, 2 of its searches per frame

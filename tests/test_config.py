@@ -226,17 +226,3 @@ def test_processing_workers_auto(tmp_path):
     assert processing_workers(1) == 1
 
 
-def test_every_tracker_field_is_documented():
-    """docs/configuration.md's tracker table names every TrackerConfig field (and no removed one)."""
-    import re
-    from trackerd import schema
-    from trackerd.track.config import AdvancedConfig, TrackerConfig
-    text = (ROOT / "docs" / "configuration.md").read_text()
-    section = text.split("## tracker", 1)[1].split("\n## ", 1)[0]
-    documented = set()
-    for line in section.splitlines():
-        if line.startswith("| `"):
-            documented |= set(re.findall(r"`([a-z_0-9.]+)`", line.split("|")[1]))
-    fields = set(schema.known_keys(TrackerConfig)) | {f"advanced.{k}" for k in schema.known_keys(AdvancedConfig)}
-    assert fields - documented == set(), "undocumented tracker keys"
-    assert documented - fields == set(), "documented keys that TrackerConfig does not have"

@@ -218,8 +218,15 @@ class Pipeline:
             from trackerd.daemon.notify import sd_notify
             sd_notify("EXTEND_TIMEOUT_USEC=180000000")
         self.devices = resolve_devices(cfg)
+        self.budget = None
+        if tcfg.budget == "auto":
+            from trackerd.track.budget import choose_budget
+            self._status("starting: measuring the PSO budget")
+            self.budget = choose_budget(cams_trk, self.body_dims, tcfg, self.devices[0], self.frame_period_ms)
+            tcfg = tcfg.replace(particles=self.budget.particles, iterations=self.budget.iterations)
+            log.info("tracker budget: %s", self.budget.describe())
         for i, dev in enumerate(self.devices):
-            tc = dataclasses.replace(tcfg, seed=tcfg.seed + i) if i else tcfg
+            tc = tcfg.replace(seed=tcfg.seed + i) if i else tcfg
             t1 = time.monotonic()
             trk = Tracker(cams_trk, body=body_arg, config=tc, device=dev)
             preallocate(trk)
@@ -243,6 +250,11 @@ class Pipeline:
             self.publisher = Publisher(pc.endpoint, hwm=pc.hwm, queue_size=4096 if lossless else 32, curve=curve,
                                        allow_remote=pc.allow_remote, cameras=rig.names,
                                        body=self.body_dims.name, source=rig.kind, jsonl=pc.poses_jsonl,
+                                       tracker={"particles": tcfg.particles, "iterations": tcfg.iterations,
+                                                "budget": tcfg.budget,
+                                                **({"budget_p90_ms": self.budget.timed,
+                                                    "budget_limit_ms": self.budget.limit_ms}
+                                                   if self.budget is not None and self.budget.timed else {})},
                                        timing_log=self.timing_log, stats_provider=self._stats_for_publisher,
                                        on_published=self._on_published)
         except ConfigError as e:

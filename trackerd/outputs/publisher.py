@@ -228,7 +228,7 @@ class Publisher:
         queue_size: hand-over queue length between the tracker and the publisher thread.
         curve: CURVE encryption + client allow-list, or None.
         allow_remote: permit binding non-loopback interfaces (logged as a warning).
-        cameras, body, source: announced in ``meta``.
+        cameras, body, source: announced in ``meta``; tracker: the tracker's budget, announced there too.
         jsonl: append each published pose's ``PoseEstimate.to_record()`` to this file.
         timing_log: a :class:`~trackerd.outputs.timing.TimingLog` to receive one record per published frame.
         stats_provider: called in the publisher thread for each stats message (and, with a timing
@@ -245,6 +245,7 @@ class Publisher:
     def __init__(self, endpoint: str = DEFAULT_ENDPOINT, *, hwm: int = 100, queue_size: int = 32,
                  curve: CurveConfig | None = None, allow_remote: bool = False,
                  cameras: list[str] | tuple[str, ...] = (), body: str = "", source: str = "live",
+                 tracker: dict | None = None,
                  jsonl=None, fsync: bool = False, timing_log=None,
                  meta_interval: float = 1.0, stats_interval: float = 1.0,
                  stats_provider: Callable[[], dict] | None = None,
@@ -264,6 +265,7 @@ class Publisher:
         self.sndbuf = sndbuf
         self.cameras = [str(c) for c in cameras]
         self.body = body
+        self.tracker_info = dict(tracker or {})
         self.source = source
         self.meta_interval = float(meta_interval)
         self.stats_interval = float(stats_interval)
@@ -483,7 +485,8 @@ class Publisher:
 
     def _meta(self) -> dict:
         return protocol.meta_message(self.cameras, body=self.body, source=self.source,
-                                     extra={"publisher": {"hwm": self.hwm, "curve": self._curve_keys is not None}})
+                                     extra={"publisher": {"hwm": self.hwm, "curve": self._curve_keys is not None},
+                                            **({"tracker": self.tracker_info} if self.tracker_info else {})})
 
     def _send(self, sock, frames: list[bytes], kind: str) -> bool:
         try:

@@ -379,6 +379,10 @@ def draw_timing_diagram(path, png, *, start: int | None = None, frames: int = 8,
     ``frames`` consecutive records from frame index ``start`` (default: the first of the last run),
     above a histogram of the end-to-end latency of the whole log. Returns the PNG path."""
     # Figure + the Agg canvas directly: no pyplot, so no global backend or figure state is touched.
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise RuntimeError("the timing plot needs matplotlib: pip install 'trackerd[plots]'") from None
     from matplotlib import colormaps
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure

@@ -152,6 +152,9 @@ class AdvancedConfig(Struct, forbid_unknown_fields=True, kw_only=True):
     """Candidate bodies per generation of the fit."""
     body_fit_generations: Count = 8
     """Generations of the fit's search."""
+    # --- the budget the daemon chooses (budget: auto)
+    budget_share: Annotated[float, Meta(gt=0.0, le=1.0)] = 0.5
+    """The share of the frame period the PSO may take with ``budget: auto``."""
     # --- lost track
     lost_fitness: NonNegative = 0.6
     """A frame whose best fitness is above this counts towards a lost track."""
@@ -170,6 +173,10 @@ class TrackerConfig(Struct, forbid_unknown_fields=True, kw_only=True):
     """The swarm's random seed (the same seed and inputs give the same poses)."""
     fps: Positive = 25.0
     """The recording's frame rate (the offline tracker and the replay take the recording's)."""
+    budget: Literal["fixed", "auto"] = "fixed"
+    """fixed: ``particles`` x ``iterations``; auto: the daemon on a CUDA device takes the largest budget
+    of trackerd.track.budget.LADDER whose frame time fits ``advanced.budget_share`` of the frame
+    period (measured at start-up, logged and announced in the meta message)."""
     schedule: Literal["cooperative", "flat"] = "cooperative"
     """flat: the paper's single swarm over all DOFs; cooperative: two particle groups search side by
     side all the iterations (advanced.cooperative_groups)."""
