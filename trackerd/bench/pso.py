@@ -15,13 +15,12 @@ import statistics
 import time
 from dataclasses import asdict, dataclass
 
-import cv2
 import numpy as np
 
-from trackerd.track import geometry
 from trackerd.model.body import NDOF, BodyDims, neutral_pose
 from trackerd.model.camera import Camera
 from trackerd.track.config import TrackerConfig, paper_config
+from trackerd.track.budget import synthetic_observations
 from trackerd.track.engine import Sampling, SwarmEngine
 from trackerd.track.geometry import chromaticity
 
@@ -42,15 +41,8 @@ def bench_rig(ncam: int, width: int, height: int) -> list[Camera]:
 
 
 def bench_observations(cams: list[Camera], body: BodyDims, pose: np.ndarray, dmax: float = 30.0):
-    quads, ok = geometry.project_trapezoids(pose, body, cams)
-    sils, dists = [], []
-    for c, cam in enumerate(cams):
-        sil = geometry.model_mask(quads[0, c], ok[0, c], cam.width, cam.height)[0].astype(np.uint8)
-        edge = sil - cv2.erode(sil, np.ones((3, 3), np.uint8))
-        d = cv2.distanceTransform((1 - edge).astype(np.uint8), cv2.DIST_L2, 3)
-        sils.append(sil)
-        dists.append(np.clip(d / dmax, 0, 1).astype(np.float32))
-    return np.stack(sils), np.stack(dists)
+    """The pose's own silhouettes and edge distance maps (trackerd.track.budget.synthetic_observations)."""
+    return synthetic_observations(cams, body, pose, dmax)
 
 
 def bench_pose(body: BodyDims) -> np.ndarray:

@@ -21,7 +21,7 @@ from trackerd.model.camera import Camera
 from trackerd.track import geometry
 from trackerd.track.config import TrackerConfig
 
-__all__ = ["LADDER", "Budget", "choose_budget", "climb"]
+__all__ = ["LADDER", "Budget", "choose_budget", "climb", "synthetic_observations"]
 
 log = logging.getLogger(__name__)
 
@@ -60,8 +60,9 @@ def climb(ladder, measure: Callable[[int, int], float], limit_ms: float) -> tupl
     return best, timed
 
 
-def _observations(cameras: list[Camera], body: BodyDims, dmax: float = 30.0):
-    pose = neutral_pose(body, 0.1, -0.1, 0.5)
+def synthetic_observations(cameras: list[Camera], body: BodyDims, pose: np.ndarray, dmax: float = 30.0):
+    """Silhouettes (C, H, W) uint8 of ``pose`` drawn as the model's own cones and their edge distance
+    maps (C, H, W) float32 in [0, 1] (cut off at ``dmax`` px): inputs whose cost is a real frame's."""
     quads, ok = geometry.project_trapezoids(pose, body, cameras)
     sils, dists = [], []
     for c, cam in enumerate(cameras):
@@ -69,13 +70,14 @@ def _observations(cameras: list[Camera], body: BodyDims, dmax: float = 30.0):
         edge = sil - cv2.erode(sil, np.ones((3, 3), np.uint8))
         d = cv2.distanceTransform((1 - edge).astype(np.uint8), cv2.DIST_L2, 3)
         sils.append(sil)
-        dists.append(np.minimum(d / dmax, 1.0).astype(np.float32))
-    return pose, sils, dists
+        dists.append(np.clip(d / dmax, 0, 1).astype(np.float32))
+    return np.stack(sils), np.stack(dists)
 
 
 def _measure(cameras, body, cfg: TrackerConfig, device: str, frames: int):
     from trackerd.track.engine import SwarmEngine
-    pose, sils, dists = _observations(cameras, body)
+    pose = neutral_pose(body, 0.1, -0.1, 0.5)
+    sils, dists = synthetic_observations(cameras, body, pose)
 
     def measure(P: int, K: int) -> float:
         eng = SwarmEngine(cameras, body, cfg.replace(particles=P, iterations=K), device=device)
