@@ -63,6 +63,8 @@ class ObservationSet:
     index: int
     observations: list[Observation]
     frameset: FrameSet | None = None
+    maps: object | None = None          # the device path's maps on the evaluation device
+                                        # (trackerd.imaging.device.DeviceMaps); None on the host path
 
 
 @dataclass
