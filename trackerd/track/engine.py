@@ -22,6 +22,7 @@ from trackerd.errors import DeviceError
 from trackerd.track.config import INNER_CONES, TrackerConfig, cooperative_masks, prior_weights
 from trackerd.warp_setup import init_warp
 from trackerd.track.kernels import fitness as kfit
+from trackerd.track.kernels import output as kout
 from trackerd.track.kernels import project as kproj
 from trackerd.track.kernels import swarm as kswarm
 
@@ -29,7 +30,7 @@ log = logging.getLogger(__name__)
 
 _LOAD_LOCK = threading.Lock()
 _LOADED: set[str] = set()
-KERNEL_MODULES = (kproj, kfit, kswarm)
+KERNEL_MODULES = (kproj, kfit, kswarm, kout)
 
 
 def resolve_device(name: str):
@@ -92,6 +93,8 @@ class FrameResult:
     camera_fitness: np.ndarray
     camera_iou: np.ndarray
     history: np.ndarray       # gbest fitness after each iteration
+    joints: np.ndarray | None = None   # (16, 3) the pose's joints (device observation path; else None)
+    valid: np.ndarray | None = None    # (C,) the cameras' validity computed on the device (same path)
 
 
 class SwarmEngine:
@@ -120,6 +123,10 @@ class SwarmEngine:
         load_kernels(self.device)
         self._alloc(body, cfg.seed if seed is None else seed, sampling or Sampling.of(cfg))
         self.graph = None
+        self.use_graph = bool(use_graph)
+        self._maps_slots: list = []          # DeviceMaps slots with a captured graph each
+        self._maps_graphs: list = []
+        self._maps = None                    # the device maps the next run_frame takes (None: staging)
         if use_graph:
             self._capture()
 
@@ -205,6 +212,24 @@ class SwarmEngine:
         self.out = wp.zeros(nout, dtype=float, device=d)
         self.h_out = wp.zeros(nout, dtype=float, device="cpu", pinned=pinned)
         self.h_history = wp.zeros(self.K, dtype=float, device="cpu", pinned=pinned)
+        # the device observation path's frame tail (kernels/output.py): the best pose as one particle,
+        # its joints and projection, the appearance model's samples
+        self.best1 = wp.zeros((1, NDOF), dtype=float, device=d)
+        self.best_ok = wp.zeros(1, dtype=wp.int32, device=d)
+        self.cones_a1 = wp.zeros((1, NSEG), dtype=wp.vec3, device=d)
+        self.cones_b1 = wp.zeros((1, NSEG), dtype=wp.vec3, device=d)
+        self.joints1 = wp.zeros((1, 16), dtype=wp.vec3, device=d)
+        self.quads1 = wp.zeros((1, C, NSEG, 4), dtype=wp.vec2, device=d)
+        self.quad_ok1 = wp.zeros((1, C, NSEG), dtype=wp.int32, device=d)
+        self.quad_y1 = wp.zeros((1, C, NSEG), dtype=wp.vec2, device=d)
+        self.quad_x1 = wp.zeros((1, C, NSEG), dtype=wp.vec2, device=d)
+        self.quad_z1 = wp.zeros((1, C, NSEG), dtype=wp.vec2, device=d)
+        along = int(a.appearance_samples)
+        self.sample_count = wp.zeros(NSEG, dtype=wp.int32, device=d)
+        self.samples = wp.zeros((NSEG, C * along * 3), dtype=wp.vec3, device=d)
+        self.model_samples = wp.zeros(NSEG, dtype=wp.int32, device=d)
+        self.h_joints = wp.zeros((1, 16), dtype=wp.vec3, device="cpu", pinned=pinned)
+        self.h_valid_out = wp.zeros(C, dtype=wp.int32, device="cpu", pinned=pinned)
         if self.is_cuda:
             # every allocation above, with its zero fill or upload, is queued on the device's current
             # stream, not on this engine's: without this wait a fill could land after the RNG seeding
@@ -273,10 +298,49 @@ class SwarmEngine:
         self._launch(kswarm.record_history, 1, [self.best_key, self.pbest, self.pbest_f, self.handicap, self.prior_w,
                                                 self.rest, int(k), self.history])
 
-    def _frame_sequence(self):
-        """Everything one frame does, in order; recorded once into the graph."""
+    def _copy_maps(self, maps) -> None:
+        """The device path's maps (trackerd.imaging.device.DeviceMaps) into the observation arrays
+        (device-to-device), and the silhouettes' prefix sums."""
+        s = self.stream
+        wp.copy(self.sil, maps.silhouette, stream=s)
+        wp.copy(self.dist, maps.distance, stream=s)
+        wp.copy(self.cam_valid, maps.valid, stream=s)
+        if self.use_appearance:
+            wp.copy(self.image, maps.image, stream=s)
+        self._prepare_observation()
+
+    def _frame_tail(self) -> None:
+        """The device path's end of the frame (kernels/output.py): heading wrap, the output joints,
+        and with the appearance term following the colours (advanced.appearance_update > 0) the
+        model's learning step; then the joints and camera validity to the host."""
+        a, C = self.config.advanced, self.C
+        self._launch(kout.take_best, 1, [self.out, 1, self.center_prev, self.center_prev2, self.best1, self.best_ok])
+        self._launch(kproj.forward_kinematics_chains, (5, 1), [self.best1, self.body, self.cones_a1, self.cones_b1,
+                                                               self.joints1])
+        if self.use_appearance and a.appearance_update > 0:
+            self._launch(kproj.project_trapezoids, (1, C, NSEG),
+                         [self.cones_a1, self.cones_b1, self.body, self.cam_R, self.cam_t, self.cam_K, self.cam_dist,
+                          self.cam_center, float(MIN_DEPTH), self.quads1, self.quad_ok1, self.quad_y1,
+                          self.quad_x1, self.quad_z1])
+            self._launch(kout.clear_samples, NSEG, [self.sample_count])
+            along = int(a.appearance_samples)
+            self._launch(kout.learn_samples, (C, NSEG, along * 3),
+                         [self.quads1, self.quad_y1, self.quad_z1, self.image, self.sil, self.cam_valid,
+                          self.best_ok, along, self.sample_count, self.samples])
+            rate = float(a.appearance_update)
+            self._launch(kout.learn_models, NSEG, [self.sample_count, self.samples, int(a.appearance_min_samples),
+                                                   float(1.0 - rate), rate, self.models, self.model_samples])
+        wp.copy(self.h_joints, self.joints1, stream=self.stream)
+        wp.copy(self.h_valid_out, self.cam_valid, stream=self.stream)
+
+    def _frame_sequence(self, maps=None):
+        """Everything one frame does, in order; recorded once into the graph (``maps``: the device
+        path's slot the observations come from, else the host staging buffers)."""
         a, s = self.config.advanced, self.stream
-        self._upload_observations()
+        if maps is None:
+            self._upload_observations()
+        else:
+            self._copy_maps(maps)
         self._launch(kswarm.rediversify, self.P, [self.center_prev, self.center_prev2, self.motion, self.sigma,
                                                   self.sigma_v, self.lo, self.hi, int(a.wide_every),
                                                   float(a.wide_scale), float(a.trunk_coupling),
@@ -299,6 +363,8 @@ class SwarmEngine:
             self._launch(kswarm.adapt_spread, NDOF, [self.center_prev, self.center_prev2, self.sigma0, self.sigma_v0,
                                                      self.vmax0, float(a.adaptive_spread), float(a.adaptive_max),
                                                      self.sigma, self.sigma_v, self.vmax])
+        if maps is not None:
+            self._frame_tail()
         wp.copy(self.h_out, self.out, stream=s)
         wp.copy(self.h_history, self.history, stream=s)
 
@@ -314,16 +380,53 @@ class SwarmEngine:
                                                          float(a.forearm_margin), self.sigma_v, self.lo, self.hi,
                                                          self.rng, self.x, self.v, self.handicap])
 
-    def _capture(self) -> None:
+    def _capture(self, maps=None):
+        """The frame's graph (``maps``: the one that takes that device slot); None where the CPU
+        device cannot capture."""
         try:
             with wp.ScopedCapture(device=self.device, stream=self.stream) as cap:
-                self._frame_sequence()
-            self.graph = cap.graph
+                self._frame_sequence(maps)
+            graph = cap.graph
         except Exception as e:  # CPU graphs are experimental in Warp: fall back to direct launches
             if self.is_cuda:
                 raise DeviceError(f"CUDA graph capture failed on {self.device}: {e}") from e
             log.info("graph capture unavailable on %s (%s); launching kernels directly", self.device, e)
-            self.graph = None
+            graph = None
+        if maps is None:
+            self.graph = graph
+        return graph
+
+    # ------------------------------------------------------------ device maps
+    def attach_maps(self, slots) -> None:
+        """Take observations from these device slots (trackerd.imaging.device.DeviceMaps, on this
+        engine's device) without a host round trip: one captured graph per slot. Call at start-up,
+        in the thread that built the engine, before worker threads run."""
+        for m in slots:
+            self._check_maps(m)
+        self._maps_slots = list(slots)
+        self._maps_graphs = [self._capture(m) if self.use_graph else None for m in self._maps_slots]
+
+    def _check_maps(self, maps) -> None:
+        if str(maps.device) != str(self.device):
+            raise DeviceError(f"device maps on {maps.device} for a swarm on {self.device}")
+        want = (self.C, self.height, self.width)
+        if tuple(maps.silhouette.shape) != want or tuple(maps.distance.shape) != want:
+            raise ValueError(f"device maps {tuple(maps.silhouette.shape)} != cameras x tracking size {want}")
+
+    def accepts(self, maps) -> bool:
+        """Whether :meth:`set_device_observations` can take ``maps`` (same device, same sizes)."""
+        if maps is None or str(maps.device) != str(self.device):
+            return False
+        return tuple(maps.silhouette.shape) == (self.C, self.height, self.width)
+
+    def set_device_observations(self, maps) -> None:
+        """The next :meth:`run_frame` takes its observations from ``maps`` (a DeviceMaps already on
+        this device): this stream waits for the processing's ``ready`` event, the graph copies the
+        maps device-to-device, and the frame's tail (kernels/output.py) runs on the device."""
+        self._check_maps(maps)
+        if maps.ready is not None:
+            self.stream.wait_event(maps.ready)
+        self._maps = maps
 
     # -------------------------------------------------------------------- inputs
     def set_observations(self, silhouettes, distances, valid=None, images=None) -> None:
@@ -351,13 +454,15 @@ class SwarmEngine:
         self._write(self.center_prev, state)
         self._write(self.center_prev2, state if previous is None else previous)
 
-    def set_appearance(self, models, enabled) -> None:
-        """The cones' colour models (11, 3) (chromaticity b, g, r; trackerd.track.appearance) and which
-        cones have one (11,) bool."""
+    def set_appearance(self, models, enabled, samples=None) -> None:
+        """The cones' colour models (11, 3) (chromaticity b, g, r; trackerd.track.appearance), which
+        cones have one (11,) bool and (for the device path's following) their sample counts (11,)."""
         m = np.zeros((NSEG, 4), np.float32)
         m[:, :3] = np.asarray(models, np.float32).reshape(NSEG, 3)
         m[:, 3] = np.asarray(enabled, bool).reshape(NSEG)
         wp.copy(self.models, wp.array(m, dtype=wp.vec4, device="cpu"), stream=self.stream)
+        n = np.zeros(NSEG, np.int32) if samples is None else np.asarray(samples, np.int32).reshape(NSEG)
+        wp.copy(self.model_samples, wp.array(n, dtype=wp.int32, device="cpu"), stream=self.stream)
 
     def set_body(self, body: BodyDims) -> None:
         """Every particle's body dimensions."""
@@ -378,18 +483,35 @@ class SwarmEngine:
 
     # --------------------------------------------------------------------- frame
     def run_frame(self) -> FrameResult:
-        if self.graph is not None:
-            wp.capture_launch(self.graph, stream=self.stream)
+        maps, self._maps = self._maps, None
+        if maps is None:
+            graph = self.graph
         else:
-            self._frame_sequence()
+            graph = next((g for m, g in zip(self._maps_slots, self._maps_graphs) if m is maps), None)
+        if graph is not None:
+            wp.capture_launch(graph, stream=self.stream)
+        else:
+            self._frame_sequence(maps)
         if self.stream is not None:
             wp.synchronize_stream(self.stream)
         out = self.h_out.numpy().astype(np.float64)
         C = self.C
-        return FrameResult(state=out[:NDOF].copy(), fitness=float(out[NDOF]),
-                           camera_fitness=out[NDOF + 1:NDOF + 1 + C].copy(),
-                           camera_iou=out[NDOF + 1 + C:NDOF + 1 + 2 * C].copy(),
-                           history=self.h_history.numpy().astype(np.float64).copy())
+        res = FrameResult(state=out[:NDOF].copy(), fitness=float(out[NDOF]),
+                          camera_fitness=out[NDOF + 1:NDOF + 1 + C].copy(),
+                          camera_iou=out[NDOF + 1 + C:NDOF + 1 + 2 * C].copy(),
+                          history=self.h_history.numpy().astype(np.float64).copy())
+        if maps is not None:
+            res.joints = self.h_joints.numpy().reshape(16, 3).astype(np.float64)
+            res.valid = self.h_valid_out.numpy().astype(np.int32)
+        return res
+
+    def appearance_model(self):
+        """The cones' colour model as the device holds it ((11, 3) colours, (11,) enabled, (11,)
+        samples; a synchronising read: after the device path followed the colours)."""
+        if self.stream is not None:
+            wp.synchronize_stream(self.stream)
+        m = self.models.numpy()
+        return m[:, :3].astype(np.float32).copy(), m[:, 3] > 0, self.model_samples.numpy().astype(np.int64)
 
     def swarm_positions(self) -> np.ndarray:
         """The particles' current positions (P, 26) (a synchronising read: viewer only, not per frame)."""

@@ -51,7 +51,8 @@ class Tracker:
         self.initialized = False
         self.lost_count = 0
         self.last_state: np.ndarray | None = None
-        self.appearance: AppearanceModel | None = None   # the cones' colours of the current track
+        self._appearance: AppearanceModel | None = None   # the cones' colours of the current track
+        self._appearance_on_device = False   # the device path followed them since (engine.models)
         self.fits_done = 0
         self._window: list[FitFrame] = []
         self._tracked = 0               # tracked frames since the start (the window's spacing)
@@ -146,13 +147,24 @@ class Tracker:
         self._start = None
         self.adopt(state)
 
+    @property
+    def appearance(self) -> AppearanceModel | None:
+        """The cones' colours of the current track (None: none learnt); after device-path frames
+        the model the device followed (a synchronising read)."""
+        if self._appearance_on_device and self._appearance is not None:
+            colours, enabled, samples = self.engine.appearance_model()
+            self._appearance = AppearanceModel(colours=colours, enabled=enabled, samples=samples)
+            self._appearance_on_device = False
+        return self._appearance
+
     def _set_appearance(self, model: AppearanceModel | None) -> None:
-        self.appearance = model
+        self._appearance = model
+        self._appearance_on_device = False
         if self.config.advanced.appearance > 0:
             if model is None:
                 self.engine.set_appearance(np.zeros((NSEG, 3)), np.zeros(NSEG, bool))
             else:
-                self.engine.set_appearance(model.colours, model.enabled)
+                self.engine.set_appearance(model.colours, model.enabled, model.samples)
 
     def learn_appearance(self, state, observations: list[Observation]) -> AppearanceModel | None:
         """With the appearance term on: the cones' colours seen with ``state`` in ``observations``,
@@ -178,8 +190,16 @@ class Tracker:
         return bool(np.all(np.isfinite(state)) and np.all(state[:3] >= lo) and np.all(state[:3] <= hi))
 
     # --------------------------------------------------------------------- step
-    def step(self, observations: list[Observation], frame: int = 0) -> PoseEstimate:
+    def step(self, observations: list[Observation], frame: int = 0, maps=None) -> PoseEstimate:
+        """Estimate the pose of one frame set. ``maps``: the same frame set's maps on the device
+        (trackerd.imaging.device.DeviceMaps): while tracking, the engine takes them without a host
+        round trip (``observations`` is then never read; it may be a LazyObservations that copies
+        the maps to the host on first access, which the automatic start does)."""
         t0 = time.perf_counter()
+        if maps is not None and self.initialized and self.engine.accepts(maps):
+            if len(observations) != len(self.cameras):
+                raise ValueError(f"{len(observations)} observations for {len(self.cameras)} cameras")
+            return self._step_device(maps, observations, frame, t0)
         sils, dists, valid, images = self._obs_arrays(observations)
         ncam = len(self.cameras)
         if not self.initialized:
@@ -225,17 +245,20 @@ class Tracker:
             self.last_state = state
             if self.config.advanced.appearance_update > 0:
                 self.learn_appearance(state, observations)
-            self._collect_for_fit(frame, state, sils, dists, valid, images)
+            self._collect_for_fit(frame, state, lambda: (sils, dists, valid, images))
         return self._masked(frame, res, valid, status, t0)
 
-    def _collect_for_fit(self, frame, state, sils, dists, valid, images) -> None:
-        """Put every ``body_fit_spacing``-th tracked frame into the window; a full window is fitted."""
+    def _collect_for_fit(self, frame, state, maps) -> None:
+        """Put every ``body_fit_spacing``-th tracked frame into the window; a full window is fitted.
+        ``maps()`` gives the frame's (silhouettes, distances, valid, images), asked for only when the
+        frame goes into the window (the device path copies its maps to the host then only)."""
         a = self.config.advanced
         if self.body_mode == "fixed" or self.fits_done >= a.body_fit_rounds:
             return
         self._tracked += 1
         if self._tracked % a.body_fit_spacing:
             return
+        sils, dists, valid, images = maps()
         self._window.append(FitFrame(np.array(state, np.float64), [np.array(m) for m in sils],
                                      [np.array(m) for m in dists], np.array(valid),
                                      [None if m is None else np.array(m) for m in images]))
@@ -263,15 +286,48 @@ class Tracker:
         if self.fits_done >= a.body_fit_rounds:
             self.body_mode = "fixed"          # a later start (a lost track) keeps the subject's body
 
-    def _masked(self, frame, res, valid, status, t0, body=None):
+    def _step_device(self, maps, observations, frame: int, t0: float) -> PoseEstimate:
+        """A tracking frame on the device path: the graph wraps the heading, computes the output
+        joints and follows the colours (kernels/output.py); the host only judges the track (and
+        copies the maps of the frames the body fit's window takes)."""
+        self.engine.set_device_observations(maps)
+        res = self.engine.run_frame()
+        valid = res.valid
+        state = res.state
+        a = self.config.advanced
+        if a.appearance > 0 and a.appearance_update > 0 and self._appearance is not None:
+            self._appearance_on_device = True
+        status = "tracking"
+        bad = (not np.isfinite(res.fitness)) or not self._inside_volume(state)
+        self.lost_count = self.lost_count + 1 if res.fitness > a.lost_fitness else 0
+        joints = res.joints
+        if bad or self.lost_count >= a.lost_frames:
+            status = "lost"
+            log.warning("frame %d: track lost (fitness %.3f, pose %s); re-initialising", frame, res.fitness,
+                        "invalid" if bad else "valid")
+            held = self.last_state
+            self.reset()
+            if bad:
+                res.state = np.nan_to_num(held if held is not None else state)
+                joints = None           # not the graph's pose: the host's forward kinematics
+        else:
+            self.last_state = state
+            self._collect_for_fit(frame, state, lambda: self._obs_arrays(observations))
+            if self._new_body:
+                joints = None           # the fit changed the body: the joints of the new one, as on the host
+        return self._masked(frame, res, valid, status, t0, joints=joints)
+
+    def _masked(self, frame, res, valid, status, t0, body=None, joints=None):
         cf = np.where(valid > 0, res.camera_fitness, np.nan)
         ci = np.where(valid > 0, res.camera_iou, np.nan)
-        return self._estimate(frame, res.state, res.fitness, cf, ci, status, list(res.history), t0, body)
+        return self._estimate(frame, res.state, res.fitness, cf, ci, status, list(res.history), t0, body, joints)
 
-    def _estimate(self, frame, state, fit, cam_fit, cam_iou, status, history, t0, body=None) -> PoseEstimate:
+    def _estimate(self, frame, state, fit, cam_fit, cam_iou, status, history, t0, body=None,
+                  joints=None) -> PoseEstimate:
         state = np.asarray(state, dtype=np.float64)
         body = body or self.body
-        joints = forward_kinematics(state, body).joints
+        if joints is None:
+            joints = forward_kinematics(state, body).joints
         dims = None
         if self._new_body and self.initialized:
             dims = {k: v for k, v in body.to_dict().items() if k != "name"}
