@@ -109,3 +109,75 @@ def test_maps_for_another_shape_are_refused(rec):
     assert not dev.engine.accepts(od.maps)
     with pytest.raises(ValueError, match="tracking size"):
         dev.engine.set_device_observations(od.maps)
+
+
+# ------------------------------------------------------------------------------------- the daemon
+@pytest.fixture(scope="module")
+def tiny_rec(tmp_path_factory):
+    from tiny import tiny_recording
+
+    return tiny_recording(tmp_path_factory.mktemp("tinyrec") / "tiny", 8)
+
+
+def _doc(tiny_rec, tmp, **over):
+    from tiny import pipeline_doc
+
+    return pipeline_doc(tiny_rec, tmp, tiny_tracker(3), (120, 68), **over)
+
+
+@pytest.mark.timeout(180)
+@pytest.mark.parametrize("live", [False, True])
+def test_daemon_on_the_device_path(tiny_rec, tmp_path, caplog, live):
+    """processing.device: cpu runs the device path on the CPU device: every frame set is estimated
+    (lossless) or estimated or dropped (live, with a slow consumer), and every slot comes back."""
+    import logging
+    import time
+
+    from tiny import read_jsonl
+    from trackerd.config import config_from_dict
+    from trackerd.daemon.pipeline import Pipeline
+    from trackerd.imaging.device import DeviceProcessor
+
+    over = {"processing": {"tracking_size": [120, 68], "device": "cpu"}}
+    if live:
+        over.update(sources={"pacing": "realtime", "speed": 1.0}, ring_buffer={"policy": "live", "capacity": 2})
+    cfg = config_from_dict(_doc(tiny_rec, tmp_path, **over), source="<test>")
+    slow = (lambda est, fs: time.sleep(0.1)) if live else None
+    with caplog.at_level(logging.INFO, logger="trackerd"):
+        pipe = Pipeline(cfg, on_estimate=slow).start()
+        try:
+            assert pipe.run_until(__import__("threading").Event()) == "eos"
+        finally:
+            st = pipe.stop()
+    assert isinstance(pipe.pool, DeviceProcessor)
+    assert any("device path" in r.getMessage() for r in caplog.records)
+    assert st.tracked + st.drops_total == st.produced == 8
+    if live:
+        assert st.drops["evaluation_queue"] > 0      # dropped sets gave their slots back (below)
+    else:
+        assert st.tracked == 8
+    poses = read_jsonl(tmp_path / "poses.jsonl")
+    assert len(poses) == st.tracked and poses[-1]["tracking_state"] == "tracking"
+    assert pipe.pool.free_slots == len(pipe.pool.slots)
+
+
+def test_processing_device_choice(tiny_rec, tmp_path):
+    from trackerd.config import config_from_dict
+    from trackerd.daemon.pipeline import processing_device
+    from trackerd.errors import ConfigError
+
+    pcfg = ProcessingConfig()
+    assert processing_device("auto", ["cpu"], pcfg) == (None, "the tracker runs on cpu")
+    assert processing_device("auto", ["cuda:0"], pcfg)[0] == "cuda:0"
+    assert processing_device("auto", ["cuda:0", "cuda:1"], pcfg)[0] is None
+    assert processing_device("auto", ["cuda:0"], ProcessingConfig(background="mog2"))[0] is None
+    assert processing_device("host", ["cuda:0"], pcfg)[0] is None
+    assert processing_device("cpu", ["cpu"], pcfg)[0] == "cpu"
+    with pytest.raises(ConfigError, match="processing.device"):
+        processing_device("cuda:0", ["cpu"], pcfg, "t.yaml")
+    with pytest.raises(ConfigError, match="processing.device.*no device implementation"):
+        processing_device("cpu", ["cpu"], ProcessingConfig(background="knn"))
+    with pytest.raises(ConfigError, match="processing.device: expected host, auto, cpu, cuda or cuda:N"):
+        config_from_dict(_doc(tiny_rec, tmp_path, processing={"device": "gpu"}), source="<test>")
+    cfg = config_from_dict(_doc(tiny_rec, tmp_path, processing={"device": "cuda"}), source="<test>")
+    assert cfg.processing.device == "cuda:0" and "device" not in cfg.processing.options

@@ -103,6 +103,8 @@ class ProcessingSection:
     workers: int | None = None              # threads of the ProcessingPool (cv2 releases the GIL);
                                             # None ("auto"): one per camera, at most the CPU count
     plates: Path | None = None              # folder of <camera name>.png background plates (trackerd plate)
+    device: str = "auto"                    # where the stage runs: "host" (OpenCV threads), a Warp device
+                                            # ("cuda:0", "cpu"), or "auto": the evaluation device when it is CUDA
 
 
 @dataclass
@@ -494,8 +496,13 @@ def _processing(v: _Validator, value) -> ProcessingSection:
     if d.get("workers", "auto") != "auto":
         sec.workers = v.integer(d, "workers", "processing", sec.workers, lo=1, hi=256)
     sec.plates = v.path(d, "plates", "processing")
+    dev = d.get("device", sec.device)
+    if not isinstance(dev, str) or not (dev in ("host", "auto") or _DEVICE_RE.match(dev)):
+        raise v.err("processing.device", "host, auto, cpu, cuda or cuda:N", dev)
+    sec.device = "cuda:0" if dev == "cuda" else dev
     d.pop("workers", None)
     d.pop("plates", None)
+    d.pop("device", None)
     ProcessingConfig.from_dict(d, source=v.source, prefix="processing")
     sec.options = d
     return sec

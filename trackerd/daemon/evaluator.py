@@ -57,7 +57,7 @@ class _DeviceWorker:
                 with self.lock:
                     if adopt is not None:
                         adopt_state(self.tracker, *adopt)
-                    res = self.tracker.step(obs.observations, frame=obs.index)
+                    res = self.tracker.step(obs.observations, frame=obs.index, maps=obs.maps)
             except Exception as e:  # noqa: BLE001 - reported by the coordinator
                 log.error("estimation on %s failed for frame %d", self.device, obs.index, exc_info=True)
                 res = e
@@ -74,8 +74,12 @@ class Evaluator:
         self.trackers = trackers
         self.devices = devices
         # Trackers on the same device take turns: Warp's CPU tile kernels (and CPU graph replays)
-        # crash when two threads launch them at once; different GPUs run concurrently.
-        locks = {d: threading.Lock() for d in devices}
+        # crash when two threads launch them at once; different GPUs run concurrently. The CPU lock is
+        # the process's (trackerd.track.engine.device_lock): a CPU DeviceProcessor takes it too.
+        from trackerd.track.engine import device_lock
+
+        locks = {d: device_lock(d) if d == "cpu" else threading.Lock() for d in devices}
+        self._lock = locks[devices[0]] if devices and devices[0] == "cpu" else None
         self.workers = [_DeviceWorker(t, d, i, locks[d]) for i, (t, d) in enumerate(zip(trackers, devices))] \
             if len(trackers) > 1 else []
         self._consensus: tuple[np.ndarray, np.ndarray | None] | None = None
@@ -87,7 +91,10 @@ class Evaluator:
 
     def step(self, obs: ObservationSet, stop: threading.Event) -> PoseEstimate:
         if not self.workers:
-            return self.trackers[0].step(obs.observations, frame=obs.index)
+            if self._lock is None:
+                return self.trackers[0].step(obs.observations, frame=obs.index, maps=obs.maps)
+            with self._lock:
+                return self.trackers[0].step(obs.observations, frame=obs.index, maps=obs.maps)
         adopt = self._consensus
         for w in self.workers:
             w.inbox.put((obs, adopt))

@@ -26,10 +26,12 @@ class Mailbox:
 
     live: a full mailbox drops its oldest item for the new one (newest wins, counted in ``drops``).
     lossless: ``put`` waits for space (checking ``stop`` every slice). ``close`` lets the consumer drain
-    what is left and then see :data:`CLOSED`.
+    what is left and then see :data:`CLOSED`. ``on_drop`` is called with every item that is dropped
+    or discarded (the device path frees the item's output slot).
     """
 
-    def __init__(self, capacity: int, lossless: bool):
+    def __init__(self, capacity: int, lossless: bool, on_drop: Callable[[object], None] | None = None):
+        self.on_drop = on_drop
         self.capacity = max(1, capacity)
         self.lossless = lossless
         self._q: collections.deque = collections.deque()
@@ -39,6 +41,7 @@ class Mailbox:
         self.puts = 0
 
     def put(self, item, stop: threading.Event) -> bool:
+        dropped = None
         with self._cond:
             while self.lossless and len(self._q) >= self.capacity:
                 if stop.is_set() or self._closed:
@@ -47,12 +50,14 @@ class Mailbox:
             if self._closed:
                 return False
             if len(self._q) >= self.capacity:
-                self._q.popleft()
+                dropped = self._q.popleft()
                 self.drops += 1
             self._q.append(item)
             self.puts += 1
             self._cond.notify_all()
-            return True
+        if dropped is not None and self.on_drop is not None:
+            self.on_drop(dropped)
+        return True
 
     def get(self, timeout: float):
         with self._cond:
@@ -77,10 +82,13 @@ class Mailbox:
 
     def discard(self) -> int:
         with self._cond:
-            n = len(self._q)
+            items = list(self._q)
             self._q.clear()
             self._cond.notify_all()
-            return n
+        if self.on_drop is not None:
+            for it in items:
+                self.on_drop(it)
+        return len(items)
 
     def __len__(self) -> int:
         with self._cond:

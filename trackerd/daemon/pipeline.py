@@ -7,7 +7,9 @@ Data flows one way through bounded hand-overs (docs/architecture.md has the diag
     acquisition      AcquisitionManager: frames -> synchronised FrameSets (by index or timestamp)
         |  RingBuffer (live: latest frame set wins, overwritten sets counted; lossless: producer waits)
         |  (tee -> recorder thread, when record_input is configured)
-    processing       ProcessingPool: FrameSet -> ObservationSet (silhouettes, edges, distance maps)
+    processing       ProcessingPool: FrameSet -> ObservationSet (silhouettes, edges, distance maps);
+        |            or DeviceProcessor on the evaluation device (processing.device): the maps stay
+        |            there, in output slots the evaluation stage releases (trackerd.imaging.device)
         |  _Mailbox (live: 1 slot, newest wins; lossless: 2 slots, producer waits)
     evaluation       the Tracker (PSO in Warp kernels) on its device; with several devices one
         |            worker thread per device, in lock step, best fitness wins (see _Evaluator)
@@ -67,6 +69,32 @@ def _freeze_heap() -> None:
     are still collected as usual."""
     gc.collect()
     gc.freeze()
+
+
+def processing_device(setting: str, devices: list[str], pcfg, source=None) -> tuple[str | None, str]:
+    """Where the processing stage runs: (a Warp device for trackerd.imaging.device, or None for the
+    host path, and the reason). ``setting`` is ``processing.device``: "host"; "auto" (the evaluation
+    device when there is one and it is CUDA, and the options have a device implementation); or a
+    device name, which must then be the only evaluation device (ConfigError otherwise)."""
+    from trackerd.imaging.device import device_supported
+
+    unsupported = device_supported(pcfg)
+    if setting == "host":
+        return None, "processing.device: host"
+    if setting == "auto":
+        if len(devices) != 1:
+            return None, f"{len(devices)} evaluation devices (the device path needs one)"
+        if not devices[0].startswith("cuda"):
+            return None, f"the tracker runs on {devices[0]}"
+        if unsupported:
+            return None, unsupported
+        return devices[0], f"processing.device: auto, the tracker runs on {devices[0]}"
+    if devices != [setting]:
+        raise ConfigError(source, "processing.device", f"host, auto, or the one evaluation device "
+                          f"(devices.use: {devices})", setting)
+    if unsupported:
+        raise ConfigError(source, "processing.device", "host or auto for these options", f"{setting}: {unsupported}")
+    return setting, f"processing.device: {setting}"
 
 
 # ================================================================================ the pipeline
@@ -262,12 +290,26 @@ class Pipeline:
                                           body=rig.recording.body() if rig.recording is not None else None)
 
         # the hand-overs and the stages
-        workers = cfg.processing.workers or processing_workers(len(rig.cameras))
-        self.pool = ProcessingPool(len(rig.cameras), pcfg, workers=workers, plates=rig.plates)
+        box_size = 2 if lossless else 1
+        proc_dev, why = processing_device(cfg.processing.device, self.devices, pcfg, cfg.source)
+        if proc_dev is not None:
+            from trackerd.imaging.device import DeviceProcessor
+
+            t1 = time.monotonic()
+            # slots: one being processed, the mailbox's, one being estimated
+            self.pool = DeviceProcessor(len(rig.cameras), pcfg, proc_dev, plates=rig.plates,
+                                        input_sizes=[(c.width, c.height) for c in rig.cameras], slots=box_size + 2)
+            self.trackers[0].engine.attach_maps(self.pool.slots)
+            log.info("processing on %s (device path; %s): maps handed to the tracker on the device, ready in "
+                     "%.2f s", proc_dev, why, time.monotonic() - t1)
+        else:
+            workers = cfg.processing.workers or processing_workers(len(rig.cameras))
+            self.pool = ProcessingPool(len(rig.cameras), pcfg, workers=workers, plates=rig.plates)
+            log.info("processing on the host (%d OpenCV threads; %s)", workers, why)
         self.ring = TeeRing(cfg.ring_buffer.capacity, cfg.ring_buffer.policy,
                              tee=self.recorder.submit if self.recorder is not None else None,
                              max_sets=cfg.sources.max_frames)
-        self.mailbox = Mailbox(2 if lossless else 1, lossless)
+        self.mailbox = Mailbox(box_size, lossless, on_drop=self._release_maps)
         timeout_ms = cfg.sources.timeout_ms or (10_000.0 if lossless and rig.kind == "replay" else 200.0)
         tol = cfg.sources.tolerance_ms
         if tol is None:
@@ -321,20 +363,36 @@ class Pipeline:
                     if self._failed is not None:
                         break
                 try:
-                    obs = pool.process(fs)
+                    obs = pool.process(fs) if self._device_maps is None else pool.process(fs, stop=self._abort)
                 except Exception:
                     self._count_error("processing")
                     log.error("processing frame set %d failed", fs.seq, exc_info=True)
                     self._credit()
                     continue
+                if obs is None:             # stopped while waiting for a free device slot
+                    break
                 fs.timings["_t_proc1"] = time.monotonic()
                 with self._lock:
                     self._processed += 1
-                box.put(obs, self._abort)
+                if not box.put(obs, self._abort):
+                    self._release_maps(obs)
         except Exception:
             self._fail("processing thread crashed", exc_info=True)
         finally:
             box.close()
+
+    @property
+    def _device_maps(self):
+        """The DeviceProcessor when the processing stage runs on the device, else None."""
+        from trackerd.imaging.device import DeviceProcessor
+
+        return self.pool if isinstance(self.pool, DeviceProcessor) else None
+
+    def _release_maps(self, obs) -> None:
+        """A frame set's device slot is free again (estimated, dropped or discarded)."""
+        maps = getattr(obs, "maps", None)
+        if maps is not None and self._device_maps is not None:
+            self._device_maps.release(maps)
 
     def _credit(self) -> None:
         """A frame set left the reading-to-estimation stretch: every camera may read one more."""
@@ -373,22 +431,25 @@ class Pipeline:
                 self._credit()
                 t0 = time.monotonic()
                 try:
-                    est = ev.step(obs, self._abort)
-                except Exception as e:
-                    self._count_error("estimation")
-                    log.error("estimation of frame %d failed", obs.index, exc_info=True)
+                    try:
+                        est = ev.step(obs, self._abort)
+                    except Exception as e:
+                        self._count_error("estimation")
+                        log.error("estimation of frame %d failed", obs.index, exc_info=True)
+                        with self._lock:
+                            self._consecutive_errors += 1
+                            n_failed = self._consecutive_errors
+                        if n_failed >= _MAX_CONSECUTIVE_ERRORS:   # _fail takes self._lock: call it outside
+                            self._fail(f"{n_failed} estimations in a row failed (last: {type(e).__name__}: {e})")
+                            break
+                        continue
+                    t1 = time.monotonic()
                     with self._lock:
-                        self._consecutive_errors += 1
-                        n_failed = self._consecutive_errors
-                    if n_failed >= _MAX_CONSECUTIVE_ERRORS:   # _fail takes self._lock: call it outside
-                        self._fail(f"{n_failed} estimations in a row failed (last: {type(e).__name__}: {e})")
-                        break
-                    continue
-                t1 = time.monotonic()
-                with self._lock:
-                    self._consecutive_errors = 0
-                    self._tracked += 1
-                self._hand_over(est, fs, obs, t0, t1)
+                        self._consecutive_errors = 0
+                        self._tracked += 1
+                    self._hand_over(est, fs, obs, t0, t1)
+                finally:
+                    self._release_maps(obs)     # after the viewer took its copies
         except Exception:
             self._fail("evaluation thread crashed", exc_info=True)
         finally:

@@ -166,7 +166,9 @@ class DeviceProcessor:
                  plates: list[np.ndarray | None] | None = None,
                  backgrounds: list[BackgroundModel] | None = None,
                  input_sizes: list[tuple[int, int]] | None = None, slots: int = 3, use_graph: bool = True):
-        from trackerd.track.engine import resolve_device
+        from contextlib import nullcontext
+
+        from trackerd.track.engine import device_lock, resolve_device
 
         self.config = cfg = config if config is not None else ProcessingConfig()
         why = device_supported(cfg)
@@ -202,6 +204,8 @@ class DeviceProcessor:
         self.device = resolve_device(device)
         self.is_cuda = self.device.is_cuda
         self.stream = wp.Stream(self.device) if self.is_cuda else None
+        # the CPU device's launches take turns with the tracker's (trackerd.track.engine.device_lock)
+        self._cpu_lock = nullcontext() if self.is_cuda else device_lock(str(self.device))
         self._dl_stream = wp.Stream(self.device) if self.is_cuda else None
         load_kernels(self.device)
         self.reach = int(np.ceil(cfg.distance_max))
@@ -425,19 +429,8 @@ class DeviceProcessor:
                     log.error("processing camera %d of frame set %d failed", c, frameset.seq, exc_info=True)
             self.h_present.numpy()[:] = present
             t1 = time.perf_counter()
-            s = self.stream
-            wp.copy(self.frames, self.h_frames, stream=s)
-            wp.copy(self.in_size, self.h_in_size, stream=s)
-            wp.copy(self.present, self.h_present, stream=s)
-            if s is not None:
-                s.record_event(self._uploaded)
-                self._upload_pending = True
-            if self.graphs is not None:
-                wp.capture_launch(self.graphs[slot.slot], stream=s)
-            else:
-                self._sequence(slot)
-            if s is not None:
-                s.record_event(slot.ready)
+            with self._cpu_lock:
+                self._submit(slot)
         except BaseException:
             self.release(slot)
             raise
@@ -448,6 +441,21 @@ class DeviceProcessor:
         frameset.timings["processing.stage"] = (t1 - t0) * 1e3
         frameset.timings["processing"] = (time.perf_counter() - t0) * 1e3
         return obs
+
+    def _submit(self, slot: DeviceMaps) -> None:
+        s = self.stream
+        wp.copy(self.frames, self.h_frames, stream=s)
+        wp.copy(self.in_size, self.h_in_size, stream=s)
+        wp.copy(self.present, self.h_present, stream=s)
+        if s is not None:
+            s.record_event(self._uploaded)
+            self._upload_pending = True
+        if self.graphs is not None:
+            wp.capture_launch(self.graphs[slot.slot], stream=s)
+        else:
+            self._sequence(slot)
+        if s is not None:
+            s.record_event(slot.ready)
 
     def wait(self, maps: DeviceMaps) -> None:
         """Block until ``maps`` are written (benchmarks; the engine waits on the device instead)."""

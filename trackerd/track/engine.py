@@ -44,6 +44,17 @@ def resolve_device(name: str):
     return dev
 
 
+_DEVICE_LOCKS: dict[str, threading.Lock] = {}
+
+
+def device_lock(name: str) -> threading.Lock:
+    """The lock that threads launching Warp kernels on the CPU device ``name`` take turns with (the
+    CPU device's tile kernels and graph replays crash when two threads launch at once; CUDA devices
+    need none: their streams order the work). One lock per device name, for the whole process."""
+    with _LOAD_LOCK:
+        return _DEVICE_LOCKS.setdefault(str(name), threading.Lock())
+
+
 def load_kernels(device) -> None:
     """Compile/load every kernel module for ``device`` (before any capture, before worker threads)."""
     key = str(device)
