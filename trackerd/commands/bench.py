@@ -1,5 +1,6 @@
 """``trackerd bench``: the paper's Table I grid on CPU and GPU, particle/resolution sweeps, and the shipped
-defaults beside them (``--defaults``); ``trackerd bench accuracy``: the accuracy suite
+defaults beside them (``--defaults``); ``--pipeline``: the whole daemon path on a synthetic recording
+(trackerd/bench/pipeline.py); ``trackerd bench accuracy``: the accuracy suite
 (trackerd/bench/accuracy.py, docs/accuracy.md)."""
 from __future__ import annotations
 
@@ -17,14 +18,32 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=100, help="timed frames per GPU configuration (default 100)")
     p.add_argument("--cpu-frames", type=int, default=100, help="timed frames per CPU configuration (default 100)")
     p.add_argument("--iterations", type=int, default=10)
-    p.add_argument("--cameras", default="1,2,4")
-    p.add_argument("--particles", default="100,300,1000")
+    p.add_argument("--cameras", default=None, help="camera counts of the grid (default 1,2,4); --pipeline: "
+                   "one count (default 4)")
+    p.add_argument("--particles", default=None, help="particle counts of the grid (default 100,300,1000); "
+                   "--pipeline: one count (default: the tracker's)")
     p.add_argument("--sweep-particles", default="100,300,1000,2000,5000,10000",
                    help="GPU particle sweep at 4 cameras 480x270 ('' for none)")
     p.add_argument("--sweep-sizes", default="480x270,960x540,1920x1080", help="GPU resolution sweep ('' for none)")
     p.add_argument("--defaults", action="store_true",
                    help="also time the shipped tracker (every default term) at 4 cameras beside the paper's swarm")
-    p.add_argument("--json", default="bench.json", help="write all results here (default bench.json)")
+    p.add_argument("--json", default=None, help="write all results here (default bench.json; --pipeline: "
+                   "bench_pipeline.json)")
+    g = p.add_argument_group("--pipeline")
+    g.add_argument("--pipeline", action="store_true",
+                   help="time the daemon path (decode -> processing -> PSO -> publish) on a synthetic recording: "
+                        "each stage alone, then the daemon replaying at max speed, lossless, with host and "
+                        "device processing")
+    g.add_argument("--device", default=None, help="the evaluation device (default cuda:0 where there is one, else cpu)")
+    g.add_argument("--recording", default=None, help="a recording with ground truth instead of a rendered one")
+    g.add_argument("--input-size", type=_size, default=(480, 270), help="rendered frames WxH (default 480x270)")
+    g.add_argument("--tracking-size", type=_size, default=(480, 270), help="processing.tracking_size (default 480x270)")
+    g.add_argument("--pipeline-frames", type=int, default=240, help="frames rendered (default 240)")
+    g.add_argument("--stage-sets", type=int, default=60, help="frame sets each stage is timed alone on (default 60)")
+    g.add_argument("--warmup", type=int, default=25, help="frame sets left out of the statistics (default 25)")
+    g.add_argument("--processing", default="host,device", help="processing paths of the daemon runs (default host,device)")
+    g.add_argument("--tracker-config", default=None, help="a YAML file whose tracker section (or whole document) is "
+                   "the tracker's configuration (default: the shipped defaults)")
     sub = p.add_subparsers(dest="suite", metavar="SUITE", help="accuracy: the accuracy suite (without: the PSO grid)")
     add_accuracy_arguments(sub.add_parser(
         "accuracy", prog="trackerd bench accuracy",
@@ -70,9 +89,54 @@ def add_accuracy_arguments(p: argparse.ArgumentParser) -> None:
 
 
 
+def _pipeline(args) -> int:
+    import json
+
+    import warp as wp
+    import yaml
+
+    from trackerd.bench.pipeline import PATHS, pipeline_bench
+    from trackerd.errors import ConfigError
+    from trackerd.warp_setup import init_warp
+
+    init_warp()
+    device = args.device or ("cuda:0" if wp.is_cuda_available() else "cpu")
+    tracker: dict = {}
+    if args.tracker_config:
+        doc = yaml.safe_load(open(args.tracker_config, encoding="utf-8")) or {}
+        if not isinstance(doc, dict):
+            raise ConfigError(args.tracker_config, "tracker", "a mapping", type(doc).__name__)
+        tracker = dict(doc.get("tracker", doc))
+    for key, value in (("--particles", args.particles), ("--cameras", args.cameras)):
+        if value is not None and not str(value).strip().isdigit():
+            raise ConfigError(None, key, "one count with --pipeline", value)
+    if args.particles:
+        tracker["particles"] = int(args.particles)
+    if "iterations" not in tracker or args.iterations != 10:
+        tracker["iterations"] = args.iterations
+    paths = tuple(p.strip() for p in args.processing.split(",") if p.strip())
+    bad = [p for p in paths if p not in PATHS]
+    if bad or not paths:
+        raise ConfigError(None, "--processing", "host, device or host,device", args.processing)
+    cams = int(args.cameras) if args.cameras else 4
+    doc = pipeline_bench(recording=args.recording, device=device, cameras=cams, input_size=args.input_size,
+                         tracking_size=args.tracking_size, frames=args.pipeline_frames, stage_sets=args.stage_sets,
+                         warmup=args.warmup, tracker=tracker, paths=paths)
+    out = args.json or "bench_pipeline.json"
+    with open(out, "w", encoding="utf-8") as fh:
+        json.dump(doc, fh, indent=1)
+    print()
+    print(doc["environment"])
+    print(doc["markdown"])
+    print(f"\nwrote {out}")
+    return 0
+
+
 def run(args) -> int:
     if getattr(args, "suite", None) == "accuracy":
         return run_accuracy(args)
+    if args.pipeline:
+        return _pipeline(args)
     from trackerd.bench.pso import main_bench
     import warp as wp
 
@@ -85,11 +149,11 @@ def run(args) -> int:
             continue
         devices.append(d)
     ints = lambda s: [int(v) for v in s.split(",") if v.strip()]
-    doc = main_bench(devices, args.frames, args.cpu_frames, cameras=ints(args.cameras),
-                     particles=ints(args.particles), iterations=args.iterations,
+    doc = main_bench(devices, args.frames, args.cpu_frames, cameras=ints(args.cameras or "1,2,4"),
+                     particles=ints(args.particles or "100,300,1000"), iterations=args.iterations,
                      sweep_particles=ints(args.sweep_particles),
                      sweep_sizes=[_size(s) for s in args.sweep_sizes.split(",") if s.strip()],
-                     out_json=args.json, configs=("paper", "defaults") if args.defaults else ("paper",))
+                     out_json=args.json or "bench.json", configs=("paper", "defaults") if args.defaults else ("paper",))
     print()
     print(doc["environment"])
     print(doc["markdown"])
