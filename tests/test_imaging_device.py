@@ -122,10 +122,9 @@ def test_cleanup_matches_host_bit_for_bit(options):
         assert np.array_equal(hst.edges, d.edges)
 
 
-def _canny(gray: np.ndarray, low: float, high: float) -> np.ndarray:
+def _canny(gray: np.ndarray, low: float, high: float, d: str = "cpu") -> np.ndarray:
     """The device Canny alone on one grey image (every pixel in the region)."""
     H, W = gray.shape
-    d = "cpu"
     g = wp.array(gray[None], dtype=wp.uint8, device=d)
     grad = wp.zeros((1, H, W), dtype=wp.vec3i, device=d)
     cand = wp.zeros((1, H, W), dtype=wp.uint8, device=d)
@@ -142,6 +141,7 @@ def _canny(gray: np.ndarray, low: float, high: float) -> np.ndarray:
     wp.launch(K.uf_compress, (1, H * W), [labels, area], device=d)
     wp.launch(K.strong_roots, (1, H, W), [labels, cand, flag], device=d)
     wp.launch(K.combine_edges, (1, H, W), [labels, flag, region, 0, edges], device=d)
+    wp.synchronize_device(d)
     return edges.numpy()[0]
 
 

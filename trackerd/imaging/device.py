@@ -230,9 +230,6 @@ class DeviceProcessor:
         self.in_size = wp.zeros(C, dtype=wp.vec2i, device=d)
         self.h_in_size = wp.zeros(C, dtype=wp.vec2i, device="cpu", pinned=self.is_cuda)
         self._alloc_frames(max(w for w, _ in sizes), max(h for _, h in sizes))
-        self._plate_ready = [False] * C
-        for c in range(C):
-            self._upload_plate(c)
         n = max(2, int(slots))
         self.slots = [DeviceMaps(slot=i, silhouette=wp.zeros((C, H, W), dtype=wp.uint8, device=d),
                                  edges=wp.zeros((C, H, W), dtype=wp.uint8, device=d),
@@ -248,8 +245,14 @@ class DeviceProcessor:
         self._uploaded = wp.Event(d) if self.is_cuda else None
         self._upload_pending = False
         self.errors = 0
+        self._dl: list | None = None         # pinned host buffers of download(), made on first use
         if self.is_cuda:
-            self.stream.wait_stream(self.device.stream)   # the allocations' fills above come first
+            # every allocation above, with its fill, is queued on the device's current stream: this
+            # stream's work (the plates' upload first) must come after it
+            self.stream.wait_stream(self.device.stream)
+        self._plate_ready = [False] * C
+        for c in range(C):
+            self._upload_plate(c)
         self.graphs: list | None = None
         if use_graph and self.is_cuda:
             self.graphs = []
@@ -267,6 +270,8 @@ class DeviceProcessor:
         self.frames = wp.zeros((C, self.cap_h, self.cap_w, 3), dtype=wp.uint8, device=d)
         self.h_frames = wp.zeros((C, self.cap_h, self.cap_w, 3), dtype=wp.uint8, device="cpu", pinned=self.is_cuda)
         self._h_frames_np = self.h_frames.numpy()
+        if self.is_cuda and getattr(self, "stream", None) is not None:
+            self.stream.wait_stream(self.device.stream)      # the new buffer's zero fill first
 
     def _upload_plate(self, c: int) -> None:
         bg = self.backgrounds[c]
@@ -464,18 +469,18 @@ class DeviceProcessor:
 
     def download(self, maps: DeviceMaps) -> list[Observation]:
         """Host copies of the maps (one Observation per camera; invalid cameras get empty maps)."""
+        arrays = (maps.silhouette, maps.edges, maps.distance, maps.image, maps.valid)
         with self._dl_lock:
             if maps.ready is not None:
+                if self._dl is None:
+                    self._dl = [wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=True) for a in arrays]
                 self._dl_stream.wait_event(maps.ready)
-                host = [wp.empty(a.shape, dtype=a.dtype, device="cpu", pinned=True)
-                        for a in (maps.silhouette, maps.edges, maps.distance, maps.image, maps.valid)]
-                for h, a in zip(host, (maps.silhouette, maps.edges, maps.distance, maps.image, maps.valid)):
+                for h, a in zip(self._dl, arrays):
                     wp.copy(h, a, stream=self._dl_stream)
                 wp.synchronize_stream(self._dl_stream)
-                sil, edges, dist, image, valid = (h.numpy().copy() for h in host)
+                sil, edges, dist, image, valid = (h.numpy().copy() for h in self._dl)
             else:
-                sil, edges, dist, image, valid = (a.numpy().copy() for a in (maps.silhouette, maps.edges,
-                                                                             maps.distance, maps.image, maps.valid))
+                sil, edges, dist, image, valid = (a.numpy().copy() for a in arrays)
         out = []
         for c in range(self.n_cameras):
             if valid[c]:
