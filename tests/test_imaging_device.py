@@ -212,14 +212,23 @@ def test_slots_go_round_and_lazy_copies(render):
     assert dp.free_slots == 2
 
 
-def test_larger_frame_grows_the_buffers(render):
+@pytest.mark.parametrize("threads", [False, True])
+def test_larger_frame_grows_the_buffers(render, monkeypatch, threads):
+    """Staged serially or on a thread per camera (large frame sets), into buffers that grow."""
+    from trackerd.imaging import device
+
+    if threads:
+        monkeypatch.setattr(device, "PARALLEL_COPY_BYTES", 0)
     plates, frames = render
     cfg = ProcessingConfig(tracking_size=(96, 54))
     dp = DeviceProcessor(2, cfg, "cpu", plates=plates, input_sizes=[(96, 54)] * 2)
     obs = dp.process_host(frameset(frames[0])).observations
-    host = build_observation(frames[0][0], plates[0], cfg)
     assert (dp.cap_w, dp.cap_h) == (192, 108)
-    assert np.array_equal(obs[0].silhouette, host.silhouette)
+    assert (dp._copy_pool is not None) == threads
+    for c in range(2):
+        host = build_observation(frames[0][c], plates[c], cfg)
+        assert np.array_equal(obs[c].silhouette, host.silhouette) and np.array_equal(obs[c].image, host.image)
+    dp.close()
 
 
 def test_unsupported_background_is_a_config_error():

@@ -25,6 +25,7 @@ implementation: :func:`device_supported` says so and the daemon keeps the host p
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Sequence
@@ -44,6 +45,7 @@ __all__ = ["DeviceMaps", "DeviceProcessor", "LazyObservations", "device_supporte
 
 log = logging.getLogger(__name__)
 
+PARALLEL_COPY_BYTES = 4 << 20      # a frame set at least this large is staged on a thread per camera
 _LOAD_LOCK = threading.Lock()
 _LOADED: set[str] = set()
 
@@ -246,6 +248,7 @@ class DeviceProcessor:
         self._upload_pending = False
         self.errors = 0
         self._dl: list | None = None         # pinned host buffers of download(), made on first use
+        self._copy_pool = None               # staging threads (large frames), made on first use
         if self.is_cuda:
             # every allocation above, with its fill, is queued on the device's current stream: this
             # stream's work (the plates' upload first) must come after it
@@ -386,8 +389,8 @@ class DeviceProcessor:
             return len(self._free)
 
     # ------------------------------------------------------------------ per frame set
-    def _stage(self, c: int, image) -> bool:
-        """Camera c's frame into the staging buffer; False when it gives no observation this set."""
+    def _check(self, c: int, image) -> np.ndarray | None:
+        """Camera c's frame as BGR, or None while its model has no plate yet (median collection)."""
         frame = _check_frame(image)
         bg = self.backgrounds[c]
         if isinstance(bg, StaticPlate):
@@ -395,18 +398,35 @@ class DeviceProcessor:
         elif not self._plate_ready[c]:
             bg.segment(np.ascontiguousarray(resize_to_tracking(frame, (self.width, self.height))), self.config)
             if bg.plate is None:
-                return False
+                return None
             self._upload_plate(c)
+        return frame
+
+    def _copy_in(self, c: int, frame: np.ndarray) -> None:
         h, w = frame.shape[:2]
-        if w > self.cap_w or h > self.cap_h:
-            log.warning("camera %d: a %dx%d frame is larger than the device buffers (%dx%d): growing them; "
-                        "frames are processed without the captured graphs from now on", c, w, h,
-                        self.cap_w, self.cap_h)
-            self._alloc_frames(max(w, self.cap_w), max(h, self.cap_h))
-            self.graphs = None
         self._h_frames_np[c, :h, :w] = frame
         self.h_in_size.numpy()[c] = (w, h)
-        return True
+
+    def _stage(self, frames: dict[int, np.ndarray]) -> None:
+        """The frames into the staging buffer (grown first if one is larger; large frames copied on
+        a thread per camera: numpy releases the GIL)."""
+        w = max((f.shape[1] for f in frames.values()), default=0)
+        h = max((f.shape[0] for f in frames.values()), default=0)
+        if w > self.cap_w or h > self.cap_h:
+            log.warning("a %dx%d frame is larger than the device buffers (%dx%d): growing them; frames are "
+                        "processed without the captured graphs from now on", w, h, self.cap_w, self.cap_h)
+            self._alloc_frames(max(w, self.cap_w), max(h, self.cap_h))
+            self.graphs = None
+        if len(frames) > 1 and sum(f.nbytes for f in frames.values()) >= PARALLEL_COPY_BYTES:
+            if self._copy_pool is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._copy_pool = ThreadPoolExecutor(max_workers=min(self.n_cameras, os.cpu_count() or 1),
+                                                     thread_name_prefix="stage")
+            list(self._copy_pool.map(lambda cf: self._copy_in(*cf), frames.items()))
+        else:
+            for c, f in frames.items():
+                self._copy_in(c, f)
 
     def process(self, frameset: FrameSet, stop: threading.Event | None = None) -> ObservationSet | None:
         """Submit ``frameset``'s processing (asynchronous on CUDA) into a free slot; the returned set's
@@ -424,14 +444,20 @@ class DeviceProcessor:
                 wp.synchronize_event(self._uploaded)
                 self._upload_pending = False
             present = np.zeros(n, np.int32)
+            frames: dict[int, np.ndarray] = {}
             for c, (im, ok) in enumerate(zip(frameset.images, frameset.valid)):
                 if not ok or im is None:
                     continue
                 try:
-                    present[c] = self._stage(c, im)
+                    f = self._check(c, im)
                 except Exception:
                     self.errors += 1
                     log.error("processing camera %d of frame set %d failed", c, frameset.seq, exc_info=True)
+                    continue
+                if f is not None:
+                    frames[c] = f
+                    present[c] = 1
+            self._stage(frames)
             self.h_present.numpy()[:] = present
             t1 = time.perf_counter()
             with self._cpu_lock:
@@ -503,8 +529,12 @@ class DeviceProcessor:
         return ObservationSet(seq=obs.seq, index=obs.index, observations=observations, frameset=frameset)
 
     def close(self) -> None:
+        """Wait for the submitted work; stop the staging threads."""
         if self.stream is not None:
             wp.synchronize_stream(self.stream)
+        if self._copy_pool is not None:
+            self._copy_pool.shutdown(wait=True)
+            self._copy_pool = None
 
     def __enter__(self):
         return self

@@ -239,6 +239,8 @@ class SwarmEngine:
         self.sample_count = wp.zeros(NSEG, dtype=wp.int32, device=d)
         self.samples = wp.zeros((NSEG, C * along * 3), dtype=wp.vec3, device=d)
         self.model_samples = wp.zeros(NSEG, dtype=wp.int32, device=d)
+        self.med_lo = wp.zeros((NSEG, 3), dtype=float, device=d)
+        self.med_hi = wp.zeros((NSEG, 3), dtype=float, device=d)
         self.h_joints = wp.zeros((1, 16), dtype=wp.vec3, device="cpu", pinned=pinned)
         self.h_valid_out = wp.zeros(C, dtype=wp.int32, device="cpu", pinned=pinned)
         if self.is_cuda:
@@ -338,9 +340,12 @@ class SwarmEngine:
             self._launch(kout.learn_samples, (C, NSEG, along * 3),
                          [self.quads1, self.quad_y1, self.quad_z1, self.image, self.sil, self.cam_valid,
                           self.best_ok, along, self.sample_count, self.samples])
+            self._launch(kout.sample_ranks, (NSEG, 3, self.samples.shape[1]),
+                         [self.sample_count, self.samples, self.med_lo, self.med_hi])
             rate = float(a.appearance_update)
-            self._launch(kout.learn_models, NSEG, [self.sample_count, self.samples, int(a.appearance_min_samples),
-                                                   float(1.0 - rate), rate, self.models, self.model_samples])
+            self._launch(kout.learn_models, NSEG, [self.sample_count, self.med_lo, self.med_hi,
+                                                   int(a.appearance_min_samples), float(1.0 - rate), rate,
+                                                   self.models, self.model_samples])
         wp.copy(self.h_joints, self.joints1, stream=self.stream)
         wp.copy(self.h_valid_out, self.cam_valid, stream=self.stream)
 

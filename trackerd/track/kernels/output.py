@@ -7,7 +7,7 @@ After finish_frame (and adapt_spread):
   also becomes both motion-model centres), and the best pose copied to a one-particle state for
   the forward kinematics (project.forward_kinematics_chains gives the output joints) and the
   projection into every camera (project.project_trapezoids);
-* :func:`learn_samples` / :func:`learn_models` -- the appearance model's learning and following
+* :func:`learn_samples`, :func:`sample_ranks`, :func:`learn_models` -- the appearance model's learning and following
   (trackerd.track.appearance.learn and follow, which stay the numpy reference): every cone is
   sampled at the fitness kernel's points inside its projected trapezoid; samples another cone hides,
   outside the image or the silhouette, or in a camera without a valid observation are left out; the
@@ -98,42 +98,46 @@ def learn_samples(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.
         samples[s, n] = wp.vec3(b / tot, g / tot, r / tot)
 
 
-@wp.func
-def median_of(samples: wp.array2d(dtype=wp.vec3), s: int, n: int, ch: int) -> float:
-    """np.median of samples[s, :n][:, ch] (the mean of the two middle values for an even n)."""
+@wp.kernel
+def sample_ranks(counts: wp.array(dtype=wp.int32), samples: wp.array2d(dtype=wp.vec3),
+                 med_lo: wp.array2d(dtype=float), med_hi: wp.array2d(dtype=float)):
+    """One thread per (cone, channel, sample): a sample whose rank among its cone's n samples is
+    (n - 1) // 2 or n // 2 writes its value there (equal values write the same value), so that
+    med_lo and med_hi hold the two middle order statistics np.median averages."""
+    s, ch, a = wp.tid()
+    n = wp.min(counts[s], samples.shape[1])
+    if a >= n:
+        return
+    x = samples[s, a][ch]
+    below = int(0)
+    same = int(0)
+    for b in range(n):
+        y = samples[s, b][ch]
+        if y < x:
+            below += 1
+        elif y == x:
+            same += 1
     lo_rank = (n - 1) // 2
     hi_rank = n // 2
-    lo = float(0.0)
-    hi = float(0.0)
-    for a in range(n):
-        x = samples[s, a][ch]
-        below = int(0)
-        same = int(0)
-        for b in range(n):
-            y = samples[s, b][ch]
-            if y < x:
-                below += 1
-            elif y == x:
-                same += 1
-        # x holds ranks below .. below + same - 1
-        if lo_rank >= below and lo_rank < below + same:
-            lo = x
-        if hi_rank >= below and hi_rank < below + same:
-            hi = x
-    return (lo + hi) / 2.0
+    if lo_rank >= below and lo_rank < below + same:
+        med_lo[s, ch] = x
+    if hi_rank >= below and hi_rank < below + same:
+        med_hi[s, ch] = x
 
 
 @wp.kernel
-def learn_models(counts: wp.array(dtype=wp.int32), samples: wp.array2d(dtype=wp.vec3), min_samples: int,
-                 keep: float, rate: float, models: wp.array(dtype=wp.vec4), model_samples: wp.array(dtype=wp.int32)):
-    """One thread per cone: the seen colour (median) and the follow step (``keep`` = 1 - rate)."""
+def learn_models(counts: wp.array(dtype=wp.int32), med_lo: wp.array2d(dtype=float), med_hi: wp.array2d(dtype=float),
+                 min_samples: int, keep: float, rate: float, models: wp.array(dtype=wp.vec4),
+                 model_samples: wp.array(dtype=wp.int32)):
+    """One thread per cone: the seen colour (the median) and the follow step (``keep`` = 1 - rate)."""
     s = wp.tid()
-    n = wp.min(counts[s], samples.shape[1])
+    n = counts[s]
     if n >= wp.max(1, min_samples):
-        seen = wp.vec3(median_of(samples, s, n, 0), median_of(samples, s, n, 1), median_of(samples, s, n, 2))
+        seen = wp.vec3((med_lo[s, 0] + med_hi[s, 0]) / 2.0, (med_lo[s, 1] + med_hi[s, 1]) / 2.0,
+                       (med_lo[s, 2] + med_hi[s, 2]) / 2.0)
         m = models[s]
         col = seen
         if m[3] > 0.0:
             col = keep * wp.vec3(m[0], m[1], m[2]) + rate * seen
         models[s] = wp.vec4(col[0], col[1], col[2], 1.0)
-    model_samples[s] = wp.max(model_samples[s], counts[s])
+    model_samples[s] = wp.max(model_samples[s], n)
