@@ -138,7 +138,7 @@ def _canny(gray: np.ndarray, low: float, high: float, d: str = "cpu") -> np.ndar
     wp.launch(K.canny_nms, (1, H, W), [grad, lo, hi, cand], device=d)
     wp.launch(K.uf_init, (1, H, W), [cand, 2, box, labels, area, flag], device=d)
     wp.launch(K.uf_merge, (1, H, W), [labels, H, W, 1], device=d)
-    wp.launch(K.uf_compress, (1, H * W), [labels, area], device=d)
+    wp.launch(K.uf_compress, (1, H * W), [labels, 0, area], device=d)
     wp.launch(K.strong_roots, (1, H, W), [labels, cand, flag], device=d)
     wp.launch(K.combine_edges, (1, H, W), [labels, flag, region, 0, edges], device=d)
     wp.synchronize_device(d)

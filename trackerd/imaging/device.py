@@ -296,11 +296,11 @@ class DeviceProcessor:
     def _launch(self, kernel, dim, inputs):
         wp.launch(kernel, dim=dim, inputs=inputs, device=self.device, stream=self.stream)
 
-    def _uf(self, mask, want: int, box, conn8: int) -> None:
+    def _uf(self, mask, want: int, box, conn8: int, with_area: int = 1) -> None:
         w, C, H, W = self.work, self.n_cameras, self.height, self.width
         self._launch(K.uf_init, (C, H, W), [mask, want, box, w.labels, w.area, w.flag])
         self._launch(K.uf_merge, (C, H, W), [w.labels, H, W, conn8])
-        self._launch(K.uf_compress, (C, H * W), [w.labels, w.area])
+        self._launch(K.uf_compress, (C, H * W), [w.labels, with_area, w.area])
 
     def _sequence(self, slot: DeviceMaps) -> None:
         """Every kernel of one frame set, in order, writing into ``slot`` (recorded once per slot)."""
@@ -344,7 +344,7 @@ class DeviceProcessor:
             lo, hi = sorted((int(np.floor(cfg.canny_low)), int(np.floor(cfg.canny_high))))
             self._launch(K.sobel, px, [w.gray, w.grad])
             self._launch(K.canny_nms, px, [w.grad, lo, hi, w.cand])
-            self._uf(w.cand, 2, w.full_box, 1)
+            self._uf(w.cand, 2, w.full_box, 1, with_area=0)     # hysteresis: components, no areas
             self._launch(K.strong_roots, px, [w.labels, w.cand, w.flag])
             region = slot.silhouette
             if self._dilate is not None:

@@ -22,7 +22,8 @@ The steps and how they match the host path (OpenCV):
 * plate difference and the Horprasert shadow test in float32, the same operations as the host's;
 * morphology with the host's elliptical structuring elements (outside the image is ignored);
 * connected components by union-find (Playne and Hawick 2018: lock-free unions with atomic_min,
-  then path compression) with the host's selection rule (largest first, ``keep_fraction`` of the
+  then path compression; each pixel starts out pointing at the first pixel of its row run, so only
+  the unions with the row above remain) with the host's selection rule (largest first, ``keep_fraction`` of the
   largest, ``min_component_area``, at most ``max_components``; equal areas in raster order of
   their first pixel); hole filling by union-find over the background inside the silhouette's
   bounding box (a region touching the box's edge is outside);
@@ -260,58 +261,70 @@ def in_box(box: wp.array2d(dtype=wp.int32), c: int, x: int, y: int) -> int:
     return r
 
 
+@wp.func
+def is_member(mask: wp.array3d(dtype=wp.uint8), want: int, box: wp.array2d(dtype=wp.int32), c: int, x: int,
+              y: int) -> int:
+    m = int(mask[c, y, x])
+    r = int(0)
+    if want == 2:
+        if m != 0:
+            r = 1
+    elif m == want:
+        r = 1
+    if r != 0 and in_box(box, c, x, y) == 0:
+        r = 0
+    return r
+
+
 @wp.kernel
 def uf_init(mask: wp.array3d(dtype=wp.uint8), want: int, box: wp.array2d(dtype=wp.int32),
             labels: wp.array2d(dtype=wp.int32), area: wp.array2d(dtype=wp.int32),
             flag: wp.array2d(dtype=wp.int32)):
-    """The set: pixels whose mask value is ``want`` (0 or 1; 2: any non-zero) inside box[c]; each its
-    own parent. Clears the per-root area and flag arrays."""
+    """The set: pixels whose mask value is ``want`` (0 or 1; 2: any non-zero) inside box[c]. Each
+    member's parent is the first pixel of its horizontal run (so the runs are joined from the start
+    and the unions' trees stay shallow). Clears the per-root area and flag arrays."""
     c, y, x = wp.tid()
     W = mask.shape[2]
     i = y * W + x
-    m = int(mask[c, y, x])
-    member = int(0)
-    if want == 2:
-        if m != 0:
-            member = 1
-    elif m == want:
-        member = 1
-    if member != 0 and in_box(box, c, x, y) == 0:
-        member = 0
-    labels[c, i] = wp.where(member != 0, i, NONE)
+    lab = NONE
+    if is_member(mask, want, box, c, x, y) != 0:
+        s = x
+        while s > 0 and is_member(mask, want, box, c, s - 1, y) != 0:
+            s -= 1
+        lab = y * W + s
+    labels[c, i] = lab
     area[c, i] = 0
     flag[c, i] = 0
 
 
 @wp.kernel
 def uf_merge(labels: wp.array2d(dtype=wp.int32), height: int, width: int, conn8: int):
-    """Unite every member with its members among the already-scanned neighbours (left, up; with
-    conn8 also up-left and up-right)."""
+    """Unite every member with its members in the row above (up; with conn8 also up-left and
+    up-right); members of one row run share their parent already (uf_init)."""
     c, y, x = wp.tid()
     i = y * width + x
-    if labels[c, i] == NONE:
+    if labels[c, i] == NONE or y == 0:
         return
-    if x > 0 and labels[c, i - 1] != NONE:
-        uf_union(labels, c, i, i - 1)
-    if y > 0:
-        j = i - width
-        if labels[c, j] != NONE:
-            uf_union(labels, c, i, j)
-        if conn8 != 0:
-            if x > 0 and labels[c, j - 1] != NONE:
-                uf_union(labels, c, i, j - 1)
-            if x + 1 < width and labels[c, j + 1] != NONE:
-                uf_union(labels, c, i, j + 1)
+    j = i - width
+    if labels[c, j] != NONE:
+        uf_union(labels, c, i, j)
+    if conn8 != 0:
+        if x > 0 and labels[c, j - 1] != NONE:
+            uf_union(labels, c, i, j - 1)
+        if x + 1 < width and labels[c, j + 1] != NONE:
+            uf_union(labels, c, i, j + 1)
 
 
 @wp.kernel
-def uf_compress(labels: wp.array2d(dtype=wp.int32), area: wp.array2d(dtype=wp.int32)):
-    """Each member points at its root (the component's first pixel in raster order); root areas."""
+def uf_compress(labels: wp.array2d(dtype=wp.int32), with_area: int, area: wp.array2d(dtype=wp.int32)):
+    """Each member points at its root (the component's first pixel in raster order); with_area 1:
+    the roots' areas too."""
     c, i = wp.tid()
     if labels[c, i] != NONE:
         r = uf_find(labels, c, i)
         labels[c, i] = r
-        wp.atomic_add(area, c, r, 1)
+        if with_area != 0:
+            wp.atomic_add(area, c, r, 1)
 
 
 # --------------------------------------------------------------------------- component selection
