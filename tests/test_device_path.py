@@ -181,3 +181,21 @@ def test_processing_device_choice(tiny_rec, tmp_path):
         config_from_dict(_doc(tiny_rec, tmp_path, processing={"device": "gpu"}), source="<test>")
     cfg = config_from_dict(_doc(tiny_rec, tmp_path, processing={"device": "cuda"}), source="<test>")
     assert cfg.processing.device == "cuda:0" and "device" not in cfg.processing.options
+
+
+def test_replay_processing_device_option(tiny_rec, tmp_path):
+    import argparse
+
+    from trackerd.commands import replay
+    from trackerd.config import config_from_dict
+
+    p = argparse.ArgumentParser()
+    replay.add_arguments(p)
+    args = p.parse_args([str(tiny_rec), "--speed", "max", "--lossless", "--processing-device", "host"])
+    cfg = config_from_dict(replay.replay_doc(args), source="<test>")
+    assert cfg.processing.device == "host"
+    from trackerd.errors import ConfigError
+
+    args = p.parse_args([str(tiny_rec), "--processing-device", "gpu0"])
+    with pytest.raises(ConfigError, match="processing.device"):
+        config_from_dict(replay.replay_doc(args), source="<test>")

@@ -79,6 +79,9 @@ def add_replay_arguments(parser, *, recording: bool = True) -> None:
                         help="run on the CPU when a CUDA device is missing (instead of exiting)")
     parser.add_argument("--tracking-size", type=_size, default=None, metavar="WxH",
                         help="tracking resolution, e.g. 480x270")
+    parser.add_argument("--processing-device", default=None, metavar="host|auto|DEV",
+                        help="where image processing runs: host (OpenCV threads), auto (the tracker's CUDA "
+                             "device when there is one) or a device (processing.device)")
     parser.add_argument("--body", default=None, metavar="PRESET", help="body preset (or 'recording')")
     parser.add_argument("--height", default=None, metavar="M|auto", help="subject height in metres, or auto")
     parser.add_argument("--poses", default=None, metavar="OUT.jsonl",
@@ -157,6 +160,8 @@ def replay_doc(args, base: dict | None = None, recording=None) -> dict:
         doc["devices"] = dev
     if args.tracking_size is not None:
         doc["processing"] = {**(doc.get("processing") or {}), "tracking_size": args.tracking_size}
+    if getattr(args, "processing_device", None) is not None:
+        doc["processing"] = {**(doc.get("processing") or {}), "device": args.processing_device}
     body = doc.get("body")
     body = {"preset": body} if isinstance(body, str) else dict(body or {})
     if args.body is not None:
