@@ -258,11 +258,15 @@ class DeviceProcessor:
             self._upload_plate(c)
         self.graphs: list | None = None
         if use_graph and self.is_cuda:
-            self.graphs = []
-            for s in self.slots:
-                with wp.ScopedCapture(device=d, stream=self.stream) as cap:
-                    self._sequence(s)
-                self.graphs.append(cap.graph)
+            try:
+                graphs = []
+                for s in self.slots:
+                    with wp.ScopedCapture(device=d, stream=self.stream) as cap:
+                        self._sequence(s)
+                    graphs.append(cap.graph)
+                self.graphs = graphs
+            except Exception as e:      # direct launches do the same work, with more host time
+                log.warning("image processing on %s: graph capture failed (%s); launching kernels directly", d, e)
         log.info("image processing on %s: %d cameras at %dx%d, %s", d, C, W, H,
                  "one CUDA graph per slot" if self.graphs else "direct launches")
 
