@@ -6,6 +6,10 @@
 #   accuracy   trackerd bench accuracy over the clips in ./mocap (TRACKER: extra tracker JSON,
 #              SEEDS, LIMIT seconds, TAG names the output)
 #   pipeline   trackerd bench --pipeline and the daemon replaying a synthetic recording
+#   cudatests  the tests marked cuda (tests/test_cuda.py): the CUDA path against the CPU reference
+#              (needs pytest, pyzmq and msgspec wheels under /tmp/site)
+#   replay     replay --speed max --lossless of a synthetic recording (SIZE, default 480x270; FRAMES,
+#              default 240) with host and with device processing, and the timing summaries
 # Full output goes to OUTDIR/PART*.log and OUTDIR/*.json; the card is in OUTDIR/card.txt.
 set -uo pipefail
 OUT=${1:?out dir}; PART=${2:?part}
@@ -29,5 +33,18 @@ case $PART in
   pipeline)
     python3 -m trackerd bench --pipeline --device cuda:0 --json "$OUT/pipeline.json" 2>&1 \
       | grep -v "$F" | tee "$OUT/pipeline.log" | tail -30 ;;
+  cudatests)
+    python3 -m pytest -q -m cuda tests/ -p no:cacheprovider 2>&1 | grep -v "$F" | tee "$OUT/cudatests.log" | tail -30 ;;
+  replay)
+    SIZE=${SIZE:-480x270}; REC=/tmp/rec_$SIZE
+    [ -d "$REC" ] || python3 -m trackerd synth --out "$REC" --cameras 4 --size "$SIZE" --frames "${FRAMES:-240}" \
+      > "$OUT/synth_$SIZE.log" 2>&1
+    for P in host auto; do
+      python3 -m trackerd replay "$REC" --speed max --lossless --device cuda:0 --processing-device $P \
+        --tracking-size 480x270 --timing "$OUT/replay_${SIZE}_$P.jsonl" --poses "$OUT/poses_${SIZE}_$P.jsonl" \
+        > "$OUT/replay_${SIZE}_$P.log" 2>&1
+      grep -m1 "processing on" "$OUT/replay_${SIZE}_$P.log"
+      python3 -m trackerd timing "$OUT/replay_${SIZE}_$P.jsonl" | tee "$OUT/timing_${SIZE}_$P.txt" | head -12
+    done ;;
   *) echo "unknown part $PART"; exit 2 ;;
 esac
