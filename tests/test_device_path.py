@@ -199,3 +199,27 @@ def test_replay_processing_device_option(tiny_rec, tmp_path):
     args = p.parse_args([str(tiny_rec), "--processing-device", "gpu0"])
     with pytest.raises(ConfigError, match="processing.device"):
         config_from_dict(replay.replay_doc(args), source="<test>")
+
+
+def test_body_fit_on_the_device_path(rec):
+    """The body fit's window takes the maps of every body_fit_spacing-th tracked frame: on the device
+    path only those frames are copied to the host, and the fit runs as on the host path."""
+    cams = tracking_cameras(rec, SIZE)
+    cfg = tracker_config(tiny_tracker(3), body_fit_rounds=1, body_fit_window=2, body_fit_spacing=1,
+                         body_fit_population=8, body_fit_generations=1)
+    pcfg = ProcessingConfig(tracking_size=SIZE)
+    dev = Tracker(cams, "medium", cfg, device="cpu")
+    dp = DeviceProcessor(len(cams), pcfg, "cpu", plates=rec.backgrounds(), input_sizes=[SIZE] * len(cams))
+    dev.engine.attach_maps(dp.slots)
+    loaded = []
+    for k, images in enumerate(rec.iter_frames()):
+        od = dp.process(frameset(k, images))
+        tracking = dev.initialized
+        est = dev.step(od.observations, k, maps=od.maps)
+        if tracking:
+            loaded.append(od.observations.loaded)
+            assert np.abs(est.joints - forward_kinematics(est.state, dev.body).joints).max() < 1e-5
+        dp.release(od.maps)
+    assert dev.fits_done == 1
+    # the window's two frames were copied, later frames were not
+    assert loaded[:2] == [True, True] and not any(loaded[2:])
