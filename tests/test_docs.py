@@ -119,7 +119,7 @@ def test_configuration_page_documents_every_field_and_no_other():
 
     for section, fields, extra in (("tracker", TrackerConfig.__struct_fields__, set()),
                                    ("tracker.advanced", AdvancedConfig.__struct_fields__, set()),
-                                   ("processing", ProcessingConfig.__struct_fields__, {"workers", "plates"})):
+                                   ("processing", ProcessingConfig.__struct_fields__, {"workers", "plates", "device"})):
         documented = _documented_keys(section)
         expected = set(fields) | extra
         assert documented == expected, (f"docs/configuration.md, {section}: undocumented "
