@@ -236,20 +236,19 @@ def uf_union(labels: wp.array2d(dtype=wp.int32), c: int, a: int, b: int):
     while done == 0:
         ra = uf_find(labels, c, ra)
         rb = uf_find(labels, c, rb)
-        if ra < rb:
-            old = wp.atomic_min(labels, c, rb, ra)
-            if old == rb:
-                done = 1
-            else:
-                rb = old
-        elif rb < ra:
-            old = wp.atomic_min(labels, c, ra, rb)
-            if old == ra:
-                done = 1
-            else:
-                ra = old
-        else:
+        lo = wp.min(ra, rb)
+        hi = wp.max(ra, rb)
+        if lo == hi:
             done = 1
+        else:
+            # hang the larger root under the smaller one, unless another thread moved it meanwhile:
+            # then go on from where it points now
+            old = wp.atomic_min(labels, c, hi, lo)
+            if old == hi:
+                done = 1
+            else:
+                ra = lo
+                rb = old
 
 
 @wp.func

@@ -257,12 +257,15 @@ class SwarmEngine:
     def _upload_observations(self):
         """The staged maps (and colour images, with the appearance term) onto the device, and the
         silhouettes' prefix sums."""
+        self._take_observations(self.h_sil, self.h_dist, self.h_valid, self.h_image)
+
+    def _take_observations(self, sil, dist, valid, image) -> None:
         s = self.stream
-        wp.copy(self.sil, self.h_sil, stream=s)
-        wp.copy(self.dist, self.h_dist, stream=s)
-        wp.copy(self.cam_valid, self.h_valid, stream=s)
+        wp.copy(self.sil, sil, stream=s)
+        wp.copy(self.dist, dist, stream=s)
+        wp.copy(self.cam_valid, valid, stream=s)
         if self.use_appearance:
-            wp.copy(self.image, self.h_image, stream=s)
+            wp.copy(self.image, image, stream=s)
         self._prepare_observation()
 
     def _prepare_observation(self):
@@ -314,13 +317,7 @@ class SwarmEngine:
     def _copy_maps(self, maps) -> None:
         """The device path's maps (trackerd.imaging.device.DeviceMaps) into the observation arrays
         (device-to-device), and the silhouettes' prefix sums."""
-        s = self.stream
-        wp.copy(self.sil, maps.silhouette, stream=s)
-        wp.copy(self.dist, maps.distance, stream=s)
-        wp.copy(self.cam_valid, maps.valid, stream=s)
-        if self.use_appearance:
-            wp.copy(self.image, maps.image, stream=s)
-        self._prepare_observation()
+        self._take_observations(maps.silhouette, maps.distance, maps.valid, maps.image)
 
     def _frame_tail(self) -> None:
         """The device path's end of the frame (kernels/output.py): heading wrap, the output joints,
