@@ -166,19 +166,24 @@ def select_views(dets: list[Detection], size: tuple[int, int], max_views: int, *
                  min_sharpness_ratio: float = 0.35) -> tuple[list[Detection], dict]:
     """Pick at most ``max_views`` detections that cover the image well and are sharp.
 
-    Views whose sharpness (variance of the Laplacian over the board) is under ``min_sharpness_ratio``
-    times the median are dropped as motion-blurred. Then, greedily, the view adding most new cells of
-    the coverage grid (ties: the sharper, then the most different board orientation) until the budget
-    is spent or no view adds a cell; the rest of the budget goes to the views whose orientation differs
+    Nothing is dropped when there are no more than ``max_views`` detections. Otherwise views whose
+    sharpness (variance of the Laplacian over the board) is under ``min_sharpness_ratio`` times the
+    median are dropped as motion-blurred, the least sharp first and no more than the surplus over
+    ``max_views`` (the measure falls with the board's size in the image, so it only compares views of a
+    video, near in time and scale, fairly). Then, greedily, the view adding most new cells of the
+    coverage grid (ties: the sharper, then the most different board orientation) until the budget is
+    spent or no view adds a cell; the rest of the budget goes to the views whose orientation differs
     most from those chosen. Returns (chosen views in their original order, counts for the report).
     """
-    stats = {"detected": len(dets), "blurred": 0}
-    if not dets:
-        return [], stats
+    stats = {"detected": len(dets), "blurred": 0, "not_chosen": 0}
+    if len(dets) <= max_views:
+        return list(dets), stats
     sharp = np.array([d.sharpness for d in dets])
     med = float(np.median(sharp))
-    keep = [d for d, s in zip(dets, sharp) if med <= 0 or s >= min_sharpness_ratio * med]
-    stats["blurred"] = len(dets) - len(keep)
+    blurred = [i for i in np.argsort(sharp, kind="stable") if med > 0 and sharp[i] < min_sharpness_ratio * med]
+    blurred = set(blurred[:len(dets) - max_views])
+    keep = [d for i, d in enumerate(dets) if i not in blurred]
+    stats["blurred"] = len(blurred)
     if len(keep) <= max_views:
         return keep, stats
     grid = COVERAGE_GRID

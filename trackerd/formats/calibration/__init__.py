@@ -116,7 +116,7 @@ def _verify_written(tmp: Path, fmt: str, cams: list[Camera]) -> None:
             raise CalibrationError(None, f"camera {c.name!r}.size", "a size stored unchanged", list(b.size))
 
 
-def save_calibration(cameras: list[Camera], path, format: str | None = None) -> Path:
+def save_calibration(cameras: list[Camera], path, format: str | None = None, *, error: float | None = None) -> Path:
     """Write cameras to ``path`` in ``format`` (default: from the suffix). Returns the path.
 
     Args:
@@ -125,6 +125,8 @@ def save_calibration(cameras: list[Camera], path, format: str | None = None) -> 
             over it.
         format: one of :data:`FORMATS`; None picks it from the suffix (``.toml``, ``.yaml``/``.yml``,
             ``.json``, ``.xml``, ``.qca.txt``).
+        error: the calibration's RMS reprojection error (px), written by TOML as ``[metadata] error``
+            with ``adjusted = true`` (Pose2Sim's fields); other formats have no place for it.
     """
     p = Path(path)
     fmt = format or detect_format(p, head=b"")
@@ -132,7 +134,7 @@ def save_calibration(cameras: list[Camera], path, format: str | None = None) -> 
         raise CalibrationError(p, "format", f"one of {', '.join(FORMATS)}", fmt)
     cams = _check_rig(list(cameras), None)
     if fmt == "toml":
-        text = _dump_toml(cams)
+        text = _dump_toml(cams, error=error)
     elif fmt == "qca":
         text = _dump_qca(cams)
     else:

@@ -108,8 +108,9 @@ def _toml_list(v) -> str:
     return "[ " + ", ".join(_toml_float(x) for x in np.asarray(v, dtype=np.float64).reshape(-1)) + "]"
 
 
-def _dump_toml(cams: list[Camera]) -> str:
-    """Pose2Sim's layout: ``[name]`` tables, distortions k1,k2,p1,p2 (+k3 if nonzero), metres."""
+def _dump_toml(cams: list[Camera], error: float | None = None) -> str:
+    """Pose2Sim's layout: ``[name]`` tables, distortions k1,k2,p1,p2 (+k3 if nonzero), metres;
+    ``error`` (px, a calibration's RMS) goes to ``[metadata]`` with ``adjusted = true``."""
     lines: list[str] = []
     used: set[str] = set()
     for i, c in enumerate(cams):
@@ -131,6 +132,8 @@ def _dump_toml(cams: list[Camera]) -> str:
             "fisheye = false",
             "",
         ]
-    lines += ["[metadata]", "adjusted = false", "error = 0.0", 'units = "m"',
+    adjusted = error is not None and math.isfinite(error)
+    lines += ["[metadata]", f"adjusted = {'true' if adjusted else 'false'}",
+              f"error = {float(error) if adjusted else 0.0!r}", 'units = "m"',
               f"writer = {_toml_str('trackerd ' + __version__)}", ""]
     return "\n".join(lines)
