@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import os
-import subprocess
 import sys
 import zipfile
 from pathlib import Path
@@ -20,6 +19,8 @@ from trackerd.formats.calibration import (FORMATS, check_image_size, detect_form
                                   save_calibration)
 from trackerd.model.camera import Camera, rodrigues
 from trackerd.errors import CalibrationError
+
+from pose2sim_data import P2S_VERSION, pose2sim_member_folder, pose2sim_wheel
 
 SUFFIX = {"toml": "toml", "yaml": "yaml", "json": "json", "xml": "xml", "qca": "qca.txt"}
 
@@ -319,39 +320,13 @@ def test_opencv_rvec_and_R_must_agree(tmp_path):
 
 
 # ============================================================================ Qualisys: the Pose2Sim demo
-P2S_VERSION = "0.10.49"
 P2S_MEMBER = "Pose2Sim/Demo_SinglePerson/calibration/Calib.qca.txt"
 
 
 @pytest.fixture(scope="session")
 def pose2sim_qca() -> Path:
     """Calib.qca.txt of the Pose2Sim demo, from the pose2sim wheel on PyPI (cached; skipped offline)."""
-    cache = Path(os.environ.get("TRACKERD_CACHE", Path.home() / ".cache" / "trackerd")) / "pose2sim"
-    target = cache / f"{P2S_VERSION}" / "Calib.qca.txt"
-    if target.is_file():
-        return target
-    cache.mkdir(parents=True, exist_ok=True)
-    wheels = sorted(cache.glob(f"pose2sim-{P2S_VERSION}-*.whl"))
-    if not wheels:
-        try:
-            r = subprocess.run([sys.executable, "-m", "pip", "download", "--no-deps", "--disable-pip-version-check",
-                                f"pose2sim=={P2S_VERSION}", "-d", str(cache)],
-                               capture_output=True, text=True, timeout=600)
-        except (OSError, subprocess.TimeoutExpired) as e:
-            pytest.skip(f"cannot download pose2sim=={P2S_VERSION} (the demo calibration): {e}")
-        wheels = sorted(cache.glob(f"pose2sim-{P2S_VERSION}-*.whl"))
-        if r.returncode != 0 or not wheels:
-            pytest.skip(f"cannot download pose2sim=={P2S_VERSION} (no network?): {r.stderr.strip()[-300:]}")
-    try:
-        with zipfile.ZipFile(wheels[0]) as z:
-            data = z.read(P2S_MEMBER)
-    except (zipfile.BadZipFile, KeyError, OSError) as e:
-        pytest.skip(f"unusable pose2sim wheel {wheels[0]}: {e}")
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_suffix(".part")
-    tmp.write_bytes(data)
-    tmp.replace(target)
-    return target
+    return pose2sim_member_folder(P2S_MEMBER.rsplit("/", 1)[0] + "/") / "Calib.qca.txt"
 
 
 @pytest.mark.network
@@ -381,13 +356,10 @@ def _pose2sim_converter():
     import re as _re
     import xml.etree.ElementTree as ET
 
-    cache = Path(os.environ.get("TRACKERD_CACHE", Path.home() / ".cache" / "trackerd")) / "pose2sim"
-    wheels = sorted(cache.glob(f"pose2sim-{P2S_VERSION}-*.whl"))
-    if not wheels:
-        pytest.skip("the pose2sim wheel is not cached")
+    wheel = pose2sim_wheel(download=False)
     ns = {"np": np, "cv2": cv2, "etree": ET, "re": _re, "logging": _logging}
     wanted = {"calib_qca_fun", "read_qca", "world_to_camera_persp", "rotate_cam", "natural_sort_key"}
-    with zipfile.ZipFile(wheels[0]) as z:
+    with zipfile.ZipFile(wheel) as z:
         for member in ("Pose2Sim/common.py", "Pose2Sim/calibration.py"):
             tree = ast.parse(z.read(member).decode("utf-8"))
             funcs = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name in wanted]

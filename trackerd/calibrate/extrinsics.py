@@ -25,7 +25,6 @@ from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 
 from trackerd.calibrate.boards import Board, Detection
@@ -194,7 +193,7 @@ class _Obs:
 
 
 class _Problem:
-    """Residuals and their exact sparse Jacobian for ``least_squares``.
+    """Residuals and their exact sparse Jacobian.
 
     A view (camera c, set s) projects the board points through the composed pose camera <- world <-
     board: ``cv2.composeRT`` gives the composed Rodrigues vector and translation with their derivatives
@@ -226,8 +225,8 @@ class _Problem:
                 cols.append(J[:, {"fx": 6, "fy": 7, "cx": 8, "cy": 9}[nm]])
         return np.stack(cols, axis=1), list(range(o, o + len(names)))
 
-    def _eval(self, x: np.ndarray) -> None:
-        if self._x is not None and np.array_equal(x, self._x):
+    def _eval(self, x: np.ndarray, jac: bool) -> None:
+        if self._x is not None and np.array_equal(x, self._x) and (self._J is not None or not jac):
             return
         lay, obs = self.lay, self.obs
         F, D = _unpack_intrinsics(x, lay, self.cams)
@@ -247,6 +246,8 @@ class _Problem:
             K = np.array([[F[c, 0], 0.0, F[c, 2]], [0.0, F[c, 1], F[c, 3]], [0.0, 0.0, 1.0]])
             proj, J = cv2.projectPoints(obs.P[a:b], r3, t3, K, D[c])
             r[2 * a:2 * b] = (proj.reshape(-1, 2) - obs.uv[a:b]).ravel()
+            if not jac:
+                continue
             Jr, Jt = J[:, 0:3], J[:, 3:6]
             blocks = [np.hstack([Jr @ dr3dr1 + Jt @ dt3dr1, Jr @ dr3dt1 + Jt @ dt3dt1])]
             idx = [list(range(lay.set_slice(s).start, lay.set_slice(s).stop))]
@@ -264,16 +265,99 @@ class _Problem:
             vals.append(B.ravel())
         self._r = r
         self._J = csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                             shape=(2 * m, lay.size))
+                             shape=(2 * m, lay.size)) if jac else None
         self._x = x.copy()
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
-        self._eval(x)
+        self._eval(x, jac=False)
         return self._r
 
     def jacobian(self, x: np.ndarray):
-        self._eval(x)
+        self._eval(x, jac=True)
         return self._J
+
+
+def _robust_cost(r: np.ndarray) -> float:
+    """Huber cost of the corner residuals: |e|^2 within :data:`HUBER_PX`, linear beyond."""
+    e = np.linalg.norm(r.reshape(-1, 2), axis=1)
+    return float(np.sum(np.where(e <= HUBER_PX, e * e, 2.0 * HUBER_PX * e - HUBER_PX ** 2)))
+
+
+class _Normal:
+    """The damped normal equations ``(A + lam D) dx = -g`` solved by eliminating the board poses first
+    (Schur complement: each board pose's 6 x 6 block is inverted alone), so that the solve grows with the
+    number of cameras, not with the number of moments."""
+
+    def __init__(self, lay: _Layout, A, g: np.ndarray):
+        o, nb = 6 * (lay.n_cam - 1), 6 * lay.n_set
+        self.bi = np.arange(o, o + nb)
+        self.ci = np.r_[np.arange(0, o), np.arange(o + nb, lay.size)]
+        A = A.tocsr()
+        Ab = A[self.bi]
+        self.Acc = A[self.ci][:, self.ci].toarray()
+        self.Acb = A[self.ci][:, self.bi].toarray()
+        bb = Ab[:, self.bi].tocoo()
+        same = bb.row // 6 == bb.col // 6
+        self.Abb = np.zeros((lay.n_set, 6, 6))
+        self.Abb[bb.row[same] // 6, bb.row[same] % 6, bb.col[same] % 6] = bb.data[same]
+        self.gc, self.gb = g[self.ci], g[self.bi]
+        dc, db = np.diag(self.Acc), self.Abb[:, np.arange(6), np.arange(6)]
+        top = max(float(dc.max(initial=0.0)), float(db.max(initial=0.0)), 1e-300)
+        self.dc, self.db = np.maximum(dc, 1e-12 * top), np.maximum(db, 1e-12 * top)
+        self.size = lay.size
+
+    def solve(self, lam: float) -> np.ndarray:
+        n_set = len(self.Abb)
+        Mbb = self.Abb.copy()
+        Mbb[:, np.arange(6), np.arange(6)] += lam * self.db
+        Binv = np.linalg.inv(Mbb)                                             # (n_set, 6, 6)
+        T = np.einsum("csi,sij->csj", self.Acb.reshape(len(self.ci), n_set, 6), Binv).reshape(len(self.ci), -1)
+        S = self.Acc + lam * np.diag(self.dc) - T @ self.Acb.T
+        xc = np.linalg.solve(S, -self.gc + T @ self.gb) if len(self.ci) else np.zeros(0)
+        rb = (-self.gb - self.Acb.T @ xc).reshape(n_set, 6)
+        xb = np.einsum("sij,sj->si", Binv, rb).ravel()
+        dx = np.empty(self.size)
+        dx[self.ci], dx[self.bi] = xc, xb
+        return dx
+
+
+def _levenberg_marquardt(prob: _Problem, x0: np.ndarray, max_iter: int) -> tuple[np.ndarray, float, int]:
+    """Minimise the Huber cost of ``prob`` from ``x0``: Levenberg-Marquardt (Marquardt's scaling) on the
+    normal equations (:class:`_Normal`), reweighted each iteration (a corner beyond :data:`HUBER_PX`
+    weighs HUBER_PX / |e|). Returns (x, cost, evaluations)."""
+    x = x0.copy()
+    r, J = prob.residuals(x), prob.jacobian(x)
+    cost = _robust_cost(r)
+    lam, nfev = 1e-4, 1
+    for _ in range(max_iter):
+        e = np.linalg.norm(r.reshape(-1, 2), axis=1)
+        w = np.repeat(np.where(e <= HUBER_PX, 1.0, HUBER_PX / np.maximum(e, 1e-300)), 2)
+        JW = J.multiply(w[:, None]).tocsr()
+        normal = _Normal(prob.lay, J.T @ JW, JW.T @ r)
+        improved = False
+        while lam < 1e12:
+            try:
+                dx = normal.solve(lam)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            xn = x + dx
+            rn = prob.residuals(xn)
+            nfev += 1
+            cn = _robust_cost(rn)
+            if np.isfinite(cn) and cn < cost:
+                improved = True
+                break
+            lam *= 10.0
+        if not improved:
+            break
+        small = cost - cn <= 1e-7 * cost or float(np.linalg.norm(dx)) <= 1e-12 * (float(np.linalg.norm(x)) + 1e-12)
+        x, r, cost = xn, rn, cn
+        J = prob.jacobian(x)
+        lam = max(lam / 10.0, 1e-12)
+        if small:
+            break
+    return x, cost, nfev
 
 
 # ----------------------------------------------------------------------------- result
@@ -298,7 +382,7 @@ def calibrate_extrinsics(cameras: list[Camera], board: Board, views: dict[str, l
                          origin: str = "first-camera", floor_key: str | None = None,
                          fix_intrinsics: bool = False, distortion: str = "k1k2p1p2",
                          fix_aspect_ratio: bool = False, fix_principal_point: bool = False,
-                         max_nfev: int = 200) -> ExtrinsicsResult:
+                         max_iterations: int = 100) -> ExtrinsicsResult:
     """Poses of ``cameras`` (their intrinsics as starting values) from synchronised board views.
 
     Args:
@@ -309,7 +393,7 @@ def calibrate_extrinsics(cameras: list[Camera], board: Board, views: dict[str, l
             ``floor_key``); see the module docstring.
         fix_intrinsics: keep K and the distortion as given.
         distortion, fix_aspect_ratio, fix_principal_point: the free intrinsics when refined.
-        max_nfev: limit on function evaluations per adjustment round.
+        max_iterations: limit on Levenberg-Marquardt iterations per adjustment round.
 
     Raises:
         CalibrationError: a board with an ambiguous ordering, a camera without usable views, cameras
@@ -434,25 +518,23 @@ def calibrate_extrinsics(cameras: list[Camera], board: Board, views: dict[str, l
         r0 = prob.residuals(x0).reshape(-1, 2)
         if rnd == 0:
             initial = _per_camera_rms(r0, obs, names)
-        sol = least_squares(prob.residuals, x0, jac=prob.jacobian, loss="huber", f_scale=HUBER_PX,
-                            x_scale="jac", method="trf", ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=max_nfev,
-                            tr_solver="lsmr", tr_options={"atol": 1e-12, "btol": 1e-12})
-        r = sol.fun.reshape(-1, 2)
+        xs, cost, nfev = _levenberg_marquardt(prob, x0, max_iterations)
+        r = prob.residuals(xs).reshape(-1, 2)
         err2 = np.sum(r ** 2, axis=1)
         view_rms = np.sqrt(np.bincount(obs.view, err2, len(active)) / np.bincount(obs.view, minlength=len(active)))
         limit = max(VIEW_OUTLIER_FACTOR * float(np.median(view_rms)), VIEW_OUTLIER_FLOOR_PX)
         bad = [active[i] for i in np.flatnonzero(view_rms > limit) if active[i][1] != floor_key]
         # unpack the solution (also the starting point of another round)
-        F, D = _unpack_intrinsics(sol.x, lay, cams)
+        F, D = _unpack_intrinsics(xs, lay, cams)
         for c in range(n):
             K = cams[c].K.copy()
             K[0, 0], K[1, 1], K[0, 2], K[1, 2] = F[c]
             cams[c] = replace(cams[c], K=K, dist=D[c].copy())
         for c in range(1, n):
-            p = sol.x[lay.cam_slice(c)]
+            p = xs[lay.cam_slice(c)]
             pose0[c] = (rodrigues(p[:3]), p[3:].copy())
         for k, i in set_index.items():
-            p = sol.x[lay.set_slice(i)]
+            p = xs[lay.set_slice(i)]
             board0[k] = (rodrigues(p[:3]), p[3:].copy())
         if not bad or rnd == 2:
             break
@@ -488,8 +570,8 @@ def calibrate_extrinsics(cameras: list[Camera], board: Board, views: dict[str, l
     boards_w = {k: (A @ R, A @ t + b) for k, (R, t) in board0.items()}
     views_used = {nm: sum(1 for ci, _ in active if ci == i) for i, nm in enumerate(names)}
     return ExtrinsicsResult(cameras=out, rms=final, initial_rms=initial, views=views_used, sets=sets, edges=tree,
-                            dropped_views=dropped, board_poses=boards_w, origin=origin, cost=float(sol.cost),
-                            nfev=int(sol.nfev))
+                            dropped_views=dropped, board_poses=boards_w, origin=origin, cost=0.5 * cost,
+                            nfev=int(nfev))
 
 
 def _per_camera_rms(r: np.ndarray, obs: _Obs, names: list[str]) -> dict[str, float]:

@@ -20,6 +20,7 @@ from trackerd.calibrate.report import CameraFigures, reprojection
 from trackerd.calibrate.views import CameraSource, detect_views, select_views
 from trackerd.errors import CalibrationError
 from trackerd.formats.calibration import check_image_size, load_calibration, save_calibration
+from trackerd.model.camera import Camera
 
 __all__ = ["Detected", "detect_sources", "IntrinsicsRun", "run_intrinsics", "ExtrinsicsRun", "run_extrinsics",
            "run_check", "detect_recording", "LOW_COVERAGE", "overall_rms"]
@@ -101,6 +102,16 @@ class ExtrinsicsRun:
     rms: float = float("nan")
 
 
+def _cameras_of(path: Path, names: list[str]) -> dict[str, Camera]:
+    """The cameras of a calibration file by name; every one of ``names`` must be there."""
+    cams = {c.name: c for c in load_calibration(path)}
+    for nm in names:
+        if nm not in cams:
+            raise CalibrationError(path, f"camera {nm!r}", f"a camera of the intrinsics file (it has "
+                                   f"{', '.join(cams)})", "missing")
+    return cams
+
+
 def _starting_cameras(detected: dict[str, Detected], board: Board, intrinsics: Path | None, *,
                       distortion: str, fix_principal_point: bool, fix_aspect_ratio: bool):
     names = list(detected)
@@ -109,12 +120,9 @@ def _starting_cameras(detected: dict[str, Detected], board: Board, intrinsics: P
                                     fix_principal_point=fix_principal_point, fix_aspect_ratio=fix_aspect_ratio)
                for nm, d in detected.items()]
         return [r.camera for r in res], res
-    cams = {c.name: c for c in load_calibration(intrinsics)}
+    cams = _cameras_of(intrinsics, names)
     out = []
     for nm in names:
-        if nm not in cams:
-            raise CalibrationError(intrinsics, f"camera {nm!r}", f"a camera of the intrinsics file (it has "
-                                   f"{', '.join(cams)})", "missing")
         w, h = detected[nm].size
         c = check_image_size(cams[nm], w, h, str(detected[nm].source.path))
         out.append(replace(c, R=np.eye(3), t=np.zeros(3)))
@@ -134,6 +142,8 @@ def run_extrinsics(sources: list[CameraSource], board: Board, out: Path | None, 
     """
     if len(sources) < 2:
         raise CalibrationError(None, "NAME=PATH", "at least two cameras for extrinsics", len(sources))
+    if intrinsics is not None:      # a missing camera is reported before the images are searched
+        _cameras_of(intrinsics, [s.name for s in sources])
     detected = detect_sources(sources, board, step=step)
     start, intr = _starting_cameras(detected, board, intrinsics, distortion=distortion,
                                     fix_principal_point=fix_principal_point, fix_aspect_ratio=fix_aspect_ratio)

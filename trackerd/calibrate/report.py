@@ -212,7 +212,7 @@ def write_json(path, data: dict) -> Path:
 def write_figures(figs: list[CameraFigures], folder, *, scale: float | None = None) -> list[Path]:
     """One PNG per camera in ``folder`` (``reprojection_<camera>.png``): the detected corners over the
     image with their residual vectors magnified ``scale`` times (default: so that the 95th percentile
-    spans 3 % of the image width), and the histogram of the corner errors."""
+    spans 5 % of the image's larger side), and the histogram of the corner errors."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -229,9 +229,9 @@ def write_figures(figs: list[CameraFigures], folder, *, scale: float | None = No
         ax.set_title(f"{f.name}: {f.views} views, {f.corners} corners, RMS {f.rms:.3f} px")
         if f.corners:
             e = np.linalg.norm(f.residuals, axis=1)
-            s = scale or (0.03 * w / max(float(np.percentile(e, 95)), 1e-6))
+            s = scale or (0.05 * max(w, h) / max(float(np.percentile(e, 95)), 1e-6))
             ax.scatter(f.points[:, 0], f.points[:, 1], s=3, c=e, cmap="viridis")
-            ax.quiver(f.points[:, 0], f.points[:, 1], f.residuals[:, 0] * s, -f.residuals[:, 1] * s,
+            ax.quiver(f.points[:, 0], f.points[:, 1], f.residuals[:, 0] * s, f.residuals[:, 1] * s,
                       angles="xy", scale_units="xy", scale=1.0, width=0.002, color="tab:red")
             ax.set_xlabel(f"residuals x {s:.0f}")
             hx.hist(e, bins=40, color="tab:blue")

@@ -14,10 +14,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from trackerd.calibrate.boards import Board, board_texture
+from trackerd.calibrate.boards import Board, Detection, board_texture
 from trackerd.model.camera import Camera, rodrigues
 
-__all__ = ["BoardPose", "render_board", "board_poses_for_rig", "board_poses_for_camera", "look_rotation"]
+__all__ = ["BoardPose", "render_board", "project_board", "board_poses_for_rig", "board_poses_for_camera",
+           "look_rotation"]
 
 
 @dataclass(frozen=True)
@@ -88,6 +89,24 @@ def render_board(cam: Camera, board: Board, pose: BoardPose, *, rng: np.random.G
         rng = rng or np.random.default_rng(0)
         img = img + rng.normal(0.0, noise, img.shape).astype(np.float32)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def project_board(cam: Camera, board: Board, pose: BoardPose, *, rng: np.random.Generator | None = None,
+                  noise_px: float = 0.0, key: str = "", margin: float = 2.0) -> Detection | None:
+    """The detection a perfect detector would make: the board corners that ``cam`` sees from the front
+    and inside the image (``margin`` px), with Gaussian noise of ``noise_px`` per coordinate; None when
+    fewer than :attr:`Board.min_corners` are seen (a checkerboard needs all of them)."""
+    if float((cam.center - pose.t) @ pose.R[:, 2]) >= 0:
+        return None
+    uv, z = cam.project(board.object_points @ pose.R.T + pose.t, return_depth=True)
+    inside = (z > 0) & np.all((uv >= margin) & (uv <= np.array([cam.width - 1 - margin, cam.height - 1 - margin])), axis=1)
+    if inside.sum() < board.min_corners:
+        return None
+    ids = np.flatnonzero(inside)
+    c = uv[ids]
+    if noise_px > 0:
+        c = c + (rng or np.random.default_rng(0)).normal(0.0, noise_px, c.shape)
+    return Detection(ids=ids, corners=c, image_size=cam.size, sharpness=1.0, source=f"{cam.name}#{key}", key=key)
 
 
 def look_rotation(normal_towards: np.ndarray, up=(0.0, 0.0, 1.0), roll: float = 0.0) -> np.ndarray:
