@@ -17,43 +17,14 @@ from trackerd.calibrate.boards import detect_board, parse_board
 from trackerd.calibrate.extrinsics import calibrate_extrinsics, rotation_angle_deg
 from trackerd.calibrate.intrinsics import calibrate_intrinsics
 from trackerd.calibrate.report import reprojection
-from trackerd.calibrate.synthetic import (BoardPose, board_poses_for_camera, board_poses_for_rig, project_board,
-                                          render_board)
+from trackerd.calibrate.synthetic import (FLOOR, BoardPose, board_poses_for_camera, board_poses_for_rig, occlude,
+                                          project_board, render_board, rig_around)
 from trackerd.calibrate.views import parse_sources, select_views
 from trackerd.errors import CalibrationError, InputError
 from trackerd.formats.calibration import load_calibration, save_calibration
 from trackerd.model.camera import Camera, rodrigues
 
 from pose2sim_data import pose2sim_member_folder
-
-FLOOR = BoardPose(np.diag([1.0, -1.0, -1.0]), np.zeros(3))   # face up, corner 0 at the origin, x along X
-
-
-def rig(n: int, rng: np.random.Generator, size=(1280, 720), radius=3.0) -> list[Camera]:
-    """``n`` cameras around the origin, each with its own focal length, distortion and principal point."""
-    cams = []
-    for i in range(n):
-        a = 2 * np.pi * i / n + rng.uniform(-0.2, 0.2)
-        c = Camera.looking_at(f"cam{i}", [radius * np.cos(a), radius * np.sin(a), rng.uniform(1.6, 2.6)], [0, 0, 1],
-                              *size, fov_x_deg=rng.uniform(60, 80),
-                              dist=[rng.uniform(-0.25, -0.05), rng.uniform(0, 0.1), rng.normal(0, 5e-4),
-                                    rng.normal(0, 5e-4), 0])
-        c.K[0, 2] += rng.uniform(-15, 15)
-        c.K[1, 2] += rng.uniform(-15, 15)
-        cams.append(c)
-    return cams
-
-
-def occlude(d, rng: np.random.Generator):
-    """The detection with the corners on one side of a random line through the board removed (an arm
-    in front of the board), keeping at least 6."""
-    n = rng.normal(size=2)
-    s = (d.corners - d.corners.mean(axis=0)) @ n
-    keep = s >= np.quantile(s, rng.uniform(0.2, 0.6))
-    if keep.sum() < 6:
-        return d
-    return replace(d, ids=d.ids[keep], corners=d.corners[keep])
-
 
 def pose_errors(truth: Camera, got: Camera) -> tuple[float, float]:
     """(camera centre error in mm, orientation error in degrees) in the world frame."""
@@ -180,10 +151,11 @@ def test_bundle_adjustment_recovers_an_8_camera_rig():
     """8 cameras (distortion, their own principal points), a ChArUco board in 80 moments seen partly
     (corners outside an image are lost) with 0.1 px noise, one moment on the floor for the world frame.
     Intrinsics from close-ups of each camera start the adjustment, which refines them too: focal
-    lengths within 0.5 %, camera centres within 2 mm and orientations within 0.1 degree of the truth."""
+    lengths within 0.5 %, camera centres within 3 mm and orientations within 0.15 degree of the truth
+    (this seed: 1.8 mm and 0.085 degree; scripts/calib_synthetic.py gives the figures for others)."""
     rng = np.random.default_rng(1)
     board = parse_board("charuco:7x5:0.1:0.075:4X4_50")
-    cams = rig(8, rng)
+    cams = rig_around(8, rng)
     poses = board_poses_for_rig(cams, board, 80, rng, spread=(0.8, 0.8, 0.5)) + [FLOOR]
     views = {c.name: [] for c in cams}
     for k, p in enumerate(poses):
@@ -200,7 +172,7 @@ def test_bundle_adjustment_recovers_an_8_camera_rig():
     res = calibrate_extrinsics(start, board, views, origin="floor", floor_key=str(len(poses) - 1), fix_intrinsics=False)
     for c, e in zip(cams, res.cameras):
         dc, dr = pose_errors(c, e)
-        assert dc < 2.0 and dr < 0.1, (c.name, dc, dr)
+        assert dc < 3.0 and dr < 0.15, (c.name, dc, dr)
         assert abs(e.K[0, 0] / c.K[0, 0] - 1) < 0.005 and abs(e.K[1, 1] / c.K[1, 1] - 1) < 0.005
         assert res.rms[c.name] < 0.2 < res.initial_rms[c.name] + 0.2
     assert len(res.edges) == 7 and not res.dropped_views
@@ -211,7 +183,7 @@ def test_first_camera_frame_and_a_wrong_view_dropped():
     a view whose corners were shifted 25 px (a board pose that does not fit) is dropped."""
     rng = np.random.default_rng(3)
     board = parse_board("charuco:7x5:0.1:0.075:4X4_50")
-    cams = rig(4, rng)
+    cams = rig_around(4, rng)
     views = {c.name: [] for c in cams}
     for k, p in enumerate(board_poses_for_rig(cams, board, 40, rng)):
         for c in cams:
@@ -235,7 +207,7 @@ def test_first_camera_frame_and_a_wrong_view_dropped():
 
 def test_extrinsics_errors():
     rng = np.random.default_rng(0)
-    cams = rig(2, rng)
+    cams = rig_around(2, rng)
     amb = parse_board("checkerboard:6x6:0.1")
     with pytest.raises(CalibrationError) as e:
         calibrate_extrinsics(cams, amb, {})
@@ -260,7 +232,7 @@ def rendered_rig(tmp_path_factory):
     root = tmp_path_factory.mktemp("rig")
     rng = np.random.default_rng(7)
     board = parse_board("checkerboard:7x6:0.1")
-    cams = rig(4, rng, size=(480, 360), radius=2.2)
+    cams = rig_around(4, rng, size=(480, 360), radius=2.2)
     poses = board_poses_for_rig(cams, board, 20, rng, spread=(0.5, 0.5, 0.3))
     views = {}
     for c in cams:

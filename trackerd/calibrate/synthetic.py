@@ -9,7 +9,7 @@ The board's back is blank: a camera behind it sees a white plate. Blur and senso
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -17,8 +17,8 @@ import numpy as np
 from trackerd.calibrate.boards import Board, Detection, board_texture
 from trackerd.model.camera import Camera, rodrigues
 
-__all__ = ["BoardPose", "render_board", "project_board", "board_poses_for_rig", "board_poses_for_camera",
-           "look_rotation"]
+__all__ = ["BoardPose", "FLOOR", "render_board", "project_board", "occlude", "rig_around", "board_poses_for_rig",
+           "board_poses_for_camera", "look_rotation"]
 
 
 @dataclass(frozen=True)
@@ -31,6 +31,39 @@ class BoardPose:
     def centre(self, board: Board) -> np.ndarray:
         a, b = board.corner_grid
         return self.R @ np.array([(a - 1) * board.square / 2, (b - 1) * board.square / 2, 0.0]) + self.t
+
+
+#: A board lying face up on the floor with its corner 0 at the world origin and its rows along X (the
+#: frame ``calib extrinsics --origin floor`` sets).
+FLOOR = BoardPose(np.diag([1.0, -1.0, -1.0]), np.zeros(3))
+
+
+def rig_around(n: int, rng: np.random.Generator, size=(1280, 720), radius: float = 3.0) -> list[Camera]:
+    """``n`` cameras on a circle of ``radius`` around the origin, 1.6-2.6 m high, looking at (0, 0, 1),
+    each with its own field of view (60-80 degrees), distortion and principal point (up to 15 px off
+    centre)."""
+    cams = []
+    for i in range(n):
+        a = 2 * np.pi * i / n + rng.uniform(-0.2, 0.2)
+        c = Camera.looking_at(f"cam{i}", [radius * np.cos(a), radius * np.sin(a), rng.uniform(1.6, 2.6)], [0, 0, 1],
+                              *size, fov_x_deg=rng.uniform(60, 80),
+                              dist=[rng.uniform(-0.25, -0.05), rng.uniform(0, 0.1), rng.normal(0, 5e-4),
+                                    rng.normal(0, 5e-4), 0])
+        c.K[0, 2] += rng.uniform(-15, 15)
+        c.K[1, 2] += rng.uniform(-15, 15)
+        cams.append(c)
+    return cams
+
+
+def occlude(d: Detection, rng: np.random.Generator) -> Detection:
+    """The detection with the corners on one side of a random line through the board removed (an arm in
+    front of the board), keeping at least 6."""
+    n = rng.normal(size=2)
+    s = (d.corners - d.corners.mean(axis=0)) @ n
+    keep = s >= np.quantile(s, rng.uniform(0.2, 0.6))
+    if keep.sum() < 6:
+        return d
+    return replace(d, ids=d.ids[keep], corners=d.corners[keep])
 
 
 _RAY_CACHE: dict[tuple, np.ndarray] = {}
