@@ -7,12 +7,14 @@
    relative pose is a robust average over those sets (rotation: chordal mean of the sets within
    :data:`ROT_INLIER_DEG` of the medoid; translation: median); its weight is the number of agreeing
    sets. A maximum spanning tree from the first camera chains the poses of all cameras.
-3. **Bundle adjustment.** ``scipy.optimize.least_squares`` (trust region, Huber loss of scale
-   :data:`HUBER_PX`, finite differences over a sparse Jacobian) adjusts every camera pose but the
-   first one's, every board pose, and, unless ``fix_intrinsics``, each camera's focal lengths,
-   principal point and free distortion coefficients, to minimise the reprojection error of all board
-   corners. Views whose RMS after adjustment exceeds :data:`VIEW_OUTLIER_FACTOR` x the median view
-   (and :data:`VIEW_OUTLIER_FLOOR_PX`) are dropped and the adjustment run again.
+3. **Bundle adjustment.** Levenberg-Marquardt on the normal equations with the board poses
+   eliminated first (Schur complement), an exact sparse Jacobian (``cv2.composeRT`` and
+   ``cv2.projectPoints`` derivatives) and a Huber loss of scale :data:`HUBER_PX` (reweighted each
+   iteration), adjusts every camera pose but the first one's, every board pose, and, unless
+   ``fix_intrinsics``, each camera's focal lengths, principal point and free distortion coefficients,
+   to minimise the reprojection error of all board corners. Views whose RMS after adjustment exceeds
+   :data:`VIEW_OUTLIER_FACTOR` x the median view (and :data:`VIEW_OUTLIER_FLOOR_PX`) are dropped and
+   the adjustment run again.
 4. **World frame.** The first camera's frame turned so that Z is up (world X = camera x, Y = camera
    z, Z = -camera y: the camera looks along +Y, level cameras keep the floor horizontal), or the
    board lying face up on the floor in one set: origin at its corner 0, X along its rows, Z up, Y =
