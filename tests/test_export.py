@@ -1,10 +1,12 @@
-"""Exporters: strict poses.jsonl reader, TRC / BVH / CSV written and read back, the CLI command."""
+"""Exporters: strict poses.jsonl reader, TRC / C3D / BVH / CSV written and read back, the CLI command."""
 from __future__ import annotations
 
+import importlib.util
 import itertools
 import json
 import logging
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -13,9 +15,9 @@ from trackerd.model.body import DOF_INDEX, DOF_LOWER, DOF_UPPER, JOINTS, NDOF, f
 from trackerd.sim.bvh import load_bvh
 from trackerd.cli import EXIT_INPUT, main
 from trackerd.errors import InputError
-from trackerd.outputs.export import (ZUP_TO_YUP, bvh_frame_channels, bvh_skeleton, euler_from_matrix, export_poses,
-                             matrix_from_euler, read_csv, read_poses, read_trc, write_bvh, yup_to_zup,
-                             zup_to_yup)
+from trackerd.outputs.export import (OPENSIM_MARKERS, ZUP_TO_YUP, bvh_frame_channels, bvh_skeleton, euler_from_matrix,
+                             export_poses, marker_names, matrix_from_euler, read_c3d, read_csv, read_poses, read_trc,
+                             write_bvh, yup_to_zup, zup_to_yup)
 from trackerd.records import PoseEstimate
 
 
@@ -212,6 +214,81 @@ def test_trc_missing_values_are_empty_cells(tmp_path, rng):
     assert np.isnan(read_trc(tmp_path / "o.trc").positions[1, JOINTS.index("head_top")]).all()
 
 
+def test_trc_opensim_convention_names_pose2sims_markers(tmp_path, rng):
+    """``--convention opensim``: the markers carry the names of Pose2Sim's OpenSim marker sets (HALPE_26,
+    BODY_25B), in Pose2Sim's layout and axes; only the names differ from the default export."""
+    p = write_poses(tmp_path / "poses.jsonl", random_states(rng, 3))
+    export_poses(p, "trc", tmp_path / "a.trc")
+    export_poses(p, "trc", tmp_path / "o.trc", convention="opensim")
+    a, o = read_trc(tmp_path / "a.trc"), read_trc(tmp_path / "o.trc")
+    assert o.markers == [OPENSIM_MARKERS[j] for j in JOINTS]
+    halpe26 = {"Hip", "Neck", "Head", "LShoulder", "LElbow", "LWrist", "RShoulder", "RElbow", "RWrist", "LHip",
+               "LKnee", "LAnkle", "RHip", "RKnee", "RAnkle"}
+    assert set(o.markers) - halpe26 == {"lumbar"} and len(set(o.markers)) == 16
+    np.testing.assert_array_equal(o.positions, a.positions)
+    assert (tmp_path / "o.trc").read_text().split("\n")[3].startswith("Frame#\tTime\tHip\t\t\tlumbar\t\t\tNeck")
+    with pytest.raises(InputError, match="--convention"):
+        marker_names("vicon")
+
+
+def _c3d_case(tmp_path, rng):
+    states = random_states(rng, 6)
+    frames = [5, 6, 7, 9, 10, 11]                 # frame 8 missing: an invalid frame in the C3D
+    p = write_poses(tmp_path / "poses.jsonl", states, frames=frames)
+    recs = [json.loads(x) for x in p.read_text().splitlines()]
+    recs[2]["joints"]["l_wrist"] = [None, None, None]
+    p.write_text("".join(json.dumps(r) + "\n" for r in recs))
+    return p, read_poses(p).joints, frames
+
+
+def test_c3d_reads_back_with_ezc3d(tmp_path, rng):
+    pytest.importorskip("ezc3d")
+    p, J, frames = _c3d_case(tmp_path, rng)
+    s = export_poses(p, "c3d", tmp_path / "o.c3d", fps=120.0)
+    assert s.frames == 7 and s.fps == 120.0
+    c = read_c3d(tmp_path / "o.c3d")
+    assert c.rate == 120.0 and c.units == "mm" and c.labels == JOINTS and c.first_frame == 6
+    assert c.positions.shape == (7, 16, 3)
+    idx = np.array(frames) - frames[0]
+    np.testing.assert_allclose(c.positions[idx], J * 1000.0, atol=0.01)      # NaN where missing, in both
+    assert np.all(c.residuals[3] == -1) and np.isnan(c.positions[3]).all()    # frame 8: not in poses.jsonl
+    assert c.residuals[2, JOINTS.index("l_wrist")] == -1 and (c.residuals[0] == 0).all()
+
+
+def test_c3d_reads_back_with_a_second_reader(tmp_path, rng):
+    """The ``c3d`` package (pure Python, its own parser) reads what ezc3d wrote: frame numbers, rate,
+    labels, coordinates within 0.01 mm, invalid points."""
+    pytest.importorskip("ezc3d")
+    c3d = pytest.importorskip("c3d")
+    p, J, frames = _c3d_case(tmp_path, rng)
+    export_poses(p, "c3d", tmp_path / "o.c3d", fps=60.0, convention="opensim")
+    with open(tmp_path / "o.c3d", "rb") as fh, warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)           # "No analog data found in file."
+        r = c3d.Reader(fh)
+        assert r.point_rate == 60.0 and (r.first_frame, r.last_frame) == (6, 12)
+        assert [x.strip() for x in r.point_labels] == marker_names("opensim")
+        rows = {n: pts.copy() for n, pts, _ in r.read_frames()}
+    assert sorted(rows) == list(range(6, 13))
+    for k, fr in enumerate(frames):
+        pts = rows[fr + 1]
+        ok = np.isfinite(J[k, :, 0])
+        np.testing.assert_allclose(pts[ok, :3], J[k, ok] * 1000.0, atol=0.01)
+        assert np.all(pts[~ok, 3] < 0) and np.all(pts[ok, 3] >= 0)
+    assert np.all(rows[9][:, 3] < 0)
+
+
+def test_c3d_errors(tmp_path, rng):
+    pytest.importorskip("ezc3d")
+    with pytest.raises(InputError, match="an existing C3D file"):
+        read_c3d(tmp_path / "none.c3d")
+    (tmp_path / "bad.c3d").write_bytes(b"not a c3d file at all" * 10)
+    with pytest.raises(InputError, match="a readable C3D file"):
+        read_c3d(tmp_path / "bad.c3d")
+    p = write_poses(tmp_path / "poses.jsonl", random_states(rng, 2))
+    with pytest.raises(InputError, match="existing directory"):
+        export_poses(p, "c3d", tmp_path / "nodir" / "o.c3d")
+
+
 def test_fps_from_the_first_record_and_override(tmp_path, rng):
     p = write_poses(tmp_path / "poses.jsonl", random_states(rng, 3), first_extra={"fps": 50})
     assert read_poses(p).fps == 50.0
@@ -371,6 +448,11 @@ def test_cli_export_all_formats(tmp_path, rng, capsys):
     assert read_trc(tmp_path / "o.trc").positions.shape == (4, 16, 3)
     assert main(["export", str(p), "--to", "csv", str(tmp_path / "o.csv")]) == 0
     assert read_csv(tmp_path / "o.csv").states.shape == (4, 26)
+    assert main(["export", str(p), "--to", "trc", str(tmp_path / "os.trc"), "--convention", "opensim"]) == 0
+    assert read_trc(tmp_path / "os.trc").markers[:4] == ["Hip", "lumbar", "Neck", "Head"]
+    if importlib.util.find_spec("ezc3d") is not None:
+        assert main(["export", str(p), "--to", "c3d", str(tmp_path / "o.c3d")]) == 0
+        assert read_c3d(tmp_path / "o.c3d").positions.shape == (4, 16, 3)
 
 
 def test_cli_bad_input_exits_78_and_keeps_the_old_output(tmp_path, capsys):

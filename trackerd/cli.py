@@ -25,7 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "timing": ("timing", "summarize a WCET timing log (and draw the timing diagram)"),
     "bench": ("bench", "benchmark the PSO (the paper's Table I grid, CPU and GPU)"),
     "view": ("view", "show a running daemon's pose stream live in rerun"),
-    "export": ("export", "convert poses.jsonl to TRC, BVH or CSV"),
+    "export": ("export", "convert poses.jsonl to TRC, C3D, BVH or CSV"),
     "keygen": ("keygen", "generate ZeroMQ CURVE key pairs for remote subscribers"),
 }
 

@@ -1,4 +1,5 @@
-"""Exporters: ``poses.jsonl`` -> TRC (OpenSim), BVH (Blender, MotionBuilder, ...) and CSV.
+"""Exporters: ``poses.jsonl`` -> TRC (OpenSim), C3D (biomechanics labs, mocap vendors), BVH (Blender,
+MotionBuilder, ...) and CSV.
 
 ``poses.jsonl`` holds one JSON object per frame, as :meth:`trackerd.records.PoseEstimate.to_record`
 writes it. :func:`read_poses` reads it strictly: a malformed line raises :class:`InputError` naming
@@ -6,7 +7,8 @@ the file and the line; only a truncated *last* line (no final newline: the proce
 killed mid-line) is skipped, with a warning.
 
 Axes. trackerd's world is Z up, metres (the calibration's frame). TRC and BVH consumers expect Y up,
-so both exporters apply the same proper rotation, the one Pose2Sim uses (``zup2yup``)::
+so both exporters apply the same proper rotation, the one Pose2Sim uses (``zup2yup``); C3D keeps trackerd's Z-up frame (the laboratory
+convention of C3D files) in millimetres::
 
     (X, Y, Z)_out = (y, z, x)_trackerd        i.e.  p_out = P @ p,  P = [[0,1,0],[0,0,1],[1,0,0]]
 
@@ -49,12 +51,32 @@ __all__ = ["PoseFile", "read_poses", "resolve_fps", "ZUP_TO_YUP", "zup_to_yup", 
            "write_trc", "read_trc", "TRCData", "write_csv", "read_csv", "CSVData",
            "BVHJointSpec", "bvh_skeleton", "local_rotations", "bvh_frame_channels", "write_bvh",
            "euler_from_matrix", "matrix_from_euler", "ExportSummary", "export_poses", "FORMATS",
-           "DEFAULT_FPS"]
+           "DEFAULT_FPS", "CONVENTIONS", "OPENSIM_MARKERS", "marker_names", "write_c3d", "read_c3d", "C3DData"]
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("trc", "bvh", "csv")
+FORMATS = ("trc", "c3d", "bvh", "csv")
 DEFAULT_FPS = 25.0
+
+#: Marker names of the TRC and C3D exports: ``trackerd`` (the joint names) or ``opensim`` (the names of
+#: Pose2Sim's OpenSim models and marker sets, HALPE_26 / BODY_25B: Hip, Neck, Head, LShoulder, ...).
+CONVENTIONS = ("trackerd", "opensim")
+#: trackerd joint -> Pose2Sim/OpenSim marker. ``lumbar`` has no counterpart there and keeps its name
+#: (OpenSim's inverse kinematics ignores a marker its model does not have).
+OPENSIM_MARKERS = {
+    "pelvis": "Hip", "lumbar": "lumbar", "neck": "Neck", "head_top": "Head",
+    "l_shoulder": "LShoulder", "l_elbow": "LElbow", "l_wrist": "LWrist",
+    "r_shoulder": "RShoulder", "r_elbow": "RElbow", "r_wrist": "RWrist",
+    "l_hip": "LHip", "l_knee": "LKnee", "l_ankle": "LAnkle",
+    "r_hip": "RHip", "r_knee": "RKnee", "r_ankle": "RAnkle",
+}
+
+
+def marker_names(convention: str = "trackerd") -> list[str]:
+    """The 16 marker names, in :data:`trackerd.model.body.JOINTS` order, of a :data:`CONVENTIONS` entry."""
+    if convention not in CONVENTIONS:
+        raise InputError(None, "--convention", f"one of {', '.join(CONVENTIONS)}", convention)
+    return list(JOINTS) if convention == "trackerd" else [OPENSIM_MARKERS[j] for j in JOINTS]
 
 #: trackerd (Z up) -> output (Y up): p_out = ZUP_TO_YUP @ p. Pose2Sim's zup2yup: X->Y, Y->Z, Z->X.
 ZUP_TO_YUP = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
@@ -301,10 +323,11 @@ class TRCData:
     orig_data_start_frame: int = 1
 
 
-def write_trc(poses: PoseFile, path, fps: float) -> Path:
+def write_trc(poses: PoseFile, path, fps: float, convention: str = "trackerd") -> Path:
     """Write the joints as a TRC marker file for OpenSim, in Pose2Sim's header layout.
 
-    Markers are the 16 joints (:data:`trackerd.model.body.JOINTS`), metres, Y up (:func:`zup_to_yup`).
+    Markers are the 16 joints (:data:`trackerd.model.body.JOINTS`), named by ``convention``
+    (:func:`marker_names`), metres, Y up (:func:`zup_to_yup`).
     ``Frame#`` is 1-based (the record's frame + 1) and ``Time`` is ``frame / fps`` (frame 0 at t = 0),
     so dropped frames keep their true times. Missing values (null in poses.jsonl) are empty cells,
     which OpenSim reads as missing markers.
@@ -318,7 +341,7 @@ def write_trc(poses: PoseFile, path, fps: float) -> Path:
     out.write(f"PathFileType\t4\t(X/Y/Z)\t{path.name}\n")
     out.write("DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames\n")
     out.write(f"{rate}\t{rate}\t{n_frames}\t{n_markers}\tm\t{rate}\t{int(frames[0]) + 1}\t{n_frames}\n")
-    out.write("Frame#\tTime\t" + "\t\t\t".join(JOINTS) + "\t\t\n")
+    out.write("Frame#\tTime\t" + "\t\t\t".join(marker_names(convention)) + "\t\t\n")
     out.write("\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(n_markers)) + "\n")
     for k in range(n_frames):
         cells = [str(int(frames[k]) + 1), f"{frames[k] / fps:.6f}"]
@@ -380,6 +403,98 @@ def read_trc(path) -> TRCData:
         pos[k] = np.array([_cell(c, path, where) for c in cells[2:2 + 3 * n_markers]]).reshape(n_markers, 3)
     return TRCData(data_rate=data_rate, camera_rate=camera_rate, units=hdr["Units"], markers=markers,
                    frame_numbers=fnum, times=times, positions=pos, orig_data_start_frame=start)
+
+
+# ============================================================================ C3D
+@dataclass
+class C3DData:
+    """A C3D file's point data as :func:`read_c3d` returns it."""
+
+    rate: float
+    units: str
+    labels: list[str]
+    first_frame: int             # 1-based C3D frame number of the first frame (= trackerd frame + 1)
+    positions: np.ndarray        # (F, M, 3) in ``units``, NaN where the point is invalid
+    residuals: np.ndarray        # (F, M); -1 marks an invalid (missing) point
+
+
+def _ezc3d():
+    try:
+        import ezc3d
+    except ImportError:
+        raise InputError(None, "--to c3d", "the ezc3d package (pip install ezc3d, or trackerd[c3d])",
+                         "not installed") from None
+    return ezc3d
+
+
+def write_c3d(poses: PoseFile, path, fps: float, convention: str = "trackerd") -> Path:
+    """Write the joints as C3D points with ezc3d.
+
+    Points are the 16 joints labelled by ``convention`` (:func:`marker_names`), in millimetres in
+    trackerd's Z-up world, at ``POINT:RATE`` = ``fps``. Frames are contiguous from the first record's
+    frame to the last's: the file's first frame number (1-based, as C3D readers count) is the first
+    record's frame + 1, as in the TRC export, so C3D frame n is recording frame n - 1. A joint that is
+    missing (null, or a frame number absent from poses.jsonl) is an invalid point (residual -1);
+    trackerd measures no per-point residual, so a valid point has residual 0. Written to a temporary
+    sibling, read back with ezc3d and compared, then renamed over ``path``.
+    """
+    ezc3d = _ezc3d()
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(path, "(output)", "a path inside an existing directory", str(parent))
+    frames = poses.frames
+    first, n = int(frames[0]), int(frames[-1]) - int(frames[0]) + 1
+    J = np.full((n, NJOINT, 3), np.nan)
+    J[frames - first] = poses.joints * 1000.0
+    valid = np.all(np.isfinite(J), axis=2)                         # (F, M)
+    pts = np.zeros((4, NJOINT, n))
+    pts[:3] = np.where(valid[..., None], J, 0.0).transpose(2, 1, 0)
+    pts[3] = 1.0
+    c = ezc3d.c3d()
+    c["parameters"]["POINT"]["RATE"]["value"] = [float(fps)]
+    c["parameters"]["POINT"]["LABELS"]["value"] = tuple(marker_names(convention))
+    c["parameters"]["POINT"]["DESCRIPTIONS"]["value"] = tuple(f"trackerd joint {j}" for j in JOINTS)
+    c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
+    c["data"]["points"] = pts
+    c["data"]["meta_points"] = {"residuals": np.where(valid, 0.0, -1.0).T[None].astype(np.float64)}
+    c["header"]["points"]["first_frame"] = first
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".c3d", dir=parent)
+    os.close(fd)
+    try:
+        c.write(tmp)
+        back = read_c3d(tmp)
+        ok = (back.positions.shape == (n, NJOINT, 3) and back.first_frame == first + 1
+              and np.array_equal(np.isfinite(back.positions[..., 0]), valid)
+              and np.allclose(back.positions[valid], J[valid], atol=1e-3, rtol=1e-6))
+        if not ok:
+            raise InputError(path, "(output)", "a C3D file that reads back as written", "a different file")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def read_c3d(path) -> C3DData:
+    """Read a C3D file's points with ezc3d (invalid points -- residual < 0 -- as NaN)."""
+    ezc3d = _ezc3d()
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "(file)", "an existing C3D file")
+    try:
+        c = ezc3d.c3d(str(path))
+    except Exception as e:        # ezc3d raises plain RuntimeError/IOError for malformed files
+        raise InputError(path, "(file)", "a readable C3D file", f"{type(e).__name__}: {e}") from None
+    P = c["parameters"]["POINT"]
+    pts = np.asarray(c["data"]["points"], dtype=np.float64)           # (4, M, F)
+    res = np.asarray(c["data"]["meta_points"]["residuals"], dtype=np.float64)[0].T   # (F, M)
+    pos = pts[:3].transpose(2, 1, 0).copy()
+    pos[res < 0] = np.nan
+    units = P["UNITS"]["value"][0] if P["UNITS"]["value"] else ""
+    return C3DData(rate=float(P["RATE"]["value"][0]), units=str(units).strip(),
+                   labels=[str(x).strip() for x in P["LABELS"]["value"]],
+                   first_frame=int(c["header"]["points"]["first_frame"]) + 1, positions=pos, residuals=res)
 
 
 # ============================================================================ CSV
@@ -725,19 +840,25 @@ def write_bvh(poses: PoseFile, path, fps: float, body: BodyDims) -> ExportSummar
 
 
 # ============================================================================ front end
-def export_poses(src, fmt: str, out, *, fps: float | None = None, body: str | BodyDims | None = None) -> ExportSummary:
-    """Read ``src`` (poses.jsonl) and write ``out`` as ``fmt`` (trc, bvh or csv).
+def export_poses(src, fmt: str, out, *, fps: float | None = None, body: str | BodyDims | None = None,
+                 convention: str = "trackerd") -> ExportSummary:
+    """Read ``src`` (poses.jsonl) and write ``out`` as ``fmt`` (trc, c3d, bvh or csv).
 
     ``body`` (BVH only): a preset name, a preset YAML path or BodyDims; default: the preset the
-    records name (``body`` field), else "medium".
+    records name (``body`` field), else "medium". ``convention`` (TRC and C3D): the marker names,
+    :data:`CONVENTIONS`.
     """
     if fmt not in FORMATS:
         raise InputError(None, "--to", f"one of {', '.join(FORMATS)}", fmt)
+    marker_names(convention)
     poses = read_poses(src)
     rate = resolve_fps(poses, fps)
     if fmt == "trc":
-        p = write_trc(poses, out, rate)
+        p = write_trc(poses, out, rate, convention)
         return ExportSummary(path=p, format=fmt, frames=len(poses), fps=rate)
+    if fmt == "c3d":
+        p = write_c3d(poses, out, rate, convention)
+        return ExportSummary(path=p, format=fmt, frames=int(poses.frames[-1] - poses.frames[0]) + 1, fps=rate)
     if fmt == "csv":
         p = write_csv(poses, out, rate)
         return ExportSummary(path=p, format=fmt, frames=len(poses), fps=rate)
