@@ -14,8 +14,7 @@ import numpy as np
 from trackerd.calibrate.boards import parse_board
 from trackerd.calibrate.extrinsics import calibrate_extrinsics, rotation_angle_deg
 from trackerd.calibrate.intrinsics import calibrate_intrinsics
-from trackerd.calibrate.synthetic import (FLOOR, board_poses_for_camera, board_poses_for_rig, occlude, project_board,
-                                          rig_around)
+from trackerd.calibrate.synthetic import board_session, rig_around
 
 
 def main() -> None:
@@ -31,20 +30,10 @@ def main() -> None:
     rng = np.random.default_rng(a.seed)
     board = parse_board(a.board)
     cams = rig_around(a.cameras, rng)
-    poses = board_poses_for_rig(cams, board, a.moments, rng, spread=(0.8, 0.8, 0.5)) + [FLOOR]
-    views = {c.name: [] for c in cams}
-    for k, p in enumerate(poses):
-        for c in cams:
-            d = project_board(c, board, p, rng=rng, noise_px=a.noise, key=str(k))
-            if d is not None:
-                views[c.name].append(occlude(d, rng) if rng.uniform() < 0.25 else d)
-    start = []
-    for c in cams:
-        close = [project_board(c, board, p, rng=rng, noise_px=a.noise, key=str(k))
-                 for k, p in enumerate(board_poses_for_camera(c, board, a.closeups, rng, partial=0.3))]
-        start.append(calibrate_intrinsics(c.name, board, [d for d in close if d is not None], c.size).camera)
+    session = board_session(cams, board, rng, moments=a.moments, closeups=a.closeups, noise_px=a.noise)
+    start = [calibrate_intrinsics(c.name, board, session.closeups[c.name], c.size).camera for c in cams]
     t = time.perf_counter()
-    res = calibrate_extrinsics(start, board, views, origin="floor", floor_key=str(len(poses) - 1),
+    res = calibrate_extrinsics(start, board, session.views, origin="floor", floor_key=session.floor_key,
                                fix_intrinsics=a.fixed_intrinsics)
     dt = time.perf_counter() - t
     print(f"{a.cameras} cameras, {len(res.sets)} moments, noise {a.noise} px, bundle adjustment {dt:.1f} s "

@@ -17,9 +17,9 @@ from trackerd.calibrate.boards import detect_board, parse_board
 from trackerd.calibrate.extrinsics import calibrate_extrinsics, rotation_angle_deg
 from trackerd.calibrate.intrinsics import calibrate_intrinsics
 from trackerd.calibrate.report import reprojection
-from trackerd.calibrate.synthetic import (FLOOR, BoardPose, board_poses_for_camera, board_poses_for_rig, occlude,
+from trackerd.calibrate.synthetic import (BoardPose, board_poses_for_camera, board_poses_for_rig, board_session,
                                           project_board, render_board, rig_around)
-from trackerd.calibrate.views import parse_sources, select_views
+from trackerd.calibrate.views import select_views
 from trackerd.errors import CalibrationError, InputError
 from trackerd.formats.calibration import load_calibration, save_calibration
 from trackerd.model.camera import Camera, rodrigues
@@ -156,20 +156,11 @@ def test_bundle_adjustment_recovers_an_8_camera_rig():
     rng = np.random.default_rng(1)
     board = parse_board("charuco:7x5:0.1:0.075:4X4_50")
     cams = rig_around(8, rng)
-    poses = board_poses_for_rig(cams, board, 80, rng, spread=(0.8, 0.8, 0.5)) + [FLOOR]
-    views = {c.name: [] for c in cams}
-    for k, p in enumerate(poses):
-        for c in cams:
-            d = project_board(c, board, p, rng=rng, noise_px=0.1, key=str(k))
-            if d is not None:
-                views[c.name].append(occlude(d, rng) if rng.uniform() < 0.25 else d)
-    assert sum(len(d) < board.n_corners for v in views.values() for d in v) > 40
-    start = []
-    for c in cams:
-        close = [project_board(c, board, p, rng=rng, noise_px=0.1, key=str(k))
-                 for k, p in enumerate(board_poses_for_camera(c, board, 20, rng, partial=0.3))]
-        start.append(calibrate_intrinsics(c.name, board, [d for d in close if d is not None], c.size).camera)
-    res = calibrate_extrinsics(start, board, views, origin="floor", floor_key=str(len(poses) - 1), fix_intrinsics=False)
+    session = board_session(cams, board, rng, moments=80, noise_px=0.1)
+    assert sum(len(d) < board.n_corners for v in session.views.values() for d in v) > 40
+    start = [calibrate_intrinsics(c.name, board, session.closeups[c.name], c.size).camera for c in cams]
+    res = calibrate_extrinsics(start, board, session.views, origin="floor", floor_key=session.floor_key,
+                               fix_intrinsics=False)
     for c, e in zip(cams, res.cameras):
         dc, dr = pose_errors(c, e)
         assert dc < 3.0 and dr < 0.15, (c.name, dc, dr)

@@ -18,7 +18,7 @@ from trackerd.calibrate.boards import Board, Detection, board_texture
 from trackerd.model.camera import Camera, rodrigues
 
 __all__ = ["BoardPose", "FLOOR", "render_board", "project_board", "occlude", "rig_around", "board_poses_for_rig",
-           "board_poses_for_camera", "look_rotation"]
+           "board_poses_for_camera", "look_rotation", "BoardSession", "board_session"]
 
 
 @dataclass(frozen=True)
@@ -223,3 +223,34 @@ def board_poses_for_camera(cam: Camera, board: Board, n: int, rng: np.random.Gen
         else:
             raise ValueError(f"no board pose found for camera {cam.name} (board too large for the image?)")
     return out
+
+
+@dataclass
+class BoardSession:
+    """The detections of a simulated calibration session (:func:`board_session`)."""
+
+    views: dict[str, list[Detection]]      # camera -> the rig moments it sees, the floor moment last
+    closeups: dict[str, list[Detection]]   # camera -> its own close views (for its intrinsics)
+    floor_key: str                         # the key of the moment with the board on the floor (FLOOR)
+
+
+def board_session(cams: list[Camera], board: Board, rng: np.random.Generator, *, moments: int = 80,
+                  closeups: int = 20, noise_px: float = 0.1, occluded: float = 0.25,
+                  centre=(0.0, 0.0, 1.0), spread=(0.8, 0.8, 0.5)) -> BoardSession:
+    """A calibration session projected through ``cams`` (:func:`project_board`, ``noise_px``): the board
+    at ``moments`` poses around ``centre`` (:func:`board_poses_for_rig`), a fraction ``occluded`` of the
+    views cut by :func:`occlude`, then lying on the floor (:data:`FLOOR`); and ``closeups`` views of it
+    close to each camera, 30 % of them partly out of the image."""
+    poses = board_poses_for_rig(cams, board, moments, rng, centre=centre, spread=spread) + [FLOOR]
+    views: dict[str, list[Detection]] = {c.name: [] for c in cams}
+    for k, p in enumerate(poses):
+        for c in cams:
+            d = project_board(c, board, p, rng=rng, noise_px=noise_px, key=str(k))
+            if d is not None:
+                views[c.name].append(occlude(d, rng) if rng.uniform() < occluded else d)
+    close: dict[str, list[Detection]] = {}
+    for c in cams:
+        ds = [project_board(c, board, p, rng=rng, noise_px=noise_px, key=str(k))
+              for k, p in enumerate(board_poses_for_camera(c, board, closeups, rng, partial=0.3))]
+        close[c.name] = [d for d in ds if d is not None]
+    return BoardSession(views, close, str(len(poses) - 1))
