@@ -11,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import yaml
 
 from trackerd import cli
 from trackerd.calibrate.boards import detect_board, parse_board
@@ -219,7 +220,8 @@ def test_extrinsics_errors():
 def rendered_rig(tmp_path_factory):
     """4 cameras (480 x 360), a checkerboard (7 x 6 inner corners, 10 cm) in 20 moments, rendered to one
     folder of PNGs per camera (image k of every folder = moment k); the true calibration (truth.toml) and
-    its intrinsics alone (intrinsics.toml, as ``calib intrinsics`` writes them); the detections."""
+    its intrinsics alone (intrinsics.toml, as ``calib intrinsics`` writes them); a recording manifest
+    over the images; the detections."""
     root = tmp_path_factory.mktemp("rig")
     rng = np.random.default_rng(7)
     board = parse_board("checkerboard:7x6:0.1")
@@ -237,6 +239,9 @@ def rendered_rig(tmp_path_factory):
                 views[c.name].append(d)
     save_calibration(cams, root / "truth.toml")
     save_calibration([replace(c, R=np.eye(3), t=np.zeros(3)) for c in cams], root / "intrinsics.toml")
+    (root / "manifest.yaml").write_text(yaml.safe_dump({
+        "fps": 25.0, "calibration": "truth.toml", "source": "synthetic",
+        "cameras": [{"name": c.name, "images": f"{c.name}/img%d.png"} for c in cams]}))
     return root, cams, board, views
 
 
@@ -246,7 +251,8 @@ def _sources(root: Path, cams) -> list[str]:
 
 def test_cli_extrinsics_then_check(rendered_rig, tmp_path, capsys):
     """``calib extrinsics`` from the cameras' intrinsics recovers the rendered rig within 3 mm and 0.1
-    degree; ``calib check`` finds the true calibration fitting and a camera moved by 3 cm not."""
+    degree; ``calib check`` on the recording finds the true calibration fitting and a camera moved by
+    3 cm not."""
     root, cams, board, views = rendered_rig
     out = tmp_path / "rig.toml"
     rep = tmp_path / "rep.json"
@@ -267,8 +273,8 @@ def test_cli_extrinsics_then_check(rendered_rig, tmp_path, capsys):
     assert [c["name"] for c in report["cameras"]] == [c.name for c in cams]
     assert all(c["rms_px"] < 0.3 and c["shared_views"] > 0 for c in report["cameras"])
     assert sorted(p.name for p in (tmp_path / "figs").iterdir()) == [f"reprojection_{c.name}.png" for c in cams]
-    assert cli.main(["calib", "check", str(root / "truth.toml"), "--board", board.spec, "--step", "2", "--report",
-                     str(tmp_path / "t.json"), *_sources(root, cams)]) == 0
+    assert cli.main(["calib", "check", str(root / "truth.toml"), str(root), "--board", board.spec, "--step", "2",
+                     "--report", str(tmp_path / "t.json")]) == 0
     assert "reprojection error of" in capsys.readouterr().out
     good = {c["name"]: c["rms_px"] for c in json.loads((tmp_path / "t.json").read_text())["cameras"]}
     moved = [replace(c, t=c.t + np.array([0.03, 0, 0])) if c.name == "cam2" else c for c in cams]
@@ -288,6 +294,27 @@ def test_cli_intrinsics_writes_a_calibration_trackerd_reads(rendered_rig, tmp_pa
     assert abs(e.K[0, 0] / c.K[0, 0] - 1) < 0.01 and np.abs(e.K[:2, 2] - c.K[:2, 2]).max() < 4.0
     meta = out.read_text()
     assert "adjusted = true" in meta and "error = 0.0\n" not in meta
+
+
+def test_cli_intrinsics_from_a_video(tmp_path, capsys):
+    """A video source: every ``--step``-th frame is examined, views are named by their frame number."""
+    board = parse_board("checkerboard:7x6:0.05")
+    rng = np.random.default_rng(8)
+    cam = Camera.looking_at("v", [0, -3, 1.5], [0, 0, 1], 480, 360, fov_x_deg=65, dist=[-0.1, 0.02, 0, 0, 0])
+    path = tmp_path / "v.avi"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, cam.size)
+    assert w.isOpened()
+    for p in board_poses_for_camera(cam, board, 16, rng):
+        w.write(cv2.cvtColor(render_board(cam, board, p, rng=rng), cv2.COLOR_GRAY2BGR))
+    w.release()
+    out = tmp_path / "v.toml"
+    rep = tmp_path / "v.json"
+    assert cli.main(["calib", "intrinsics", "--board", board.spec, "--out", str(out), "--step", "2", "--report",
+                     str(rep), f"v={path}"]) == 0
+    assert "board in 8 of 8 views" in capsys.readouterr().out
+    (e,) = load_calibration(out)
+    assert abs(e.K[0, 0] / cam.K[0, 0] - 1) < 0.01 and np.abs(e.K[:2, 2] - cam.K[:2, 2]).max() < 5.0
+    assert json.loads(rep.read_text())["cameras"][0]["worst_view"].startswith(f"{path}#")
 
 
 def test_cli_errors_name_file_field_expectation(rendered_rig, tmp_path, capsys):
