@@ -2,8 +2,8 @@
 from where the calibration puts them.
 
 :func:`reprojection` places the board of every synchronised set in the world with the cameras held
-fixed: the pose that minimises the reprojection error over all cameras that see it (Levenberg-Marquardt from
-the best single camera's pose). A set seen by one camera only gives that camera's own board pose, which
+fixed: the pose that minimises the reprojection error over all cameras that see it
+(Levenberg-Marquardt from the best single camera's pose). A set seen by one camera only gives that camera's own board pose, which
 tests its intrinsics alone; a set seen by several tests the extrinsics too. Per camera the figures are
 the RMS, median, 95th percentile and largest corner error (px), the views and corners they come from,
 the coverage of the image, and how many of the views were shared with another camera.
