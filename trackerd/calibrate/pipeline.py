@@ -74,6 +74,8 @@ def run_intrinsics(sources: list[CameraSource], board: Board, out: Path | None, 
     """Intrinsics of each source's camera; the rig (extrinsics: identity) written to ``out`` if given."""
     if max_views < 3:
         raise CalibrationError(None, "--max-views", "at least 3 views per camera", max_views)
+    if max_view_rms is not None and not max_view_rms > 0:
+        raise CalibrationError(None, "--max-view-rms", "a positive RMS in pixels", max_view_rms)
     detected = detect_sources(sources, board, step=step)
     results, stats = [], {}
     for nm, d in detected.items():
@@ -171,6 +173,8 @@ def run_check(calibration: Path, board: Board, views: dict[str, list[Detection]]
 def detect_recording(recording, board: Board, *, step: int = 1) -> dict[str, list[Detection]]:
     """Board detections in an opened :class:`~trackerd.formats.recording.Recording`, every ``step``-th frame
     (the view key is the frame index)."""
+    if step < 1:
+        raise CalibrationError(None, "--step", "a whole number >= 1", step)
     views: dict[str, list[Detection]] = {e.name: [] for e in recording.entries}
     for i, imgs in enumerate(recording.iter_frames()):
         if i % step:
