@@ -329,6 +329,9 @@ def test_cli_errors_name_file_field_expectation(rendered_rig, tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert cli.main(["calib", "intrinsics", "--board", board.spec, "--out", str(out), f"cam0={tmp_path / 'empty'}"]) == 78
     assert "empty: images: expected image files" in capsys.readouterr().err
+    assert cli.main(["calib", "intrinsics", "--board", board.spec, "--out", str(out), "--step", "0",
+                     *_sources(root, cams[:1])]) == 78
+    assert "--step: expected a whole number >= 1, got 0" in capsys.readouterr().err
     save_calibration(cams[:1], tmp_path / "one.toml")
     assert cli.main(["calib", "extrinsics", "--board", board.spec, "--intrinsics", str(tmp_path / "one.toml"),
                      "--out", str(out), *_sources(root, cams[:2])]) == 78
