@@ -213,9 +213,13 @@ def write_figures(figs: list[CameraFigures], folder, *, scale: float | None = No
     """One PNG per camera in ``folder`` (``reprojection_<camera>.png``): the detected corners over the
     image with their residual vectors magnified ``scale`` times (default: so that the 95th percentile
     spans 5 % of the image's larger side), and the histogram of the corner errors."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise CalibrationError(None, "--figures", "matplotlib for the figures: pip install 'trackerd[plots]'",
+                               "not installed") from None
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
