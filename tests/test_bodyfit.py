@@ -72,3 +72,53 @@ def test_fit_needs_frames():
     eng = SwarmEngine(cams, start, paper_config(8, 1), device=DEV, use_graph=False)
     with pytest.raises(ValueError, match="no frames"):
         fit_body(eng, start, [], rng=rng)
+
+
+def test_a_fit_spread_over_frames_equals_the_fit_in_one_go():
+    """fit_steps with the swarm tracking between its steps (as the tracker runs it, a few launches a
+    frame) gives the same body as fit_body on the same window and seed."""
+    from trackerd.track.bodyfit import fit_steps
+    rng, start, truth, cams, window = _scene(seed=7, frames=3)
+    eng = SwarmEngine(cams, start, paper_config(32, 2), device=DEV, use_graph=False)
+    whole = fit_body(eng, start, window, rng=np.random.default_rng(1), population=32, generations=3)
+    steps = fit_steps(eng, start, window, rng=np.random.default_rng(1), population=32, generations=3)
+    n = 0
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            sliced = done.value
+            break
+        n += 1
+        eng.set_observations(window[0].sils, window[0].dists)   # a tracked frame between the steps
+        eng.set_center(window[0].state)
+        eng.run_frame()
+    assert n == 3 * (1 + 3)                  # one step per window frame: the start's score, then each generation's
+    assert sliced.scales == whole.scales and sliced.dz == whole.dz
+    assert sliced.fitness_after == pytest.approx(whole.fitness_after, abs=1e-6)
+
+
+def test_the_tracker_fits_the_body_beside_the_tracking_and_reports_it(tmp_path):
+    """A track of a synthetic recording: the window fills, the fit runs a launch a frame, the frame
+    that takes the fitted body reports its dimensions, and a fixed body is never fitted."""
+    from tiny import tiny_recording, tiny_tracker, tracker_config
+    from trackerd.formats.recording import Recording
+    from trackerd.imaging.config import ProcessingConfig
+    from trackerd.track.offline import recording_observations, tracking_cameras
+    from trackerd.track.tracker import Tracker
+    rec = Recording.open(tiny_recording(tmp_path / "rec", 14))
+    proc = ProcessingConfig.from_dict({"tracking_size": [120, 68]})
+    cams = tracking_cameras(rec, proc.tracking_size)
+    obs = [o for _, _, o, _ in recording_observations(rec, proc, 0, 14)]
+    cfg = tracker_config(tiny_tracker(4), body_fit_rounds=1, body_fit_window=3, body_fit_spacing=1,
+                         body_fit_slice=1, body_fit_generations=2, body_fit_population=16)
+    trk = Tracker(cams, "auto", cfg)
+    ests = [trk.step(o, i) for i, o in enumerate(obs)]
+    reported = [e.frame for e in ests if e.body_dims is not None]
+    assert reported[0] == 0                              # the start's body
+    assert trk.fits_done == 1
+    # window frames 1-3, then (1 + 2 generations) x 3 launches, one a frame: done on frame 12
+    assert trk.body.name.endswith("+fit")              # this window's fit beats the start's body
+    assert reported[1:] == [12] and ests[12].body_dims["upper_leg_len"] == pytest.approx(trk.body.upper_leg_len)
+    fixed = Tracker(cams, rec.body_dims, cfg)
+    assert all(fixed.step(o, i).body_dims is None or i == 0 for i, o in enumerate(obs[:6])) and fixed.fits_done == 0

@@ -11,7 +11,9 @@ with that body. One launch scores a whole generation on one frame (each particle
 body: :meth:`SwarmEngine.evaluate_bodies`). The search is a cross-entropy method in log-scale with
 the factors bounded to ``1 ± range`` of the start's body and a weak pull towards it, so a proportion
 the silhouettes do not show stays where it was. Tracking then goes on with the fitted body and the
-poses adapt to it; a second fit on a later window refines it (``advanced.body_fit_rounds``).
+poses adapt to it; a second fit on a later window refines it (``advanced.body_fit_rounds``). The
+tracker spreads a fit over frames, ``advanced.body_fit_slice`` launches a frame (:func:`fit_steps`),
+so no frame waits for a whole fit.
 """
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ import numpy as np
 
 from trackerd.model.body import DIM_FIELDS, DOF_INDEX, BodyDims
 
-__all__ = ["FIT_GROUPS", "FitFrame", "BodyFit", "fit_body", "apply_scales"]
+__all__ = ["FIT_GROUPS", "FitFrame", "BodyFit", "fit_body", "fit_steps", "apply_scales"]
 
 # parameter group -> the BodyDims fields it scales (left and right share their dimensions)
 FIT_GROUPS: dict[str, tuple[str, ...]] = {
@@ -93,9 +95,24 @@ def _vectors(body: BodyDims, log_scales: np.ndarray) -> np.ndarray:
 def fit_body(engine, body: BodyDims, frames: list[FitFrame], *, rng: np.random.Generator,
              population: int = 48, generations: int = 8, scale_range: float = 0.2,
              dz_range: float = 0.08, prior: float = 0.02) -> BodyFit:
-    """Fit ``body``'s proportions to ``frames`` (see the module docstring) on ``engine`` (its
-    observations are replaced; set the tracked frame's again afterwards). ``prior``: the cost per
-    unit of squared log-scale that pulls every factor towards 1."""
+    """Fit ``body``'s proportions to ``frames`` in one go (see the module docstring and
+    :func:`fit_steps`, which it runs to the end)."""
+    steps = fit_steps(engine, body, frames, rng=rng, population=population, generations=generations,
+                      scale_range=scale_range, dz_range=dz_range, prior=prior)
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
+
+
+def fit_steps(engine, body: BodyDims, frames: list[FitFrame], *, rng: np.random.Generator,
+              population: int = 48, generations: int = 8, scale_range: float = 0.2,
+              dz_range: float = 0.08, prior: float = 0.02):
+    """The body fit as a generator that yields after each scoring of one frame of the window (one
+    launch), so a caller can spread the fit over frames; it returns the :class:`BodyFit`. ``engine``'s
+    observations are replaced at every step; ``prior``: the cost per unit of squared log-scale that
+    pulls every factor towards 1."""
     if not frames:
         raise ValueError("fit_body: no frames")
     n = min(population, engine.P)
@@ -107,23 +124,28 @@ def fit_body(engine, body: BodyDims, frames: list[FitFrame], *, rng: np.random.G
     hi = -lo
     elite = max(4, n // 4)
 
-    def score(cands: np.ndarray) -> np.ndarray:
+    def score(cands: np.ndarray, out: np.ndarray):
         rows = _vectors(body, cands[:, :G])
-        total = np.zeros(len(cands))
+        out[:] = 0.0
         for fr in frames:
             states = np.tile(fr.state, (len(cands), 1))
             states[:, _ROOT_Z] += cands[:, G]
             engine.set_observations(fr.sils, fr.dists, fr.valid, fr.images)
-            total += engine.evaluate_bodies(states, rows)[0]
-        return total / len(frames) + prior * (cands[:, :G] ** 2).sum(axis=1)
+            out += engine.evaluate_bodies(states, rows)[0]
+            yield
+        out /= len(frames)
+        out += prior * (cands[:, :G] ** 2).sum(axis=1)
 
     zero = np.zeros((1, G + 1))
-    before = float(score(zero)[0])
+    f0 = np.zeros(1)
+    yield from score(zero, f0)
+    before = float(f0[0])
     best, best_f = zero[0].copy(), before
+    f = np.zeros(n)
     for _ in range(generations):
         cands = np.clip(mean + sd * rng.standard_normal((n, G + 1)), lo, hi)
         cands[0] = best                         # elitism: the best so far is always scored again
-        f = score(cands)
+        yield from score(cands, f)
         order = np.argsort(f)
         if f[order[0]] < best_f:
             best, best_f = cands[order[0]].copy(), float(f[order[0]])

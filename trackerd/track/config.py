@@ -152,6 +152,9 @@ class AdvancedConfig(Struct, forbid_unknown_fields=True, kw_only=True):
     """Candidate bodies per generation of the fit."""
     body_fit_generations: Count = 8
     """Generations of the fit's search."""
+    body_fit_slice: Annotated[int, Meta(ge=0)] = 2
+    """Launches of the fit per tracked frame (each scores one window frame's candidates), so the fit
+    runs beside the tracking; 0: the whole fit in the frame that fills the window."""
     # --- the budget the daemon chooses (budget: auto)
     budget_share: Annotated[float, Meta(gt=0.0, le=1.0)] = 0.5
     """The share of the frame period the PSO may take with ``budget: auto``."""

@@ -21,7 +21,7 @@ from trackerd.model.camera import Camera
 from trackerd.records import Observation, PoseEstimate
 from trackerd.track import appearance as appear
 from trackerd.track.appearance import AppearanceModel
-from trackerd.track.bodyfit import FitFrame, fit_body
+from trackerd.track.bodyfit import FitFrame, fit_steps
 from trackerd.track.config import TrackerConfig
 from trackerd.track.engine import SwarmEngine
 from trackerd.track.start import AutomaticStart, silhouette_center
@@ -57,6 +57,7 @@ class Tracker:
         self._window: list[FitFrame] = []
         self._tracked = 0               # tracked frames since the start (the window's spacing)
         self._new_body = False          # this frame set a new body: its estimate reports the dims
+        self._fit = None                # a body fit in progress (trackerd.track.bodyfit.fit_steps)
         self.fit_rng = np.random.default_rng(self.config.seed + 7919)
 
     # ------------------------------------------------------------------ helpers
@@ -140,7 +141,7 @@ class Tracker:
         self.body = body
         self.engine.set_body(body)
         self._new_body = True
-        self._window, self._tracked = [], 0
+        self._window, self._tracked, self._fit = [], 0, None
         self._set_appearance(appearance)
         self.initialized = True
         self.lost_count = 0
@@ -180,6 +181,7 @@ class Tracker:
         return model
 
     def reset(self) -> None:
+        self._fit = None                # a fit of the lost track's frames is dropped
         self.initialized = False
         self.lost_count = 0
         self.last_state = None
@@ -249,31 +251,48 @@ class Tracker:
         return self._masked(frame, res, valid, status, t0)
 
     def _collect_for_fit(self, frame, state, maps) -> None:
-        """Put every ``body_fit_spacing``-th tracked frame into the window; a full window is fitted.
-        ``maps()`` gives the frame's (silhouettes, distances, valid, images), asked for only when the
-        frame goes into the window (the device path copies its maps to the host then only)."""
+        """Put every ``body_fit_spacing``-th tracked frame into the window; a full window starts a fit,
+        which then goes on ``body_fit_slice`` launches a frame (all at once with 0). ``maps()`` gives
+        the frame's (silhouettes, distances, valid, images), asked for only when the frame goes into
+        the window or a fit step replaced the engine's maps (the device path copies them then only)."""
         a = self.config.advanced
         if self.body_mode == "fixed" or self.fits_done >= a.body_fit_rounds:
             return
-        self._tracked += 1
-        if self._tracked % a.body_fit_spacing:
-            return
-        sils, dists, valid, images = maps()
-        self._window.append(FitFrame(np.array(state, np.float64), [np.array(m) for m in sils],
-                                     [np.array(m) for m in dists], np.array(valid),
-                                     [None if m is None else np.array(m) for m in images]))
-        if len(self._window) < a.body_fit_window:
-            return
+        if self._fit is None:
+            self._tracked += 1
+            if self._tracked % a.body_fit_spacing:
+                return
+            sils, dists, valid, images = maps()
+            self._window.append(FitFrame(np.array(state, np.float64), [np.array(m) for m in sils],
+                                         [np.array(m) for m in dists], np.array(valid),
+                                         [None if m is None else np.array(m) for m in images]))
+            if len(self._window) < a.body_fit_window:
+                return
+            self._fit = fit_steps(self.engine, self.body, self._window, rng=self.fit_rng,
+                                  population=a.body_fit_population, generations=a.body_fit_generations,
+                                  scale_range=a.body_fit_range)
+            self._fit_ms, self._window = 0.0, []
         t0 = time.perf_counter()
-        fit = fit_body(self.engine, self.body, self._window, rng=self.fit_rng,
-                       population=a.body_fit_population, generations=a.body_fit_generations,
-                       scale_range=a.body_fit_range)
-        self._window = []
+        fit, n = None, 0
+        while a.body_fit_slice == 0 or n < a.body_fit_slice:
+            try:
+                next(self._fit)
+            except StopIteration as done:
+                fit = done.value
+                break
+            n += 1
+        self.engine.set_observations(*maps())       # the fit replaced this frame's maps
+        self._fit_ms += (time.perf_counter() - t0) * 1e3
+        if fit is not None:
+            self._fit = None
+            self._apply_fit(frame, fit)
+
+    def _apply_fit(self, frame, fit) -> None:
+        a = self.config.advanced
         self.fits_done += 1
-        self.engine.set_observations(sils, dists, valid, images)   # the fit replaced this frame's maps
         log.info("frame %d: body fit %d of %d: fitness %.4f -> %.4f over the window (%.0f ms); %s", frame,
-                 self.fits_done, a.body_fit_rounds, fit.fitness_before, fit.fitness_after,
-                 (time.perf_counter() - t0) * 1e3, ", ".join(f"{k} x{v:.3f}" for k, v in fit.scales.items()))
+                 self.fits_done, a.body_fit_rounds, fit.fitness_before, fit.fitness_after, self._fit_ms,
+                 ", ".join(f"{k} x{v:.3f}" for k, v in fit.scales.items()))
         if fit.fitness_after >= fit.fitness_before:
             return
         self.body = fit.body
