@@ -252,9 +252,10 @@ class Tracker:
 
     def _collect_for_fit(self, frame, state, maps) -> None:
         """Put every ``body_fit_spacing``-th tracked frame into the window; a full window starts a fit,
-        which then goes on ``body_fit_slice`` launches a frame (all at once with 0). ``maps()`` gives
-        the frame's (silhouettes, distances, valid, images), asked for only when the frame goes into
-        the window or a fit step replaced the engine's maps (the device path copies them then only)."""
+        which then goes on ``body_fit_slice`` launches a frame (all at once with 0); the fit's steps
+        replace the engine's maps, and the next frame sets its own. ``maps()`` gives the frame's
+        (silhouettes, distances, valid, images), asked for only when the frame goes into the window
+        (the device path copies them to the host then only)."""
         a = self.config.advanced
         if self.body_mode == "fixed" or self.fits_done >= a.body_fit_rounds:
             return
@@ -281,7 +282,6 @@ class Tracker:
                 fit = done.value
                 break
             n += 1
-        self.engine.set_observations(*maps())       # the fit replaced this frame's maps
         self._fit_ms += (time.perf_counter() - t0) * 1e3
         if fit is not None:
             self._fit = None
