@@ -55,9 +55,11 @@ timing:
   deadline_ms: 100               # end-to-end (capture -> published) budget per frame set
 
 rerun:
-  mode: serve                    # the operator runs: rerun rerun+http://rig:9876/relay
-  port: 9876
-  memory_limit: 512MiB
+  mode: web                      # rerun's web viewer and its relay, served by the daemon (docs/viewer.md)
+  web_port: 9090                 # the page; bound to 127.0.0.1 (allow_remote: true for another bind)
+  port: 9876                     # the relay the page streams from: a tunnel needs both ports. From a laptop:
+  memory_limit: 512MiB           #   ssh -N -L 9090:127.0.0.1:9090 -L 9876:127.0.0.1:9876 rig
+                                 # then open the URL the daemon prints (http://127.0.0.1:9090/?url=...)
 
 # record_input:                  # also record the raw input while tracking (replayable)
 #   path: /var/lib/trackerd/recordings/session1

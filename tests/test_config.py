@@ -109,6 +109,14 @@ record_input: rec
     assert cfg.record_input.path == tmp_path / "rec"
 
 
+def test_rerun_web_section(tmp_path):
+    cfg = load_config(write(tmp_path, MINIMAL + "rerun: {mode: web, web_port: 0, port: 0, linger_s: 30}\n"))
+    r = cfg.rerun
+    assert (r.mode, r.bind, r.web_port, r.port, r.linger_s) == ("web", "127.0.0.1", 0, 0, 30.0)
+    r = load_config(write(tmp_path, MINIMAL + "rerun: web\n")).rerun
+    assert (r.web_port, r.port, r.linger_s, r.allow_remote) == (9090, 9876, 0.0, False)
+
+
 def test_recording_supplies_sources(tmp_path):
     cfg = load_config(write(tmp_path, "recording: rec\nsources: {pacing: max}\n"))
     assert cfg.recording == tmp_path / "rec" and cfg.sources.pacing == "max"
@@ -134,6 +142,10 @@ def test_recording_supplies_sources(tmp_path):
     (MINIMAL + "rerun: {mode: save}\n", "rerun.path", ".rrd"),
     (MINIMAL + "rerun: {mode: serve, memory_limit: '0'}\n", "rerun.memory_limit", "never 0"),
     (MINIMAL + "rerun: {mode: serve, bind: 0.0.0.0}\n", "rerun.bind", "loopback"),
+    (MINIMAL + "rerun: {mode: web, bind: 0.0.0.0}\n", "rerun.bind", "loopback"),
+    (MINIMAL + "rerun: {mode: web, port: 9000, web_port: 9000}\n", "rerun.web_port", "other than rerun.port"),
+    (MINIMAL + "rerun: {mode: web, linger_s: -1}\n", "rerun.linger_s", "number"),
+    (MINIMAL + "rerun: {mode: serve, port: 0}\n", "rerun.port", "integer"),
     (MINIMAL + "body: {height: 7}\n", "body.height", "number"),
     (MINIMAL + "processing: {threshold: 300}\n", "processing.threshold", "[0, 255]"),
     (MINIMAL + "processing: {thresold: 30}\n", "processing.thresold", "a key of"),

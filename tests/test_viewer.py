@@ -344,6 +344,61 @@ def test_serve_binds_loopback_only():
     assert _listeners(port) == []                       # close() shuts the server down
 
 
+def test_web_sink_serves_the_viewer_page_and_its_relay_on_loopback():
+    """The server side of ``--rerun web`` without a browser: the page (rerun's web viewer from the
+    wheel) over HTTP, the relay the page's URL names, both on 127.0.0.1 only."""
+    import urllib.parse
+    import urllib.request
+
+    v = RerunViewer(make_cameras(), BODY, sink="web", target="127.0.0.1:0", relay_port=0)
+    try:
+        m = re.fullmatch(r"http://127\.0\.0\.1:(\d+)/\?url=(.+)", v.web_url)
+        assert m, v.web_url
+        web_port = int(m.group(1))
+        relay = urllib.parse.unquote(m.group(2))
+        assert relay == v.uri and re.fullmatch(r"rerun\+http://127\.0\.0\.1:(\d+)/(proxy|relay)", relay), relay
+        relay_port = int(re.search(r":(\d+)/", relay).group(1))
+        assert relay_port != web_port
+        deadline = time.monotonic() + 10
+        page = None
+        while page is None and time.monotonic() < deadline:
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{web_port}/", timeout=5) as r:
+                    page = (r.status, r.read().decode("utf-8", "replace"))
+            except OSError:
+                time.sleep(0.2)
+        assert page is not None and page[0] == 200
+        assert "<html" in page[1].lower() and "re_viewer_bg.wasm" in page[1], page[1][:300]   # the viewer app
+        for port in (web_port, relay_port):
+            addrs = _listeners(port)
+            assert addrs == ["0100007F"], (port, addrs)
+    finally:
+        v.close()
+
+
+def test_swarm_is_sampled_only_for_every_nth_estimate(tmp_path, scene):
+    cams, images, obs = scene
+    v = RerunViewer(cams, BODY, sink="memory", show_swarm=True, swarm_every=3, image_every=100)
+    rng = np.random.default_rng(1)
+    due = []
+    for k, e in enumerate(make_estimates(7)):
+        d = v.swarm_due()
+        due.append(d)
+        assert v.submit(e, swarm=rng.normal(size=(40, 26)) if d else None)
+    v.close()
+    assert due == [True, False, False, True, False, False, True]
+    assert not RerunViewer([], BODY, sink="memory").swarm_due()        # show_swarm off: never read the swarm
+    rrd = tmp_path / "swarm.rrd"
+    rrd.write_bytes(v.memory.drain_as_bytes())
+    chunks = read(rrd)
+    strips = temporal(chunks, "/world/optimizer/swarm", "LineStrips3D:strips")
+    assert sorted(strips) == [100, 103, 106]
+    from trackerd.model.body import BONES
+    assert all(len(v) == 40 * len(BONES) for v in strips.values())     # each particle's skeleton
+    gbest = temporal(chunks, "/optimizer/gbest", "Scalars:scalars", timeline="pso_iteration")
+    assert len(gbest) == 7 * 3                  # every estimate's gbest per iteration
+
+
 def test_serve_on_a_busy_port_is_a_clear_error():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -358,7 +413,11 @@ def test_remote_bind_needs_allow_remote_and_bad_targets():
     with pytest.raises(ConfigError, match="rerun connect"):
         RerunViewer([], BODY, sink="connect", target="http://example:9876")
     with pytest.raises(ConfigError, match="one of save"):
-        RerunViewer([], BODY, sink="web")
+        RerunViewer([], BODY, sink="browser")
+    with pytest.raises(ConfigError, match="loopback"):
+        RerunViewer([], BODY, sink="web", target="0.0.0.0:9999")
+    with pytest.raises(ConfigError, match="other than the relay"):
+        RerunViewer([], BODY, sink="web", target="127.0.0.1:9999", relay_port=9999)
     with pytest.raises(ConfigError, match="unique camera names"):
         RerunViewer([make_cameras()[0], make_cameras()[0]], BODY)
     assert parse_serve_address(None) == ("127.0.0.1", 9876)
@@ -384,7 +443,11 @@ def test_rerun_argument_parsing():
     assert p.parse_args(["rec", "--rerun", "serve", "0.0.0.0:1"]).rerun == ("serve", "0.0.0.0:1")
     assert p.parse_args(["--rerun=connect=rerun+http://h:1/proxy"]).rerun == ("connect", "rerun+http://h:1/proxy")
     assert p.parse_args(["--rerun", "spawn"]).rerun == ("spawn", None)
-    for bad in (["--rerun", "save"], ["--rerun", "web"], ["--rerun", "serve", "1", "rec"]):
+    web = p.parse_args(["rec", "--rerun", "web", "127.0.0.1:0", "--rerun-relay-port", "0"])
+    assert web.rerun == ("web", "127.0.0.1:0") and web.rerun_relay_port == 0 and not web.rerun_allow_remote
+    assert p.parse_args(["--rerun", "web"]).rerun == ("web", None)
+    for bad in (["--rerun", "save"], ["--rerun", "browser"], ["--rerun", "serve", "1", "rec"],
+                ["--rerun", "web", "1", "2"]):
         with pytest.raises(SystemExit):
             p.parse_args(bad)
 
@@ -506,3 +569,46 @@ def test_render_overlay_script(tmp_path):
     assert r.returncode == 0, r.stderr
     data = out.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20_000
+
+
+def test_replay_with_rerun_swarm_logs_the_sampled_particles(tmp_path, capsys):
+    """The pipeline reads the swarm only for the viewer's sampled estimates and logs their skeletons."""
+    import json
+
+    from tiny import tiny_recording, tiny_tracker
+
+    from trackerd.cli import main
+    from trackerd.model.body import BONES
+
+    rec = tiny_recording(tmp_path / "rec", frames=8, cameras=3, size=(120, 68))
+    rrd = tmp_path / "swarm.rrd"
+    rc = main(["replay", str(rec), "--speed", "max", "--tracker", json.dumps(tiny_tracker(3)), "--device", "cpu",
+               "--endpoint", "tcp://127.0.0.1:*", "--rerun", "save", str(rrd), "--rerun-swarm"])
+    assert rc == 0
+    chunks = read(rrd)
+    strips = temporal(chunks, "/world/optimizer/swarm", "LineStrips3D:strips")
+    fitness = temporal(chunks, "/metrics/fitness", "Scalars:scalars")
+    assert strips and set(strips) < set(fitness)               # some estimates, not all
+    assert all(0 < len(v) <= 32 * len(BONES) and len(v) % len(BONES) == 0 for v in strips.values())
+    assert temporal(chunks, "/optimizer/gbest", "Scalars:scalars", timeline="pso_iteration")
+
+
+def test_linger_keeps_a_serving_viewer_until_stopped(capsys):
+    from trackerd.daemon.runner import linger_viewer
+
+    v = RerunViewer([], BODY, sink="serve", target=str(_free_port()))
+    try:
+        stop = threading.Event()
+        threading.Timer(0.5, stop.set).start()
+        t = time.monotonic()
+        linger_viewer(v, 60.0, stop)
+        assert 0.4 < time.monotonic() - t < 5.0
+        assert f"stays up for 60 s at {v.uri}" in capsys.readouterr().out
+        t = time.monotonic()
+        linger_viewer(v, 0.0, threading.Event())                # no linger: returns at once
+        assert time.monotonic() - t < 0.5
+    finally:
+        v.close()
+    mem = RerunViewer([], BODY, sink="memory")
+    linger_viewer(mem, 60.0, threading.Event())                 # nothing serves: nothing to wait for
+    mem.close()

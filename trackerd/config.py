@@ -38,7 +38,7 @@ __all__ = [
 ]
 
 SOURCE_KINDS = ("video", "images", "device", "url", "synthetic")
-RERUN_MODES = ("off", "save", "serve", "connect", "spawn")
+RERUN_MODES = ("off", "save", "serve", "web", "connect", "spawn")
 _DEVICE_RE = re.compile(r"^(cpu|cuda(:\d+)?)$")
 _LOOPBACK_HOSTS = {"127.0.0.1", "localhost", "::1", "[::1]", "lo"}
 
@@ -139,15 +139,17 @@ class TimingConfig:
 
 @dataclass
 class RerunConfig:
-    mode: str = "off"                       # off | save | serve | connect | spawn
+    mode: str = "off"                       # off | save | serve | web | connect | spawn
     path: Path | None = None                # save: the .rrd file
     address: str | None = None              # connect: rerun+http://host:9876/relay
-    port: int = 9876                        # serve: gRPC port
-    bind: str = "127.0.0.1"                 # serve: bind address (non-loopback needs allow_remote)
+    port: int = 9876                        # serve, web: the gRPC relay's port (web: 0 = any free port)
+    web_port: int = 9090                    # web: the HTTP port of the web viewer (0 = any free port)
+    bind: str = "127.0.0.1"                 # serve, web: bind address (non-loopback needs allow_remote)
     allow_remote: bool = False
     memory_limit: str = "512MiB"            # serve: server-side buffer bound
     images: bool = True                     # log the camera images (decimated)
     image_every: int = 5                    # log images every N-th frame set
+    linger_s: float = 0.0                   # serve, web: keep serving this long after the stream ends
 
 
 @dataclass
@@ -579,13 +581,14 @@ def _rerun(v: _Validator, value) -> RerunConfig:
         value = {"mode": value}
     key = "rerun"
     d = v.mapping(value, key)
-    v.no_unknown(d, key, {"mode", "path", "address", "port", "bind", "allow_remote", "memory_limit", "images",
-                          "image_every"})
+    v.no_unknown(d, key, {"mode", "path", "address", "port", "web_port", "bind", "allow_remote", "memory_limit",
+                          "images", "image_every", "linger_s"})
     r = RerunConfig()
     r.mode = v.string(d, "mode", key, r.mode, choices=RERUN_MODES)
     r.path = v.path(d, "path", key)
     r.address = v.string(d, "address", key, None, allow_none=True)
-    r.port = v.integer(d, "port", key, r.port, lo=1, hi=65535)
+    r.port = v.integer(d, "port", key, r.port, lo=0 if r.mode == "web" else 1, hi=65535)
+    r.web_port = v.integer(d, "web_port", key, r.web_port, lo=0, hi=65535)
     r.bind = v.string(d, "bind", key, r.bind)
     r.allow_remote = v.boolean(d, "allow_remote", key, r.allow_remote)
     r.memory_limit = v.string(d, "memory_limit", key, r.memory_limit)
@@ -594,12 +597,15 @@ def _rerun(v: _Validator, value) -> RerunConfig:
         raise v.err("rerun.memory_limit", "a positive size such as 512MiB or 25% (never 0)", r.memory_limit)
     r.images = v.boolean(d, "images", key, r.images)
     r.image_every = v.integer(d, "image_every", key, r.image_every, lo=1, hi=100_000)
+    r.linger_s = v.number(d, "linger_s", key, r.linger_s, lo=0.0)
     if r.mode == "save" and r.path is None:
         raise v.err("rerun.path", "the .rrd file to save into (rerun.mode: save)", None)
     if r.mode == "connect" and not r.address:
         raise v.err("rerun.address", "the viewer address, e.g. rerun+http://host:9876/relay (mode: connect)",
                     None)
-    if r.mode == "serve" and r.bind not in _LOOPBACK_HOSTS and not r.allow_remote:
+    if r.mode == "web" and r.port and r.port == r.web_port:
+        raise v.err("rerun.web_port", "a port other than rerun.port (the relay's)", r.web_port)
+    if r.mode in ("serve", "web") and r.bind not in _LOOPBACK_HOSTS and not r.allow_remote:
         raise v.err("rerun.bind", "a loopback address unless rerun.allow_remote is true", r.bind)
     return r
 

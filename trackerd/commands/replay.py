@@ -96,10 +96,14 @@ def add_replay_arguments(parser, *, recording: bool = True) -> None:
     add_rerun_argument(parser)
 
 
-def _rerun_doc(spec) -> dict | None:
+def rerun_doc(spec, args=None) -> dict | None:
+    """The config's ``rerun`` section that ``--rerun MODE [ARG]`` (and its companion options) ask for."""
     if not spec:
         return None
     mode, target = spec
+    remote = {"allow_remote": True} if getattr(args, "rerun_allow_remote", False) else {}
+    if getattr(args, "rerun_linger", 0.0):
+        remote["linger_s"] = float(args.rerun_linger)
     if mode == "save":
         return {"mode": "save", "path": str(Path(target).absolute())}
     if mode == "connect":
@@ -108,7 +112,12 @@ def _rerun_doc(spec) -> dict | None:
     if mode == "serve":
         from trackerd.outputs.viewer import parse_serve_address
         host, port = parse_serve_address(target)
-        return {"mode": "serve", "bind": host, "port": port}
+        return {"mode": "serve", "bind": host, "port": port, **remote}
+    if mode == "web":
+        from trackerd.outputs.viewer import DEFAULT_SERVE_PORT, DEFAULT_WEB_PORT, parse_serve_address
+        host, port = parse_serve_address(target, DEFAULT_WEB_PORT, field="--rerun web", allow_zero=True)
+        return {"mode": "web", "bind": host, "web_port": port,
+                "port": int(getattr(args, "rerun_relay_port", DEFAULT_SERVE_PORT)), **remote}
     return {"mode": mode}
 
 
@@ -187,7 +196,7 @@ def replay_doc(args, base: dict | None = None, recording=None) -> dict:
         doc["timing"] = tim
     if args.record_input is not None:
         doc["record_input"] = {"path": str(Path(args.record_input).absolute())}
-    rr = _rerun_doc(getattr(args, "rerun", None))
+    rr = rerun_doc(getattr(args, "rerun", None), args)
     if rr is not None:
         doc["rerun"] = rr
     return doc

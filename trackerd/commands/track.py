@@ -87,6 +87,14 @@ def run(args) -> int:
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if main else None
     try:
         summary = track_with_options(rec, target, opts, viewer=viewer, progress=not args.quiet)
+        if viewer is not None and getattr(args, "rerun_linger", 0.0) > 0:
+            from trackerd.daemon.runner import install_signal_handlers, linger_viewer
+            stop = threading.Event()
+            restore = install_signal_handlers(stop)      # a signal now ends the wait, not the finished run
+            try:
+                linger_viewer(viewer, args.rerun_linger, stop)
+            finally:
+                restore()
     except KeyboardInterrupt as e:
         return _stopped(target, e)
     finally:
@@ -94,8 +102,6 @@ def run(args) -> int:
             signal.signal(signal.SIGTERM, previous)
         if viewer is not None:
             viewer.close()
-    print(f"tracked {summary['frames']} frames in {summary['seconds']:.1f} s ({summary['fps']:.1f} fps), "
-          f"body {summary['body']}, states {summary['states']} -> {summary['output']}")
     return 0
 
 

@@ -22,7 +22,8 @@ import numpy as np
 
 from trackerd.errors import DecodeError, InputError
 from trackerd.records import PoseEstimate
-from trackerd.outputs.viewer import DEFAULT_CONNECT_URL, RerunViewer
+from trackerd.outputs.viewer import (DEFAULT_CONNECT_URL, DEFAULT_SERVE_PORT, DEFAULT_WEB_PORT, RerunViewer,
+                                     announce)
 
 log = logging.getLogger(__name__)
 
@@ -40,8 +41,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "'rerun rerun+http://HOST:PORT/relay'")
     g.add_argument("--connect", nargs="?", const=DEFAULT_CONNECT_URL, metavar="URL",
                    help=f"push to a running viewer (default {DEFAULT_CONNECT_URL})")
+    g.add_argument("--web", nargs="?", const=f"127.0.0.1:{DEFAULT_WEB_PORT}", metavar="[HOST:]PORT",
+                   help=f"serve rerun's web viewer (default 127.0.0.1:{DEFAULT_WEB_PORT}) and its relay "
+                        "(--relay-port); open the printed URL in a browser")
+    p.add_argument("--relay-port", type=int, default=DEFAULT_SERVE_PORT, metavar="PORT",
+                   help=f"--web: the gRPC port the browser streams from (default {DEFAULT_SERVE_PORT}; 0: any free)")
     p.add_argument("--allow-remote", action="store_true",
-                   help="--serve: allow binding a non-loopback address")
+                   help="--serve, --web: allow binding a non-loopback address")
     p.add_argument("--calibration", metavar="FILE", help="calibration file: cameras as frusta and camera views")
     p.add_argument("--body", default=None,
                    help="body preset for the cones (default: the one the stream names, else medium)")
@@ -67,6 +73,10 @@ def _sink(args) -> tuple[str, str | None]:
                                               "other hosts connect (unencrypted, unauthenticated)", host)
         _check_port_free(host, port)
         return "serve", args.serve
+    if args.web:
+        if args.web.startswith(("tcp://", "ipc://", "inproc://")):
+            raise InputError(None, "--web", "[HOST:]PORT (put --web after the ZeroMQ endpoint)", args.web)
+        return "web", args.web
     if args.connect:
         if args.connect.startswith(("tcp://", "ipc://", "inproc://")):
             raise InputError(None, "--connect", "a rerun URL (put --connect after the ZeroMQ endpoint)",
@@ -146,9 +156,12 @@ def run(args: argparse.Namespace) -> int:
         if cameras is not None and meta_cameras is not None and [c.name for c in cameras] != meta_cameras:
             log.warning("calibration cameras %s differ from the stream's %s", [c.name for c in cameras],
                         meta_cameras)
+        extra = {"relay_port": args.relay_port} if sink == "web" else {}
         v = RerunViewer(cameras, body, sink=sink, target=target, allow_remote=args.allow_remote,
-                        image_every=args.image_every, camera_labels=meta_cameras, queue_size=32)
-        if v.uri:
+                        image_every=args.image_every, camera_labels=meta_cameras, queue_size=32, **extra)
+        if v.web_url:
+            announce(v)
+        elif v.uri:
             print(f"rerun: {sink} {v.uri}", flush=True)
         return v
 

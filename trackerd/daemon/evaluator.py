@@ -84,6 +84,7 @@ class Evaluator:
             if len(trackers) > 1 else []
         self._consensus: tuple[np.ndarray, np.ndarray | None] | None = None
         self.wins = [0] * len(trackers)
+        self.last = 0               # the tracker whose estimate step() returned last
 
     def start(self) -> None:
         for w in self.workers:
@@ -91,6 +92,7 @@ class Evaluator:
 
     def step(self, obs: ObservationSet, stop: threading.Event) -> PoseEstimate:
         if not self.workers:
+            self.last = 0
             if self._lock is None:
                 return self.trackers[0].step(obs.observations, frame=obs.index, maps=obs.maps)
             with self._lock:
@@ -112,6 +114,7 @@ class Evaluator:
             raise RuntimeError(f"estimation failed on every device: {results[0]!r}")
         i, best = min(good, key=lambda ir: ir[1].fitness if math.isfinite(ir[1].fitness) else math.inf)
         self.wins[i] += 1
+        self.last = i
         if best.tracking_state == "tracking":
             prev = self._consensus[0] if self._consensus is not None else None
             self._consensus = (best.state.copy(), prev)
@@ -119,6 +122,10 @@ class Evaluator:
             self._consensus = None
         best.timings["device_index"] = float(i)
         return best
+
+    def swarm_sample(self, limit: int = 32) -> np.ndarray | None:
+        """Particle states of the swarm that gave the last estimate (Tracker.swarm_sample); call between steps."""
+        return self.trackers[self.last].swarm_sample(limit)
 
     def close(self, timeout: float) -> None:
         deadline = time.monotonic() + timeout

@@ -487,7 +487,9 @@ class Pipeline:
             self._count_error("publish_closed")
         if self.viewer is not None:
             try:
-                self.viewer.submit(est, obs, frameset=fs)
+                # the particles only for the viewer's sampled frames (a synchronising read of the swarm)
+                swarm = self.evaluator.swarm_sample() if self.viewer.swarm_due() else None
+                self.viewer.submit(est, obs, frameset=fs, swarm=swarm)
             except Exception:
                 self._count_error("viewer")
                 log.debug("viewer submit failed", exc_info=True)

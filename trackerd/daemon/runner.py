@@ -58,6 +58,17 @@ class RunResult:
         return 78 if self.bad_input else 1
 
 
+def linger_viewer(viewer, seconds: float, stop: threading.Event) -> None:
+    """After the end of the stream, keep a serving viewer (``serve``/``web``) up for ``seconds`` or
+    until ``stop`` (SIGTERM/SIGINT), so a browser opened late still gets the whole run."""
+    if viewer is None or not seconds or seconds <= 0 or viewer.sink not in ("serve", "web"):
+        return
+    viewer.flush()
+    where = viewer.web_url or viewer.uri
+    print(f"stream ended; the viewer stays up for {seconds:g} s at {where} (Ctrl-C to exit)", flush=True)
+    stop.wait(seconds)
+
+
 def run_pipeline(cfg: Config, *, stop: threading.Event | None = None, viewer=None,
                  tracker_overrides: dict | None = None, on_estimate=None, notify: bool = True,
                  stop_timeout: float = STOP_BUDGET_S, on_ready: Callable[[Pipeline], None] | None = None,
@@ -81,6 +92,7 @@ def run_pipeline(cfg: Config, *, stop: threading.Event | None = None, viewer=Non
         reason = pipe.run_until(stop)
         if reason == "eos":
             log.info("end of stream")
+            linger_viewer(pipe.viewer, cfg.rerun.linger_s if cfg.rerun.mode in ("serve", "web") else 0.0, stop)
         elif reason == "failed":
             log.error("stopping after a failure: %s", pipe.failure)
         st = pipe.stop(stop_timeout)

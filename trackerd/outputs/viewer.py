@@ -17,7 +17,7 @@ Entity layout (world Z up, metres, as the calibration)::
     /world/estimate/joints               Points3D with keypoint ids (class 1: bones from the context)
     /world/estimate/body                 Mesh3D: the 11 truncated cones, coloured by fitness
     /world/ground_truth/joints           Points3D (class 3), when given
-    /world/optimizer/swarm               Points3D of the particles' pelvis positions (show_swarm)
+    /world/optimizer/swarm               LineStrips3D: the sampled particles' skeletons (show_swarm; sampled frames)
     /metrics/fitness, /metrics/overlap/<cam>, /metrics/fps, /metrics/viewer_dropped
     /timing/<stage> (ms, from est.timings), /timing/latency_ms
     /optimizer/gbest                     gbest fitness per PSO iteration (show_swarm; timeline pso_iteration)
@@ -27,7 +27,8 @@ Entity layout (world Z up, metres, as the calibration)::
 Timelines: ``frame`` (the estimate's frame index) and, when known, ``capture_time`` (wall clock).
 Sinks: ``save`` (FileSink to an .rrd), ``spawn`` (a local viewer process), ``connect`` (push to a
 viewer's gRPC server), ``serve`` (host a gRPC server, bound to 127.0.0.1 unless ``allow_remote``;
-bounded by ``memory_limit``), ``memory`` (tests: :attr:`RerunViewer.memory`).
+bounded by ``memory_limit``), ``web`` (``serve`` plus rerun's web viewer over HTTP from the same
+process: any browser opens :attr:`RerunViewer.web_url`), ``memory`` (tests: :attr:`RerunViewer.memory`).
 """
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ import ipaddress
 import logging
 import math
 import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -45,20 +47,21 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from trackerd.model.body import BONES, JOINTS, NJOINT, BodyDims, forward_kinematics
+from trackerd.model.body import BONES, JOINTS, NDOF, NJOINT, BodyDims, forward_kinematics
 from trackerd.model.camera import Camera
 from trackerd.errors import ConfigError
 from trackerd.records import FrameSet, Observation, ObservationSet, PoseEstimate
 
 __all__ = ["RerunViewer", "SINKS", "cone_mesh", "cone_outlines", "fitness_color", "make_blueprint",
            "add_rerun_argument", "viewer_from_args", "viewer_from_config", "parse_serve_address",
-           "DEFAULT_SERVE_PORT", "DEFAULT_CONNECT_URL", "CLASS_ESTIMATE", "CLASS_SILHOUETTE",
+           "web_viewer_url", "announce", "default_eye", "VIEW_BACKGROUND", "DEFAULT_SERVE_PORT", "DEFAULT_WEB_PORT", "DEFAULT_CONNECT_URL", "CLASS_ESTIMATE", "CLASS_SILHOUETTE",
            "CLASS_GROUND_TRUTH", "ESTIMATE_BONE_COLOR", "SILHOUETTE_COLOR"]
 
 log = logging.getLogger(__name__)
 
-SINKS = ("save", "spawn", "connect", "serve", "memory")
+SINKS = ("save", "spawn", "connect", "serve", "web", "memory")
 DEFAULT_SERVE_PORT = 9876
+DEFAULT_WEB_PORT = 9090
 DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/relay"
 LOOPBACK = ("127.0.0.1", "::1", "localhost")
 
@@ -69,6 +72,7 @@ CLASS_GROUND_TRUTH = 3
 ESTIMATE_BONE_COLOR = (240, 240, 240)     # bones of the estimate (joints and cones are coloured by fitness)
 GROUND_TRUTH_COLOR = (70, 140, 255)
 SILHOUETTE_COLOR = (255, 60, 200, 110)
+SWARM_COLOR = (110, 190, 255, 170)         # the particles: blue, apart from the fitness colours of the body
 
 WORLD = "/world"
 CAMERAS = "/world/cameras"
@@ -160,26 +164,57 @@ def fitness_color(fitness: float, good: float = 0.1, bad: float = 0.6, alpha: in
     return np.append(np.round(rgb), alpha).astype(np.uint8)
 
 
-def parse_serve_address(target: str | None) -> tuple[str, int]:
-    """``None`` / ``"PORT"`` / ``"HOST:PORT"`` / ``"[::1]:PORT"`` -> (host, port); default 127.0.0.1:9876."""
+def parse_serve_address(target: str | None, default_port: int = DEFAULT_SERVE_PORT, *,
+                        field: str = "rerun serve address", allow_zero: bool = False) -> tuple[str, int]:
+    """``None`` / ``"PORT"`` / ``"HOST:PORT"`` / ``"[::1]:PORT"`` -> (host, port); default
+    127.0.0.1:``default_port``. ``allow_zero``: port 0 (a free port, picked when the server starts)."""
     if target is None or str(target).strip() == "":
-        return "127.0.0.1", DEFAULT_SERVE_PORT
+        return "127.0.0.1", default_port
     s = str(target).strip()
     host, port_s = "127.0.0.1", s
     if s.startswith("["):
         end = s.find("]")
         if end < 0:
-            raise ConfigError(None, "rerun serve address", "[IPv6]:PORT", s)
-        host, port_s = s[1:end], s[end + 2:] if len(s) > end + 1 else str(DEFAULT_SERVE_PORT)
+            raise ConfigError(None, field, "[IPv6]:PORT", s)
+        host, port_s = s[1:end], s[end + 2:] if len(s) > end + 1 else str(default_port)
     elif ":" in s:
         host, port_s = s.rsplit(":", 1)
+    lo = 0 if allow_zero else 1
     try:
         port = int(port_s)
     except ValueError:
-        raise ConfigError(None, "rerun serve address", "[HOST:]PORT with PORT in 1..65535", s) from None
-    if not 1 <= port <= 65535:
-        raise ConfigError(None, "rerun serve address", "a port in 1..65535", port)
+        raise ConfigError(None, field, f"[HOST:]PORT with PORT in {lo}..65535", s) from None
+    if not lo <= port <= 65535:
+        raise ConfigError(None, field, f"a port in {lo}..65535" + (" (0: any free port)" if allow_zero else ""),
+                          port)
     return host, port
+
+
+def _free_port(host: str) -> int:
+    """A port on ``host`` that nothing listens on now (for port 0: rerun's servers report no bound port)."""
+    import socket
+
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def _url_host(host: str) -> str:
+    """The host part of a URL a browser uses for a server bound to ``host`` (a wildcard bind: this
+    machine's name; IPv6 literals in brackets)."""
+    import socket
+
+    if host in ("0.0.0.0", "::", ""):
+        return socket.gethostname()
+    return f"[{host}]" if ":" in host else host
+
+
+def web_viewer_url(web_host: str, web_port: int, relay_uri: str) -> str:
+    """The address to open in a browser: the web viewer's page, told which relay to connect to."""
+    from urllib.parse import quote
+
+    return f"http://{_url_host(web_host)}:{web_port}/?url={quote(relay_uri, safe='')}"
 
 
 def _check_port_free(host: str, port: int) -> None:
@@ -211,33 +246,86 @@ def _is_loopback(host: str) -> bool:
 
 
 # ============================================================================ blueprint
-def make_blueprint(camera_names: Sequence[str], *, show_swarm: bool = False, show_inputs: bool = False):
-    """The default layout: 3D view (skeleton, cones, cameras) over the text log on the left; a grid of
-    the camera views over the quality and timing plots on the right (plus the optimizer's plots and the
-    tracker's inputs when those are logged)."""
+VIEW_BACKGROUND = (26, 28, 36)            # the 3D view's background (solid: the browser test finds the view by it)
+
+
+def default_eye(cameras: Sequence[Camera]) -> tuple[np.ndarray, np.ndarray] | None:
+    """(eye position, look target) for the 3D view: the target is the point closest to all cameras'
+    optical axes (where the rig looks), the eye outside the rig, above and between the first two
+    cameras, so the capture volume and the rig are in view. None without cameras."""
+    cams = list(cameras or [])
+    if not cams:
+        return None
+    centers = np.array([c.center for c in cams], dtype=np.float64)
+    if len(cams) >= 2:
+        # least squares: sum_i (I - d_i d_i^T) (x - c_i) = 0
+        M = np.zeros((3, 3))
+        b = np.zeros(3)
+        for c, cam in zip(centers, cams):
+            d = np.asarray(cam.R, dtype=np.float64)[2]          # the optical axis in world coordinates
+            P = np.eye(3) - np.outer(d, d)
+            M += P
+            b += P @ c
+        target = np.linalg.lstsq(M, b, rcond=None)[0]
+    else:
+        target = centers[0] + 3.0 * np.asarray(cams[0].R, dtype=np.float64)[2]
+    target[2] = max(float(target[2]), 0.8)                    # about a standing person's middle
+    away = centers[:2].mean(axis=0) - target                  # between the first two cameras: all in view
+    away[2] = 0.0
+    n = np.linalg.norm(away)
+    away = away / n if n > 1e-9 else np.array([0.0, -1.0, 0.0])
+    dist = max(float(np.linalg.norm(centers[:, :2] - target[:2], axis=1).max()), 2.0)
+    eye = target + away * 1.15 * dist + np.array([0.0, 0.0, 0.4 * dist])
+    return eye, target
+
+
+def make_blueprint(camera_names: Sequence[str], *, show_swarm: bool = False, show_inputs: bool = False,
+                   eye: tuple[np.ndarray, np.ndarray] | None = None):
+    """The default layout, readable at 1280x800: the blueprint tree (views and their entities) on the
+    left; the 3D view (body, cameras, floor grid; eye from :func:`default_eye`) over the tracking-state
+    log; a grid of the camera views (image, silhouette, projected model) over the fitness and
+    latency plots on the right (plus the optimizer's plot and the tracker's inputs when those are
+    logged). The selection and time panels start collapsed."""
+    import rerun as rr
     import rerun.blueprint as rrb
 
     camera_names = [_entity_name(n) for n in camera_names]
+    extra = {}
+    if eye is not None:
+        extra["eye_controls"] = rrb.EyeControls3D(position=[float(v) for v in eye[0]],
+                                                  look_target=[float(v) for v in eye[1]], eye_up=[0.0, 0.0, 1.0])
     left = rrb.Vertical(
-        rrb.Spatial3DView(origin=WORLD, name="3D"),
-        rrb.TextLogView(origin="/log", name="log"),
-        row_shares=[5, 1],
+        rrb.Spatial3DView(origin=WORLD, name="3D", background=VIEW_BACKGROUND,
+                          line_grid=rrb.LineGrid3D(visible=True, spacing=0.5, plane=rr.components.Plane3D.XY,
+                                                   color=(110, 110, 120, 160)), **extra),
+        rrb.TextLogView(origin="/log", name="tracking state"),
+        row_shares=[5, 1], name="rig",
     )
     right_items = []
     if camera_names:
         right_items.append(rrb.Grid(*[rrb.Spatial2DView(origin=f"{CAMERAS}/{n}", name=n) for n in camera_names],
                                     name="cameras"))
-    plots = [rrb.TimeSeriesView(origin="/metrics", name="quality"),
-             rrb.TimeSeriesView(origin="/timing", name="timings (ms)")]
+    hidden = rrb.PlotLegend(visible=False)
+    # One series each in front (readable at 1280x800); the rest one tab away.
+    plots = [rrb.Tabs(rrb.TimeSeriesView(origin="/metrics", contents="/metrics/fitness", name="fitness",
+                                         plot_legend=hidden),
+                      rrb.TimeSeriesView(origin="/metrics", contents=["/metrics/overlap/**", "/metrics/fps",
+                                                                      "/metrics/viewer_dropped"],
+                                         name="overlap, rate"), active_tab=0, name="quality"),
+             rrb.Tabs(rrb.TimeSeriesView(origin="/timing", contents="/timing/latency_ms", name="latency (ms)",
+                                         plot_legend=hidden),
+                      rrb.TimeSeriesView(origin="/timing", name="stages (ms)"), active_tab=0, name="timing")]
     if show_swarm:
-        plots.append(rrb.TimeSeriesView(origin="/optimizer", name="PSO gbest"))
-    right_items.append(rrb.Horizontal(*plots))
+        plots.append(rrb.TimeSeriesView(origin="/optimizer", name="PSO gbest", plot_legend=hidden))
+    right_items.append(rrb.Horizontal(*plots, name="plots"))
     if show_inputs and camera_names:
         right_items.append(rrb.Grid(*[rrb.Spatial2DView(origin=f"/inputs/{n}", name=f"input {n}")
                                       for n in camera_names], name="inputs"))
     shares = [3] + [2] * (len(right_items) - 1) if camera_names else None
-    right = rrb.Vertical(*right_items, row_shares=shares)
-    return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[3, 2]), collapse_panels=True)
+    right = rrb.Vertical(*right_items, row_shares=shares, name="views")
+    return rrb.Blueprint(rrb.Horizontal(left, right, column_shares=[3, 2], name="trackerd"),
+                         rrb.BlueprintPanel(state="expanded"), rrb.SelectionPanel(state="collapsed"),
+                         rrb.TimePanel(state="collapsed", timeline="frame"))
 
 
 # ============================================================================ the viewer
@@ -267,7 +355,10 @@ class RerunViewer:
         sink: one of :data:`SINKS`.
         target: save: the .rrd path; connect: the viewer URL (default :data:`DEFAULT_CONNECT_URL`);
             serve: ``[HOST:]PORT`` (default 127.0.0.1:9876); spawn: the viewer's port (default 9876).
-        show_swarm: also log the particles' pelvis positions and gbest fitness per PSO iteration.
+        show_swarm: also log the particles' skeletons (for every ``swarm_every``-th accepted
+            estimate: the caller asks :meth:`swarm_due` and reads the swarm only then) and the gbest
+            fitness per PSO iteration.
+        swarm_every: see ``show_swarm`` (default: ``image_every``).
         show_inputs: also log the silhouettes and distance maps the tracker was fed.
         image_every: log camera images and 2D overlays for every N-th accepted estimate.
         image_scale: camera views (images, overlays, pinholes) at this fraction of the calibrated size.
@@ -275,7 +366,9 @@ class RerunViewer:
         jpeg_quality: compress camera images (None: raw; compression costs ~1 ms per 480x270 image).
         queue_size: bound of the submit queue; a full queue drops (counted in :attr:`dropped`).
         memory_limit: serve: the server's buffer bound (oldest data dropped first, static kept).
-        allow_remote: serve: permit binding a non-loopback address.
+        allow_remote: serve, web: permit binding a non-loopback address.
+        relay_port: web: the gRPC port of the relay the browser connects to (target is the page's
+            ``[HOST:]PORT``, default 127.0.0.1:9090); 0 for either port: a free one.
         fitness_range: (good, bad) fitness for the green -> red colouring.
         camera_labels: names for the per-camera series when ``cameras`` is empty (e.g. from the pose
             stream's meta message); default ``cam<i>``.
@@ -287,7 +380,7 @@ class RerunViewer:
                  image_every: int = 5, image_scale: float = 0.5, log_images: bool = True,
                  jpeg_quality: int | None = None,
                  queue_size: int = 8, memory_limit: str = "512MiB", allow_remote: bool = False,
-                 fitness_range: tuple[float, float] = (0.1, 0.6), camera_labels: Sequence[str] | None = None,
+                 relay_port: int = DEFAULT_SERVE_PORT, swarm_every: int | None = None, fitness_range: tuple[float, float] = (0.1, 0.6), camera_labels: Sequence[str] | None = None,
                  recording_id: str | None = None,
                  application_id: str = "trackerd", write_footer: bool = True):
         import rerun as rr
@@ -307,6 +400,9 @@ class RerunViewer:
         self.show_swarm = bool(show_swarm)
         self.show_inputs = bool(show_inputs)
         self.image_every = int(image_every)
+        self.swarm_every = self.image_every if swarm_every is None else int(swarm_every)
+        if self.swarm_every < 1:
+            raise ConfigError(None, "rerun swarm_every", "an integer >= 1", swarm_every)
         self.image_scale = float(image_scale)
         self.log_images = bool(log_images)
         self.jpeg_quality = jpeg_quality
@@ -319,7 +415,8 @@ class RerunViewer:
                               [c.name for c in self.cameras])
         self.camera_names = names
         self.camera_labels = names if names else list(camera_labels or [])
-        self.blueprint = make_blueprint(names, show_swarm=self.show_swarm, show_inputs=self.show_inputs)
+        self.blueprint = make_blueprint(names, show_swarm=self.show_swarm, show_inputs=self.show_inputs,
+                                        eye=default_eye(self.cameras))
 
         # counters (written by submit() under the lock, read anywhere)
         self._lock = threading.Lock()
@@ -333,12 +430,13 @@ class RerunViewer:
 
         self.rec = rr.RecordingStream(application_id, recording_id=recording_id,
                                       batcher_config=rr.ChunkBatcherConfig.LOW_LATENCY()
-                                      if sink in ("serve", "connect", "spawn") else None)
+                                      if sink in ("serve", "web", "connect", "spawn") else None)
         self.memory = None
         self.uri: str | None = None
+        self.web_url: str | None = None
         self.target = target
         self._open_sink(sink, target, memory_limit=memory_limit, allow_remote=allow_remote,
-                        write_footer=write_footer)
+                        write_footer=write_footer, relay_port=relay_port)
         self._log_static()
 
         # logging-thread state
@@ -354,7 +452,8 @@ class RerunViewer:
         self._thread.start()
 
     # ------------------------------------------------------------------ sinks and static data
-    def _open_sink(self, sink: str, target, *, memory_limit: str, allow_remote: bool, write_footer: bool) -> None:
+    def _open_sink(self, sink: str, target, *, memory_limit: str, allow_remote: bool, write_footer: bool,
+                   relay_port: int = DEFAULT_SERVE_PORT) -> None:
         rr = self._rr
         bp = self.blueprint
         if sink == "memory":
@@ -389,6 +488,39 @@ class RerunViewer:
             self.rec.send_blueprint(bp)
             self.uri = server.uri
             log.info("rerun: serving on %s (viewers: rerun %s)", f"{host}:{port}", self.uri)
+        elif sink == "web":
+            host, web_port = parse_serve_address(None if target is None else str(target), DEFAULT_WEB_PORT,
+                                                 field="rerun web address", allow_zero=True)
+            if not _is_loopback(host) and not allow_remote:
+                raise ConfigError(None, "rerun web address",
+                                  "a loopback address (127.0.0.1, ::1) unless remote viewing is allowed", host)
+            relay_port = int(relay_port)
+            if not 0 <= relay_port <= 65535:
+                raise ConfigError(None, "rerun relay port", "a port in 0..65535 (0: any free port)", relay_port)
+            relay_port = relay_port or _free_port(host)
+            web_port = web_port or _free_port(host)
+            if web_port == relay_port:
+                raise ConfigError(None, "rerun web address", "a web port other than the relay's port",
+                                  f"both {web_port}")
+            _check_port_free(host, relay_port)
+            _check_port_free(host, web_port)
+            sink_type = rr.RelayServerSink if hasattr(rr, "RelayServerSink") else rr.GrpcServerSink
+            server = sink_type(bind_ip=host, port=relay_port, server_memory_limit=memory_limit)
+            self.rec.set_sinks(server)
+            self.rec.send_blueprint(bp)
+            self.uri = server.uri
+            # The browser connects to the relay itself: give it an address it can reach.
+            from urllib.parse import urlsplit
+            browser_relay = f"rerun+http://{_url_host(host)}:{relay_port}{urlsplit(self.uri).path or '/relay'}"
+            try:
+                # Serves the viewer's HTML/JS/Wasm (shipped in the wheel) until the process exits.
+                rr.serve_web_viewer(bind_ip=host, web_port=web_port, open_browser=False, connect_to=browser_relay)
+            except RuntimeError as e:
+                self.rec.disconnect()
+                raise ConfigError(None, "rerun web address", "a free port to serve the web viewer on",
+                                  f"{host}:{web_port}: {e}") from None
+            self.web_url = web_viewer_url(host, web_port, browser_relay)
+            log.info("rerun: web viewer on %s (relay %s)", self.web_url, self.uri)
         elif sink == "spawn":
             port = int(target) if target else DEFAULT_SERVE_PORT
             self.rec.spawn(port=port, default_blueprint=bp)
@@ -505,7 +637,9 @@ class RerunViewer:
                     dists = [None if (o is None or not o.valid) else np.array(o.distance) for o in obs]
         sw = None
         if self.show_swarm and swarm is not None:
-            sw = np.array(np.asarray(swarm)[:, :3], dtype=np.float32)
+            sw = np.array(swarm, dtype=np.float64)
+            if sw.ndim != 2 or sw.shape[1] not in (3, NDOF):
+                raise ValueError(f"swarm: expected (n, {NDOF}) particle states or (n, 3) positions, got {sw.shape}")
         gt = None
         if ground_truth is not None:
             if isinstance(ground_truth, dict):
@@ -515,6 +649,12 @@ class RerunViewer:
         return _Item(est=est_copy, t_submit=now, fps=fps, latency_ms=latency_ms, t_capture=t_capture,
                      images=imgs, silhouettes=sils, distances=dists, swarm=sw, ground_truth=gt,
                      views_due=views_due)
+
+    def swarm_due(self) -> bool:
+        """Whether the next :meth:`submit` samples the swarm (``show_swarm``, every ``swarm_every``-th
+        accepted estimate, and room in the queue): callers read the particles only then."""
+        return self.show_swarm and not self._closed and not self._q.full() \
+            and self.accepted % self.swarm_every == 0
 
     def pause(self) -> None:
         """Stop logging (the queue keeps filling, then drops) until :meth:`resume`."""
@@ -529,6 +669,7 @@ class RerunViewer:
 
     # ------------------------------------------------------------------ logging thread
     def _loop(self) -> None:
+        _name_native_thread("rerun-viewer")
         while True:
             item = self._q.get()
             self._running.wait()
@@ -558,7 +699,7 @@ class RerunViewer:
         # 3D skeleton (bones come from the annotation context) and cones
         J = np.asarray(est.joints, dtype=np.float32)
         rec.log(f"{WORLD}/estimate/joints", rr.Points3D(J, class_ids=CLASS_ESTIMATE, keypoint_ids=np.arange(NJOINT),
-                                                        radii=0.025, colors=color))
+                                                        radii=0.025, colors=color, show_labels=False))
         state_ok = np.all(np.isfinite(est.state))
         fk = forward_kinematics(est.state, self.body) if state_ok else None
         if fk is not None:
@@ -569,7 +710,7 @@ class RerunViewer:
         if it.ground_truth is not None:
             rec.log(f"{WORLD}/ground_truth/joints",
                     rr.Points3D(it.ground_truth.astype(np.float32), class_ids=CLASS_GROUND_TRUTH,
-                                keypoint_ids=np.arange(NJOINT), radii=0.02))
+                                keypoint_ids=np.arange(NJOINT), radii=0.02, show_labels=False))
 
         # camera views
         if it.views_due and self.cameras:
@@ -578,7 +719,7 @@ class RerunViewer:
         # optimizer
         if self.show_swarm:
             if it.swarm is not None:
-                rec.log(f"{WORLD}/optimizer/swarm", rr.Points3D(it.swarm, radii=0.008, colors=(200, 200, 200, 70)))
+                rec.log(f"{WORLD}/optimizer/swarm", self._swarm_archetype(it.swarm))
             hist = np.asarray(est.gbest_history, dtype=np.float64)
             if hist.size:
                 n = hist.size
@@ -624,6 +765,17 @@ class RerunViewer:
             self._reported_drops = dropped
             self._last_drop_report = now
 
+    def _swarm_archetype(self, swarm: np.ndarray):
+        """The particles: each state's skeleton (FK, one line per bone), or points for bare positions."""
+        rr = self._rr
+        if swarm.shape[1] == 3:
+            return rr.Points3D(swarm.astype(np.float32), radii=rr.Radius.ui_points(2.0), colors=SWARM_COLOR)
+        bones = np.asarray(BONES)
+        ok = np.all(np.isfinite(swarm), axis=1)
+        strips = [forward_kinematics(x, self.body).joints[bones] for x in swarm[ok]]     # (bones, 2, 3) each
+        strips = np.concatenate(strips).astype(np.float32) if strips else np.zeros((0, 2, 3), np.float32)
+        return rr.LineStrips3D(strips, radii=rr.Radius.ui_points(1.0), colors=SWARM_COLOR)
+
     def _log_camera_views(self, it: _Item, fk, color) -> None:
         import cv2
 
@@ -666,9 +818,22 @@ class RerunViewer:
             vis = np.isfinite(juv).all(axis=1) & (jz > 0.05)
             rec.log(f"{base}/skeleton", rr.Points2D(juv[vis].astype(np.float32), class_ids=CLASS_ESTIMATE,
                                                     keypoint_ids=np.flatnonzero(vis),
-                                                    radii=rr.Radius.ui_points(3.0), colors=color, draw_order=3.0))
+                                                    radii=rr.Radius.ui_points(3.0), colors=color, draw_order=3.0,
+                                                    show_labels=False))
 
     # ------------------------------------------------------------------ shutdown
+    def flush(self, timeout: float = 10.0) -> bool:
+        """Wait until everything submitted so far is logged, then flush the sink; False on timeout."""
+        deadline = time.monotonic() + timeout
+        while self._q.qsize() and self._thread.is_alive() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        try:
+            self.rec.flush(timeout_sec=max(0.5, deadline - time.monotonic()))
+        except Exception as e:
+            log.warning("rerun viewer: flush failed: %s", e)
+            return False
+        return not self._q.qsize()
+
     def close(self, timeout: float = 10.0) -> None:
         """Log what is queued, stop the thread and flush the sink (idempotent)."""
         with self._lock:
@@ -707,13 +872,25 @@ class RerunViewer:
                 "logged": self.logged, "errors": self.errors, "pending": self.pending}
 
 
+def _name_native_thread(name: str) -> None:
+    """Give the calling thread its name in the OS too (``top -H``, /proc/PID/task/TID/comm); Linux only."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)      # PR_SET_NAME
+    except (OSError, AttributeError):
+        pass
+
+
 def _entity_name(s: str) -> str:
     """A timing key as one entity path part (no slashes or spaces)."""
     return "".join(ch if ch.isalnum() or ch in "_-." else "_" for ch in str(s)) or "_"
 
 
 # ============================================================================ CLI helpers
-_MODES_ARGS = {"spawn": (0, 1), "connect": (0, 1), "save": (1, 1), "serve": (0, 1)}
+_MODES_ARGS = {"spawn": (0, 1), "connect": (0, 1), "save": (1, 1), "serve": (0, 1), "web": (0, 1)}
 
 
 class _RerunAction(argparse.Action):
@@ -729,18 +906,31 @@ class _RerunAction(argparse.Action):
         lo, hi = _MODES_ARGS[mode]
         if not lo <= len(rest) <= hi:
             what = {"save": "exactly one FILE.rrd", "connect": "at most one viewer URL",
-                    "serve": "at most one [HOST:]PORT", "spawn": "at most one PORT"}[mode]
+                    "serve": "at most one [HOST:]PORT", "web": "at most one [HOST:]PORT",
+                    "spawn": "at most one PORT"}[mode]
             parser.error(f"{option_string} {mode} takes {what}, got {rest} (put {option_string} after the "
                          f"positional arguments, or write {option_string} {mode}=ARG)")
         setattr(namespace, self.dest, (mode, rest[0] if rest else None))
 
 
-def add_rerun_argument(parser: argparse.ArgumentParser) -> None:
-    """Add ``--rerun spawn|connect [URL]|save FILE.rrd|serve [[HOST:]PORT]`` (and ``--rerun-swarm``)."""
+def add_rerun_argument(parser: argparse.ArgumentParser, *, allow_remote: bool = True) -> None:
+    """Add ``--rerun spawn|connect [URL]|save FILE.rrd|serve [[HOST:]PORT]|web [[HOST:]PORT]`` (and
+    ``--rerun-swarm``, ``--rerun-relay-port``, ``--rerun-allow-remote``)."""
     parser.add_argument("--rerun", nargs="+", action=_RerunAction, default=None, metavar="MODE",
                         help="log live to rerun: 'spawn' (local viewer), 'connect [URL]' (default "
                              f"{DEFAULT_CONNECT_URL}), 'save FILE.rrd', 'serve [[HOST:]PORT]' (default "
-                             "127.0.0.1:9876; viewers run: rerun rerun+http://HOST:PORT/relay)")
+                             "127.0.0.1:9876; viewers run: rerun rerun+http://HOST:PORT/relay), 'web [[HOST:]PORT]' "
+                             f"(the web viewer on 127.0.0.1:{DEFAULT_WEB_PORT} and its relay on "
+                             f"--rerun-relay-port; open the printed URL in a browser)")
+    parser.add_argument("--rerun-relay-port", type=int, default=DEFAULT_SERVE_PORT, metavar="PORT",
+                        help=f"--rerun web: the gRPC port the browser streams from (default {DEFAULT_SERVE_PORT}; "
+                             "0: any free port)")
+    if allow_remote:
+        parser.add_argument("--rerun-allow-remote", action="store_true",
+                            help="--rerun serve/web: allow binding an address other than loopback")
+    parser.add_argument("--rerun-linger", type=float, default=0.0, metavar="S",
+                        help="--rerun serve/web: keep serving S seconds after the stream ends (Ctrl-C ends it "
+                             "sooner), so a browser opened late still sees the whole run")
     parser.add_argument("--rerun-swarm", action="store_true",
                         help="with --rerun: also log the PSO swarm and gbest per iteration")
 
@@ -753,7 +943,23 @@ def viewer_from_args(args: argparse.Namespace, cameras: Sequence[Camera] | None,
         return None
     mode, target = spec
     kwargs.setdefault("show_swarm", bool(getattr(args, "rerun_swarm", False)))
-    return RerunViewer(cameras, body, sink=mode, target=target, **kwargs)
+    kwargs.setdefault("allow_remote", bool(getattr(args, "rerun_allow_remote", False)))
+    if mode == "web":
+        kwargs.setdefault("relay_port", int(getattr(args, "rerun_relay_port", DEFAULT_SERVE_PORT)))
+    v = RerunViewer(cameras, body, sink=mode, target=target, **kwargs)
+    announce(v)
+    return v
+
+
+def announce(viewer: RerunViewer, out=None) -> None:
+    """Print where to watch: the browser URL of a ``web`` sink, the relay of a ``serve`` sink."""
+    import sys
+
+    out = out or sys.stdout
+    if viewer.web_url:
+        print(f"rerun web viewer: open {viewer.web_url}", file=out, flush=True)
+    elif viewer.sink == "serve" and viewer.uri:
+        print(f"rerun: serving; viewers run: rerun {viewer.uri}", file=out, flush=True)
 
 
 def viewer_from_config(rcfg, cameras: Sequence[Camera] | None, body: BodyDims, **kwargs: Any) -> RerunViewer | None:
@@ -761,10 +967,15 @@ def viewer_from_config(rcfg, cameras: Sequence[Camera] | None, body: BodyDims, *
     mode = getattr(rcfg, "mode", "off")
     if mode == "off":
         return None
-    target = {"save": rcfg.path, "connect": rcfg.address, "serve": f"{rcfg.bind}:{rcfg.port}" if ":" not in
-              rcfg.bind else f"[{rcfg.bind}]:{rcfg.port}", "spawn": None}.get(mode)
+    host = rcfg.bind if ":" not in rcfg.bind else f"[{rcfg.bind}]"
+    target = {"save": rcfg.path, "connect": rcfg.address, "serve": f"{host}:{rcfg.port}",
+              "web": f"{host}:{rcfg.web_port}", "spawn": None}.get(mode)
+    if mode == "web":
+        kwargs.setdefault("relay_port", rcfg.port)
     kwargs.setdefault("memory_limit", rcfg.memory_limit)
     kwargs.setdefault("allow_remote", rcfg.allow_remote)
     kwargs.setdefault("image_every", rcfg.image_every)
     kwargs.setdefault("log_images", rcfg.images)
-    return RerunViewer(cameras, body, sink=mode, target=target, **kwargs)
+    v = RerunViewer(cameras, body, sink=mode, target=target, **kwargs)
+    announce(v)
+    return v

@@ -260,7 +260,8 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
                     store.append(idx, obs)
                     forward.append(est)
                 if viewer is not None:
-                    viewer.submit(est, observations=obs, images=images)
+                    swarm = tracker.swarm_sample() if viewer.swarm_due() else None
+                    viewer.submit(est, observations=obs, images=images, swarm=swarm)
                 if observer is not None:
                     observer(idx, images, obs, est)
                 n += 1

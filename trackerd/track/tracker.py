@@ -180,6 +180,16 @@ class Tracker:
         self._set_appearance(model)
         return model
 
+    def swarm_sample(self, limit: int = 32) -> np.ndarray | None:
+        """Up to ``limit`` particles' states (n, 26) after the last tracked frame, evenly picked from
+        the swarm (a synchronising read of the particles: for the viewer's sampled frames only); None
+        while the track is not initialised."""
+        if not self.initialized or getattr(self, "engine", None) is None:
+            return None
+        x = self.engine.swarm_positions()
+        step = max(1, -(-x.shape[0] // max(1, int(limit))))
+        return np.array(x[::step], dtype=np.float64)
+
     def reset(self) -> None:
         self._fit = None                # a fit of the lost track's frames is dropped
         self.initialized = False
