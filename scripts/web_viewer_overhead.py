@@ -35,7 +35,7 @@ CHROME_ARGS = ["--no-sandbox", "--disable-gpu", "--use-angle=swiftshader", "--en
 def replay(rec: str, a, web: bool):
     """One replay; (tracked per second, tracked, produced, elapsed s, CPU s of the replay's process,
     {thread name: CPU s})."""
-    tracker = {"init_particles": 100, "init_iterations": 4, "init_rounds": 1, "init_headings": 1}
+    tracker = {"advanced": {"init_particles": 100, "init_iterations": 4, "init_rounds": 1, "init_headings": 1}}
     cmd = ["taskset", "-c", a.tracker_cpu, sys.executable, "-m", "trackerd", "replay", rec, "--speed", "1",
            "--loop", "--frames", str(a.frames), "--particles", str(a.particles), "--iterations", str(a.iterations),
            "--device", "cpu", "--tracker", json.dumps(tracker), "--endpoint", "tcp://127.0.0.1:*"]

@@ -66,7 +66,7 @@ class Replay:
 
     def __init__(self, recording: Path, tmp: Path, extra: list[str] = ()):
         self.poses = tmp / "poses.jsonl"
-        tracker = {"init_particles": 40, "init_iterations": 3, "init_rounds": 1, "init_headings": 1}
+        tracker = {"advanced": {"init_particles": 40, "init_iterations": 3, "init_rounds": 1, "init_headings": 1}}
         # A short replay (its 40 frame sets at 1x) that keeps serving afterwards (--rerun-linger): the
         # browser, late on a loaded machine, still gets the whole run from the relay and draws it.
         cmd = [sys.executable, "-m", "trackerd", "replay", str(recording), "--speed", "1",
