@@ -11,6 +11,7 @@ screenshots there (docs/img/web_viewer*.png come from that).
 from __future__ import annotations
 
 import colorsys
+import contextlib
 import json
 import os
 import re
@@ -318,83 +319,76 @@ def _check_exit(rp: Replay, rc: int) -> None:
 PANEL = (0, 190, 200, VIEWPORT["height"] - 30)      # the blueprint tree on the page
 
 
-def test_browser_draws_the_replay_body_and_lists_the_entities(recording, tmp_path):
+@contextlib.contextmanager
+def viewer_page(recording: Path, tmp_path: Path, extra: list[str] = ()):
+    """A replay with ``--rerun web`` (and ``extra``), its URL open in headless Chromium: yields
+    (replay, url, page, shots); the shots are kept (TRACKERD_WEB_SHOTS) and the replay's clean exit
+    checked when the block ends."""
     from playwright.sync_api import sync_playwright
 
-    from trackerd.formats.calibration import load_calibration
-    from trackerd.outputs.viewer import default_eye
-
-    eye, target = default_eye(load_calibration(recording / "calibration.toml"))
-    rp = Replay(recording, tmp_path)
+    rp = Replay(recording, tmp_path, extra)
     shots: list[Path] = []
     try:
         url = rp.wait_url()
-        assert url.startswith("http://127.0.0.1:") and "url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A" in url
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROME_ARGS)
             try:
                 page = browser.new_page(viewport=VIEWPORT)
                 page.goto(url, timeout=FRAME_WAIT_MS)
-                path, img = _wait_for_body(page, rp, eye, target, tmp_path)
-                shutil.copy(path, tmp_path / "web_viewer.png")
-                shots.append(tmp_path / "web_viewer.png")
-
-                # the blueprint tree: the views, then (opened) the entities under the 3D view
-                words = ocr_words(img, PANEL)
-                for name in ("3D", "tracking", "cameras", "cam1", "cam2", "cam3", "cam4", "fitness", "latency"):
-                    assert find_word(words, name), f"view {name!r} not in the blueprint tree; read: " \
-                                                   f"{sorted({w[0] for w in words})}"
-                arrow = None
-                for name, child in (("3D", "world"), ("world", "estimate"), ("estimate", "body")):
-                    left, y = _tree_row(words, name)
-                    # the expander: left of the row's icon; one indent further right per level
-                    arrow = left - 31 if arrow is None else arrow + TREE_INDENT
-                    for _ in range(4):      # the loaded browser drops a click now and then: try again
-                        _click(page, arrow, y)
-                        img = _shot(page, tmp_path / f"web_viewer_tree_{name}.png")
-                        words = ocr_words(img, PANEL)
-                        if find_word(words, child):
-                            break
-                shots.append(tmp_path / "web_viewer_tree_estimate.png")
-                for name in ("estimate", "body", "joints"):
-                    assert find_word(words, name), f"entity {name!r} not in the opened tree; read: " \
-                                                   f"{sorted({w[0] for w in words})}"
-                rows = {round(w[2] / 8) for w in words if _reads_as(w[0], "cameras")}
-                assert len(rows) >= 2, "the opened tree lists no /world/cameras entity beside the cameras view"
+                yield rp, url, page, shots
             finally:
                 browser.close()
     finally:
         _keep(shots)
         rc = rp.stop()
     _check_exit(rp, rc)
+
+
+def _eye(recording: Path):
+    from trackerd.formats.calibration import load_calibration
+    from trackerd.outputs.viewer import default_eye
+
+    return default_eye(load_calibration(recording / "calibration.toml"))
+
+
+def test_browser_draws_the_replay_body_and_lists_the_entities(recording, tmp_path):
+    eye, target = _eye(recording)
+    with viewer_page(recording, tmp_path) as (rp, url, page, shots):
+        assert url.startswith("http://127.0.0.1:") and "url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A" in url
+        path, img = _wait_for_body(page, rp, eye, target, tmp_path)
+        shutil.copy(path, tmp_path / "web_viewer.png")
+        shots.append(tmp_path / "web_viewer.png")
+
+        # the blueprint tree: the views, then (opened) the entities under the 3D view
+        words = ocr_words(img, PANEL)
+        for name in ("3D", "tracking", "cameras", "cam1", "cam2", "cam3", "cam4", "fitness", "latency"):
+            assert find_word(words, name), f"view {name!r} not in the blueprint tree; read: " \
+                                           f"{sorted({w[0] for w in words})}"
+        arrow = None
+        for name, child in (("3D", "world"), ("world", "estimate"), ("estimate", "body")):
+            left, y = _tree_row(words, name)
+            # the expander: left of the row's icon; one indent further right per level
+            arrow = left - 31 if arrow is None else arrow + TREE_INDENT
+            for _ in range(4):      # the loaded browser drops a click now and then: try again
+                _click(page, arrow, y)
+                img = _shot(page, tmp_path / f"web_viewer_tree_{name}.png")
+                words = ocr_words(img, PANEL)
+                if find_word(words, child):
+                    break
+        shots.append(tmp_path / "web_viewer_tree_estimate.png")
+        for name in ("estimate", "body", "joints"):
+            assert find_word(words, name), f"entity {name!r} not in the opened tree; read: " \
+                                           f"{sorted({w[0] for w in words})}"
+        rows = {round(w[2] / 8) for w in words if _reads_as(w[0], "cameras")}
+        assert len(rows) >= 2, "the opened tree lists no /world/cameras entity beside the cameras view"
 
 
 def test_browser_draws_the_swarm_with_rerun_swarm(recording, tmp_path):
     """``--rerun-swarm``: the particles in the 3D view around the body, and the gbest-per-iteration plot."""
-    from playwright.sync_api import sync_playwright
-
-    from trackerd.formats.calibration import load_calibration
-    from trackerd.outputs.viewer import default_eye
-
-    eye, target = default_eye(load_calibration(recording / "calibration.toml"))
-    rp = Replay(recording, tmp_path, ["--rerun-swarm"])
-    shots: list[Path] = []
-    try:
-        url = rp.wait_url()
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROME_ARGS)
-            try:
-                page = browser.new_page(viewport=VIEWPORT)
-                page.goto(url, timeout=FRAME_WAIT_MS)
-                path, img = _wait_for_body(page, rp, eye, target, tmp_path, swarm=True)
-                shutil.copy(path, tmp_path / "web_viewer_swarm.png")
-                shots.append(tmp_path / "web_viewer_swarm.png")
-                words = ocr_words(img, PANEL)
-                assert find_word(words, "gbest"), f"no 'PSO gbest' view in the tree; read: " \
-                                                  f"{sorted({w[0] for w in words})}"
-            finally:
-                browser.close()
-    finally:
-        _keep(shots)
-        rc = rp.stop()
-    _check_exit(rp, rc)
+    eye, target = _eye(recording)
+    with viewer_page(recording, tmp_path, ["--rerun-swarm"]) as (rp, url, page, shots):
+        path, img = _wait_for_body(page, rp, eye, target, tmp_path, swarm=True)
+        shutil.copy(path, tmp_path / "web_viewer_swarm.png")
+        shots.append(tmp_path / "web_viewer_swarm.png")
+        words = ocr_words(img, PANEL)
+        assert find_word(words, "gbest"), f"no 'PSO gbest' view in the tree; read: {sorted({w[0] for w in words})}"

@@ -480,13 +480,7 @@ class RerunViewer:
             if not _is_loopback(host) and not allow_remote:
                 raise ConfigError(None, "rerun serve address",
                                   "a loopback address (127.0.0.1, ::1) unless remote viewing is allowed", host)
-            _check_port_free(host, port)
-            # rerun-sdk 0.47 renamed GrpcServerSink to RelayServerSink (the old name is a deprecated alias)
-            sink_type = rr.RelayServerSink if hasattr(rr, "RelayServerSink") else rr.GrpcServerSink
-            server = sink_type(bind_ip=host, port=port, server_memory_limit=memory_limit)
-            self.rec.set_sinks(server)
-            self.rec.send_blueprint(bp)
-            self.uri = server.uri
+            self._start_relay(host, port, memory_limit)
             log.info("rerun: serving on %s (viewers: rerun %s)", f"{host}:{port}", self.uri)
         elif sink == "web":
             host, web_port = parse_serve_address(None if target is None else str(target), DEFAULT_WEB_PORT,
@@ -502,13 +496,8 @@ class RerunViewer:
             if web_port == relay_port:
                 raise ConfigError(None, "rerun web address", "a web port other than the relay's port",
                                   f"both {web_port}")
-            _check_port_free(host, relay_port)
             _check_port_free(host, web_port)
-            sink_type = rr.RelayServerSink if hasattr(rr, "RelayServerSink") else rr.GrpcServerSink
-            server = sink_type(bind_ip=host, port=relay_port, server_memory_limit=memory_limit)
-            self.rec.set_sinks(server)
-            self.rec.send_blueprint(bp)
-            self.uri = server.uri
+            self._start_relay(host, relay_port, memory_limit)
             # The browser connects to the relay itself: give it an address it can reach.
             from urllib.parse import urlsplit
             browser_relay = f"rerun+http://{_url_host(host)}:{relay_port}{urlsplit(self.uri).path or '/relay'}"
@@ -525,6 +514,17 @@ class RerunViewer:
             port = int(target) if target else DEFAULT_SERVE_PORT
             self.rec.spawn(port=port, default_blueprint=bp)
             self.uri = f"rerun+http://127.0.0.1:{port}/relay"
+
+    def _start_relay(self, host: str, port: int, memory_limit: str) -> None:
+        """Host the gRPC relay (``serve``, ``web``) as the recording's sink and send it the blueprint."""
+        _check_port_free(host, port)
+        rr = self._rr
+        # rerun-sdk 0.47 renamed GrpcServerSink to RelayServerSink (the old name is a deprecated alias)
+        sink_type = rr.RelayServerSink if hasattr(rr, "RelayServerSink") else rr.GrpcServerSink
+        server = sink_type(bind_ip=host, port=port, server_memory_limit=memory_limit)
+        self.rec.set_sinks(server)
+        self.rec.send_blueprint(self.blueprint)
+        self.uri = server.uri
 
     def _log_static(self) -> None:
         rr = self._rr
