@@ -1,11 +1,14 @@
 #!/usr/bin/env python
-"""Track the Pose2Sim demo (Demo_SinglePerson: four real cameras, 100 frames at 60 fps) end to end.
+"""Track the real trials of the Pose2Sim wheel (four real cameras, 100 frames at 60 fps each) end to end.
 
-    python scripts/pose2sim_demo.py --out runs/pose2sim
+    python scripts/pose2sim_demo.py --trial single --out runs/pose2sim      # Demo_SinglePerson
+    python scripts/pose2sim_demo.py --trial batch1 --out runs/batch1        # Demo_Batch/Trial_1
+    python scripts/pose2sim_demo.py --trial batch2 --out runs/batch2        # Demo_Batch/Trial_2
+    python scripts/pose2sim_demo.py --trial all --out runs/p2s              # all three, OUT/<trial>/
 
 Steps: fetch the ``pose2sim==0.10.49`` wheel from PyPI (``pip download --no-deps``, cached in
-``~/.cache/trackerd/pose2sim`` or ``$TRACKERD_CACHE/pose2sim``), unpack the demo's videos, Qualisys
-calibration and calibration stills, write a recording folder for it (``OUT/recording/manifest.yaml``,
+``~/.cache/trackerd/pose2sim`` or ``$TRACKERD_CACHE/pose2sim``), unpack the trial's videos, Qualisys
+calibration and the calibration stills, write a recording folder for it (``OUT/recording/manifest.yaml``,
 docs/recordings.md), build a background model per camera without any clean plate
 (:mod:`trackerd.imaging.realscene`), track every frame with the automatic start (``body="auto"``) and write into
 OUT:
@@ -16,6 +19,8 @@ OUT:
 * ``plates.png``      -- the composed background plates and where they came from
 * ``track.rrd``       -- the rerun recording (``rerun OUT/track.rrd``)
 * ``figures.json``    -- IoU of the projected model and the silhouette per camera, smoothness, timings
+* ``views.md`` / ``views.json`` -- with ``--views``: ``trackerd eval --views`` (reprojection against a
+  2D keypoint detector, PCK, limbs lost; docs/real-recording.md)
 
 ``--compare m1,m2,...`` tracks once per method into ``OUT/<method>/`` and writes a table of all of them
 (``OUT/comparison.json`` and ``comparison.md``). Methods: ``consensus`` (default: plate from segment
@@ -35,6 +40,7 @@ import subprocess
 import sys
 import time
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -53,7 +59,6 @@ from trackerd.outputs.viewer import RerunViewer, cone_outlines, fitness_color
 log = logging.getLogger("pose2sim_demo")
 
 P2S_VERSION = "0.10.49"
-DEMO = "Pose2Sim/Demo_SinglePerson"
 CAMERAS = ("cam01", "cam02", "cam03", "cam04")
 FPS = 60.0
 #: Tracking resolution: the daemon's default budget of 480x270 = 129,600 pixels per camera, turned
@@ -65,6 +70,35 @@ TRACKING_SIZE = (270, 480)
 #: (x -1.3..-0.6, y -0.3..0.1, centre height 0.7..1.2 m) and widening by the arm span.
 VOLUME = CaptureVolume(lo=(-2.3, -1.0, -0.05), hi=(0.1, 0.8, 2.2))
 METHODS = ("consensus", "median", "mog2", "knn")
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One real recording inside the pose2sim wheel (paths relative to the wheel's root)."""
+
+    name: str          # the folder it is unpacked into
+    videos: str        # folder with cam01.mp4 ... cam04.mp4
+    calibration: str   # the Qualisys .qca.txt
+    what: str          # one line for the manifest and the logs
+
+
+#: The calibration stills exist only in Demo_SinglePerson; the Demo_Batch trials were filmed by the
+#: same rig in the same session (their Calib.qca.txt is byte-identical, checked before the stills are
+#: used), so they borrow them.
+STILLS = "Pose2Sim/Demo_SinglePerson/calibration/extrinsics"
+STILLS_CALIBRATION = "Pose2Sim/Demo_SinglePerson/calibration/Calib.qca.txt"
+TRIALS = {
+    "single": Trial("Demo_SinglePerson", "Pose2Sim/Demo_SinglePerson/videos",
+                    "Pose2Sim/Demo_SinglePerson/calibration/Calib.qca.txt",
+                    "Demo_SinglePerson: one man balancing on a treadmill, others standing in the room"),
+    "batch1": Trial("Demo_Batch-Trial_1", "Pose2Sim/Demo_Batch/Trial_1/videos",
+                    "Pose2Sim/Demo_Batch/calibration/Calib.qca.txt",
+                    "Demo_Batch/Trial_1: the same single-person clip as Demo_SinglePerson"),
+    "batch2": Trial("Demo_Batch-Trial_2", "Pose2Sim/Demo_Batch/Trial_2/videos",
+                    "Pose2Sim/Demo_Batch/calibration/Calib.qca.txt",
+                    "Demo_Batch/Trial_2: the man on the treadmill with a woman standing next to it "
+                    "(Demo_MultiPerson's videos)"),
+}
 
 
 # ----------------------------------------------------------------------------- data
@@ -88,12 +122,15 @@ def fetch_wheel(cache: Path | None = None) -> Path:
     return wheels[0]
 
 
-def extract_demo(wheel: Path, dest: Path) -> Path:
-    """Unpack the demo's videos, calibration and calibration stills into ``dest`` (once)."""
-    want = [f"{DEMO}/calibration/Calib.qca.txt"] + [f"{DEMO}/videos/{c}.mp4" for c in CAMERAS] + \
-           [f"{DEMO}/calibration/extrinsics/{c}_ext.png" for c in CAMERAS]
-    root = dest / "Demo_SinglePerson"
-    if all((root / Path(w).relative_to(DEMO)).is_file() for w in want):
+def extract_trial(wheel: Path, dest: Path, trial: Trial | str = "single") -> Path:
+    """Unpack a trial's four videos, its calibration and the calibration stills into
+    ``dest/<trial.name>/`` (``videos/``, ``Calib.qca.txt``, ``stills/``), once."""
+    trial = TRIALS[trial] if isinstance(trial, str) else trial
+    root = dest / trial.name
+    want = {f"{trial.videos}/{c}.mp4": root / "videos" / f"{c}.mp4" for c in CAMERAS}
+    want[trial.calibration] = root / "Calib.qca.txt"
+    want.update({f"{STILLS}/{c}_ext.png": root / "stills" / f"{c}_ext.png" for c in CAMERAS})
+    if all(p.is_file() for p in want.values()):
         return root
     try:
         with zipfile.ZipFile(wheel) as z:
@@ -101,8 +138,10 @@ def extract_demo(wheel: Path, dest: Path) -> Path:
             missing = [w for w in want if w not in names]
             if missing:
                 raise RecordingError(wheel, missing[0], "the Pose2Sim demo file in the wheel", "missing")
-            for w in want:
-                out = root / Path(w).relative_to(DEMO)
+            if z.read(trial.calibration) != z.read(STILLS_CALIBRATION):
+                raise RecordingError(wheel, trial.calibration, f"the calibration of {STILLS_CALIBRATION} "
+                                     "(the calibration stills are borrowed from there)", "a different file")
+            for w, out in want.items():
                 out.parent.mkdir(parents=True, exist_ok=True)
                 tmp = out.with_name(out.name + ".part")
                 with z.open(w) as src, open(tmp, "wb") as dst:
@@ -113,21 +152,24 @@ def extract_demo(wheel: Path, dest: Path) -> Path:
     return root
 
 
-def write_recording(demo: Path, folder: Path, frames: int | None) -> Path:
-    """A trackerd recording folder for the demo (files copied: the manifest's paths stay inside)."""
+def write_recording(demo: Path, folder: Path, frames: int | None, trial: Trial | str = "single") -> Path:
+    """A trackerd recording folder for an unpacked trial (files copied: the manifest's paths stay inside)."""
+    trial = TRIALS[trial] if isinstance(trial, str) else trial
     folder.mkdir(parents=True, exist_ok=True)
-    shutil.copy2(demo / "calibration" / "Calib.qca.txt", folder / "Calib.qca.txt")
+    shutil.copy2(demo / "Calib.qca.txt", folder / "Calib.qca.txt")
     (folder / "stills").mkdir(exist_ok=True)
     for c in CAMERAS:
         shutil.copy2(demo / "videos" / f"{c}.mp4", folder / f"{c}.mp4")
-        shutil.copy2(demo / "calibration" / "extrinsics" / f"{c}_ext.png", folder / "stills" / f"{c}_ext.png")
+        shutil.copy2(demo / "stills" / f"{c}_ext.png", folder / "stills" / f"{c}_ext.png")
     man = {"fps": FPS, "calibration": "Calib.qca.txt",
            "cameras": [{"name": c, "video": f"{c}.mp4"} for c in CAMERAS],
            "source": "real",
-           "info": {"origin": f"pose2sim=={P2S_VERSION} {DEMO} (PyPI wheel)",
-                    "stills": "stills/<camera>_ext.png: Pose2Sim's extrinsic calibration images (other people, "
-                              "drawn overlays); no clean background plates",
-                    "notes": "cam01/cam02 videos are 1080 px wide, the calibration says 1088 (right edge cropped)"}}
+           "info": {"origin": f"pose2sim=={P2S_VERSION} {trial.videos} (PyPI wheel)",
+                    "trial": trial.what,
+                    "stills": f"stills/<camera>_ext.png: Pose2Sim's extrinsic calibration images ({STILLS}; "
+                              "other people, drawn overlays); no clean background plates",
+                    "capture_volume": {"lo": list(VOLUME.lo), "hi": list(VOLUME.hi)},
+                    "notes": "a 1080 px wide video against the calibration's 1088 has its right edge cropped"}}
     if frames is not None:
         man["frames"] = int(frames)
     return write_manifest(folder, man)
@@ -361,10 +403,70 @@ def pictures(out: Path, ests, bodies, cams, rec, full, obs_at, frames, picture_f
 
 
 # ----------------------------------------------------------------------------- main
+def run_trial(trial: str, out: Path, args, pics: list[int]) -> dict:
+    """Unpack, write the recording folder, build the plates and track one trial into ``out``."""
+    t0 = time.perf_counter()
+    demo = extract_trial(fetch_wheel(), cache_dir() / P2S_VERSION, trial)
+    write_recording(demo, out / "recording", None, trial)
+    rec = Recording.open(out / "recording")
+    # the background models learn from the whole clip (a second pass, as offline analysis allows),
+    # however many frames are tracked
+    frames, full = read_small_frames(rec, TRACKING_SIZE, None, set(pics))
+    stills = [cv2.imread(str(out / "recording" / "stills" / f"{c}_ext.png"), cv2.IMREAD_COLOR) for c in CAMERAS]
+    stills = [resize_to_tracking(s, TRACKING_SIZE) for s in stills]
+    log.info("%s: read %d frames x %d cameras in %.1f s", trial, frames[0].shape[0], len(frames),
+             time.perf_counter() - t0)
+    methods = [m.strip() for m in args.compare.split(",")] if args.compare else [args.method]
+    results = {}
+    for m in methods:
+        dest = out / m if args.compare else out
+        results[m] = track(rec, m, dest, frames, full, stills, args, pics, rrd=not args.no_rrd)
+        f = results[m]
+        f["trial"] = trial
+        if args.views:
+            f["views"] = view_quality(rec, dest, args)
+            (dest / "figures.json").write_text(json.dumps(f, indent=2) + "\n", encoding="utf-8")
+        log.info("%s %s: IoU %s, jitter %.1f mm, states %s, %.1f s", trial, m,
+                 {k: round(v["mean"], 3) if v["mean"] is not None else None for k, v in f["iou_per_camera"].items()},
+                 f["smoothness"]["jitter_mm"] or float("nan"), f["states"], f["timing"]["total_s"])
+    if args.compare:
+        write_comparison(out, results)
+    return results
+
+
+def view_quality(rec: Recording, dest: Path, args) -> dict:
+    """``trackerd eval --views`` on the run just written (the detector's outputs cached in the recording)."""
+    from trackerd.quality.views import evaluate_views
+    from trackerd.quality.keypoints import make_detector
+    q = evaluate_views(rec, dest / "poses.jsonl", make_detector(args.detector))
+    (dest / "views.md").write_text(q.table() + "\n", encoding="utf-8")
+    (dest / "views.json").write_text(json.dumps(q.to_dict(), indent=1) + "\n", encoding="utf-8")
+    print(q.table())
+    return q.summary()
+
+
+def write_comparison(out: Path, results: dict) -> None:
+    (out / "comparison.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+    lines = ["| method | " + " | ".join(f"IoU {c}" for c in CAMERAS) + " | IoU mean | jitter (mm) | "
+             "accel (m/s²) | tracking frames | states |",
+             "|---" * (len(CAMERAS) + 6) + "|"]
+    for m, f in results.items():
+        ious = [f["iou_per_camera"][c]["mean"] for c in CAMERAS]
+        sm = f["smoothness"]
+        lines.append(f"| {m} | " + " | ".join("-" if v is None else f"{v:.3f}" for v in ious)
+                     + f" | {f['iou_mean'] or float('nan'):.3f} | {sm['jitter_mm'] or float('nan'):.1f} | "
+                       f"{sm['mean_accel_ms2'] or float('nan'):.1f} | {f['tracking_frames']} | {f['states']} |")
+    (out / "comparison.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    print("\n".join(lines))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="output folder (outside the repository, or under runs/ or out/)")
-    ap.add_argument("--frames", type=int, default=100, help="number of frames tracked (the demo has 100; the "
+    ap.add_argument("--trial", default="single", choices=[*TRIALS, "all"],
+                    help="which recording: single (Demo_SinglePerson), batch1 / batch2 (Demo_Batch Trial_1 / "
+                         "Trial_2), or all three, each into OUT/<trial>/")
+    ap.add_argument("--frames", type=int, default=100, help="number of frames tracked (the trials have 100; the "
                     "background models always learn from all of them)")
     ap.add_argument("--particles", type=int, default=300)
     ap.add_argument("--iterations", type=int, default=10)
@@ -376,49 +478,41 @@ def main(argv=None) -> int:
     ap.add_argument("--pictures", default="0,33,66,99", help="frames shown in the pictures")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tracker", default=None, help="JSON object of extra TrackerConfig fields, e.g. "
-                    "'{\"appearance\": 0.3, \"trunk_coupling\": 1.0}'")
+                    "'{\"iterations\": 20, \"advanced\": {\"pose_prior\": 0.5}}'")
+    ap.add_argument("--views", action="store_true", help="also measure the quality without ground truth "
+                    "(trackerd eval --views: IoU, reprojection against a 2D keypoint detector, limbs lost) into "
+                    "views.md / views.json and figures.json")
+    ap.add_argument("--detector", default="mediapipe", help="the 2D keypoint detector of --views")
     ap.add_argument("--no-rrd", action="store_true", help="do not write track.rrd")
     ap.add_argument("--verbose", "-v", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     for name in ("trackerd.formats.calibration", "trackerd.formats.recording"):
         logging.getLogger(name).setLevel(logging.ERROR)   # the known 1080 vs 1088 px note, once per open
+    if args.frames < 1:
+        raise SystemExit("--frames: expected a number of frames >= 1")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    demo = extract_demo(fetch_wheel(), cache_dir() / P2S_VERSION)
-    write_recording(demo, out / "recording", None)
-    rec = Recording.open(out / "recording")
     pics = [int(s) for s in args.pictures.split(",") if s.strip()]
     pics = sorted({min(max(p, 0), args.frames - 1) for p in pics})
-    # the background models learn from the whole clip (a second pass, as offline analysis allows),
-    # however many frames are tracked
-    frames, full = read_small_frames(rec, TRACKING_SIZE, None, set(pics))
-    stills = [cv2.imread(str(out / "recording" / "stills" / f"{c}_ext.png"), cv2.IMREAD_COLOR) for c in CAMERAS]
-    stills = [resize_to_tracking(s, TRACKING_SIZE) for s in stills]
-    log.info("read %d frames x %d cameras in %.1f s", frames[0].shape[0], len(frames), time.perf_counter() - t0)
-    methods = [m.strip() for m in args.compare.split(",")] if args.compare else [args.method]
-    results = {}
-    for m in methods:
-        dest = out / m if args.compare else out
-        results[m] = track(rec, m, dest, frames, full, stills, args, pics, rrd=not args.no_rrd)
-        f = results[m]
-        log.info("%s: IoU %s, jitter %.1f mm, states %s, %.1f s", m,
-                 {k: round(v["mean"], 3) if v["mean"] is not None else None for k, v in f["iou_per_camera"].items()},
-                 f["smoothness"]["jitter_mm"] or float("nan"), f["states"], f["timing"]["total_s"])
-    if args.compare:
-        (out / "comparison.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
-        lines = ["| method | " + " | ".join(f"IoU {c}" for c in CAMERAS) + " | IoU mean | jitter (mm) | "
-                 "accel (m/s²) | tracking frames | states |",
-                 "|---" * (len(CAMERAS) + 6) + "|"]
-        for m, f in results.items():
-            ious = [f["iou_per_camera"][c]["mean"] for c in CAMERAS]
-            sm = f["smoothness"]
-            lines.append(f"| {m} | " + " | ".join("-" if v is None else f"{v:.3f}" for v in ious)
-                         + f" | {f['iou_mean'] or float('nan'):.3f} | {sm['jitter_mm'] or float('nan'):.1f} | "
-                           f"{sm['mean_accel_ms2'] or float('nan'):.1f} | {f['tracking_frames']} | {f['states']} |")
-        (out / "comparison.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
-        print("\n".join(lines))
+    trials = list(TRIALS) if args.trial == "all" else [args.trial]
+    summary = {}
+    for t in trials:
+        res = run_trial(t, out / t if args.trial == "all" else out, args, pics)
+        summary[t] = res
+    if args.trial == "all":
+        (out / "trials.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        rows = ["| trial | method | " + " | ".join(f"IoU {c}" for c in CAMERAS) + " | IoU mean | jitter (mm) | states |",
+                "|---" * (len(CAMERAS) + 5) + "|"]
+        for t, res in summary.items():
+            for m, f in res.items():
+                ious = [f["iou_per_camera"][c]["mean"] for c in CAMERAS]
+                rows.append(f"| {t} | {m} | " + " | ".join("-" if v is None else f"{v:.3f}" for v in ious)
+                            + f" | {f['iou_mean'] or float('nan'):.3f} | "
+                              f"{f['smoothness']['jitter_mm'] or float('nan'):.1f} | {f['states']} |")
+        (out / "trials.md").write_text("\n".join(rows) + "\n", encoding="utf-8")
+        print("\n".join(rows))
     print(f"done in {time.perf_counter() - t0:.1f} s -> {out}")
     return 0
 

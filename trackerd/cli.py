@@ -15,7 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("synth", "render a synthetic multi-camera recording with ground truth from a BVH clip"),
     "track": ("track", "track a recording offline, frame by frame, into poses.jsonl"),
     "batch": ("batch", "track many recordings x configurations x seeds (local processes or Ray), resumable"),
-    "eval": ("evaluate", "joint position error of poses.jsonl against a recording's ground truth"),
+    "eval": ("evaluate", "joint error of poses.jsonl against ground truth; --views: quality without it"),
     "calib": ("calib", "calibrate the rig from board images, check, convert or show calibration files"),
     "run": ("run", "run the daemon (the systemd service) from a configuration file"),
     "replay": ("replay", "replay a recording as a live stream through the daemon"),
