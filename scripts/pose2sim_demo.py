@@ -22,9 +22,12 @@ OUT:
 * ``views.md`` / ``views.json`` -- with ``--views``: ``trackerd eval --views`` (reprojection against a
   2D keypoint detector, PCK, limbs lost; docs/real-recording.md)
 
+``--views`` also writes ``views.png`` (tracked points blue, the detector's red, at the picture frames).
+
 ``--compare m1,m2,...`` tracks once per method into ``OUT/<method>/`` and writes a table of all of them
 (``OUT/comparison.json`` and ``comparison.md``). Methods: ``consensus`` (default: plate from segment
-medians + confirmed calibration stills, inside the capture-volume ROI), ``median`` (per-pixel median of
+medians + the calibration stills, registered onto the video and taken where the video confirms them or
+is restless, inside the capture-volume ROI; ``--hull-views`` keeps what the views agree on in 3D), ``median`` (per-pixel median of
 all frames + ROI), ``mog2`` / ``knn`` (OpenCV adaptive models learnt over all frames, then frozen, + ROI);
 ``-noroi`` after a name drops the ROI (``median-noroi``). Nothing is written inside the repository
 unless OUT is there (``runs/`` and ``out/`` are git-ignored).
@@ -48,9 +51,9 @@ import numpy as np
 
 from trackerd.model.body import BONES, JOINTS, forward_kinematics
 from trackerd.errors import InputError, RecordingError
-from trackerd.imaging.processing import (ProcessingConfig, StaticPlate, build_observation,
-                                 resize_to_tracking)
-from trackerd.imaging.realscene import CaptureVolume, MaskedBackground, RealScenePlate, TrainedAdaptive
+from trackerd.imaging.processing import ProcessingConfig, StaticPlate, observation_from_mask, resize_to_tracking
+from trackerd.imaging.realscene import (CaptureVolume, MaskedBackground, RealScenePlate, TrainedAdaptive,
+                                         VisualHull, fit_still)
 from trackerd.formats.recording import Recording, write_manifest
 from trackerd.commands import json_option
 from trackerd.track.tracker import Tracker, TrackerConfig
@@ -66,9 +69,10 @@ FPS = 60.0
 #: horizontally, which Camera.scaled models exactly (separate x and y scales).
 TRACKING_SIZE = (270, 480)
 #: The capture volume (world metres, z up): the treadmill the subject balances on plus arm reach.
-#: Found by triangulating the subject's rough silhouette centroids over the clip
-#: (x -1.3..-0.6, y -0.3..0.1, centre height 0.7..1.2 m) and widening by the arm span.
-VOLUME = CaptureVolume(lo=(-2.3, -1.0, -0.05), hi=(0.1, 0.8, 2.2))
+#: MediaPipe's keypoints of Demo_SinglePerson, triangulated over the clip, span x -1.58..-0.41,
+#: y -0.80..0.61, z 0.13..1.65 m (wrists included); the second person of Demo_Batch/Trial_2 stands at
+#: x 0.03..0.35 m, just beyond the box's +x face.
+VOLUME = CaptureVolume(lo=(-2.3, -1.0, -0.05), hi=(-0.2, 0.8, 2.2))
 METHODS = ("consensus", "median", "mog2", "knn")
 
 
@@ -175,6 +179,19 @@ def write_recording(demo: Path, folder: Path, frames: int | None, trial: Trial |
     return write_manifest(folder, man)
 
 
+def load_stills(rec: Recording) -> list[np.ndarray]:
+    """The calibration stills of the recording folder at tracking resolution, each first brought to
+    its video's frame size (a 1088 px wide still of a 1080 px wide video loses its right edge)."""
+    out = []
+    for c, cam in zip(CAMERAS, rec.cameras):
+        path = rec.root / "stills" / f"{c}_ext.png"
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise RecordingError(path, "(file)", "a readable calibration still (PNG)")
+        out.append(resize_to_tracking(fit_still(img, cam.width, cam.height), TRACKING_SIZE))
+    return out
+
+
 def read_small_frames(rec: Recording, size, n: int | None, keep: set[int]):
     """All frames at tracking resolution, (N, H, W, 3) per camera, plus full-size frames at ``keep``."""
     small = [[] for _ in rec.entries]
@@ -188,7 +205,8 @@ def read_small_frames(rec: Recording, size, n: int | None, keep: set[int]):
 
 
 # ----------------------------------------------------------------------------- background models
-def make_models(method: str, frames: list[np.ndarray], stills: list[np.ndarray], rois: list[np.ndarray]):
+def make_models(method: str, frames: list[np.ndarray], stills: list[np.ndarray], rois: list[np.ndarray],
+                restless: float = 6.0):
     """One background model per camera for ``method`` (see the module docstring)."""
     base, _, flag = method.partition("-")
     if base not in METHODS or flag not in ("", "noroi"):
@@ -198,7 +216,7 @@ def make_models(method: str, frames: list[np.ndarray], stills: list[np.ndarray],
     for c, F in enumerate(frames):
         roi = rois[c] if use_roi else None
         if base == "consensus":
-            m = RealScenePlate.build(F, [stills[c]], roi, source=CAMERAS[c])
+            m = RealScenePlate.build(F, [stills[c]], roi, restless=restless or None, source=CAMERAS[c])
             plates.append((m.plate, m.info))
         elif base == "median":
             plate = np.median(F, axis=0).round().astype(np.uint8)
@@ -272,7 +290,8 @@ def track(rec: Recording, method: str, out: Path, frames: list[np.ndarray], full
                             open_size=3, close_size=7, max_components=args.components, keep_fraction=0.15,
                             fill_holes_max=0.05, min_component_area=40)
     t0 = time.perf_counter()
-    models, plates = make_models(method, frames, stills, rois)
+    models, plates = make_models(method, frames, stills, rois, args.restless)
+    hull = VisualHull(cams, VOLUME, voxel=0.03, min_views=args.hull_views) if args.hull_views else None
     t_model = time.perf_counter() - t0
     extra = json_option(args.tracker, "--tracker", "TrackerConfig fields")
     cfg = TrackerConfig.from_dict({"particles": args.particles, "iterations": args.iterations, "seed": args.seed,
@@ -284,7 +303,10 @@ def track(rec: Recording, method: str, out: Path, frames: list[np.ndarray], full
     with open(out / "poses.jsonl", "w", encoding="utf-8") as fh:
         for i in range(n):
             t1 = time.perf_counter()
-            obs = [build_observation(frames[c][i], models[c], proc) for c in range(len(cams))]
+            raws = [models[c].segment(frames[c][i], proc) for c in range(len(cams))]
+            if hull is not None:
+                raws = hull.apply(raws)
+            obs = [observation_from_mask(frames[c][i], raws[c], proc) for c in range(len(cams))]
             t2 = time.perf_counter()
             est = tracker.step(obs, i)
             t3 = time.perf_counter()
@@ -343,6 +365,8 @@ def figures(method, ests, cams, rec, t_model, t_proc, t_est, t_all, args) -> dic
         "iou_per_camera": per_cam, "iou_mean": float(allv.mean()) if allv.size else None,
         "fitness_mean": float(fit[tracking].mean()) if tracking.any() else None,
         "smoothness": smoothness(J, tracking, FPS),
+        "foreground": {"restless": args.restless, "hull_views": args.hull_views, "threshold": args.threshold,
+                       "volume": {"lo": list(VOLUME.lo), "hi": list(VOLUME.hi)}},
         "timing": {"device": args.device, "particles": args.particles, "iterations": args.iterations,
                    "tracking_size": list(TRACKING_SIZE), "background_build_s": round(t_model, 2),
                    "processing_ms_per_frame": float(np.mean(t_proc)) if t_proc else None,
@@ -412,8 +436,7 @@ def run_trial(trial: str, out: Path, args, pics: list[int]) -> dict:
     # the background models learn from the whole clip (a second pass, as offline analysis allows),
     # however many frames are tracked
     frames, full = read_small_frames(rec, TRACKING_SIZE, None, set(pics))
-    stills = [cv2.imread(str(out / "recording" / "stills" / f"{c}_ext.png"), cv2.IMREAD_COLOR) for c in CAMERAS]
-    stills = [resize_to_tracking(s, TRACKING_SIZE) for s in stills]
+    stills = load_stills(rec)
     log.info("%s: read %d frames x %d cameras in %.1f s", trial, frames[0].shape[0], len(frames),
              time.perf_counter() - t0)
     methods = [m.strip() for m in args.compare.split(",")] if args.compare else [args.method]
@@ -424,7 +447,7 @@ def run_trial(trial: str, out: Path, args, pics: list[int]) -> dict:
         f = results[m]
         f["trial"] = trial
         if args.views:
-            f["views"] = view_quality(rec, dest, args)
+            f["views"] = view_quality(rec, dest, args, full, pics)
             (dest / "figures.json").write_text(json.dumps(f, indent=2) + "\n", encoding="utf-8")
         log.info("%s %s: IoU %s, jitter %.1f mm, states %s, %.1f s", trial, m,
                  {k: round(v["mean"], 3) if v["mean"] is not None else None for k, v in f["iou_per_camera"].items()},
@@ -434,15 +457,47 @@ def run_trial(trial: str, out: Path, args, pics: list[int]) -> dict:
     return results
 
 
-def view_quality(rec: Recording, dest: Path, args) -> dict:
-    """``trackerd eval --views`` on the run just written (the detector's outputs cached in the recording)."""
+def view_quality(rec: Recording, dest: Path, args, full: dict, picture_frames: list[int]) -> dict:
+    """``trackerd eval --views`` on the run just written (the detector's outputs cached in the recording);
+    views.png: the tracked points (blue) and the detector's (red) at the picture frames."""
+    from trackerd.quality.keypoints import KEYPOINT_INDEX, make_detector
     from trackerd.quality.views import evaluate_views
-    from trackerd.quality.keypoints import make_detector
-    q = evaluate_views(rec, dest / "poses.jsonl", make_detector(args.detector))
+    from trackerd.outputs.export import read_poses
+    t0 = time.perf_counter()
+    q = evaluate_views(rec, dest / "poses.jsonl", make_detector(args.detector, rec))
+    t_eval = time.perf_counter() - t0
     (dest / "views.md").write_text(q.table() + "\n", encoding="utf-8")
     (dest / "views.json").write_text(json.dumps(q.to_dict(), indent=1) + "\n", encoding="utf-8")
     print(q.table())
-    return q.summary()
+    joints = {e.frame: np.asarray(e.joints) for e in read_poses(dest / "poses.jsonl")}
+    row_of = {int(f): i for i, f in enumerate(q.frames)}
+    rows = []
+    for fr in picture_frames:
+        if fr not in full or fr not in row_of:
+            continue
+        tiles = []
+        for c, cam in enumerate(rec.cameras):
+            img = full[fr][c].copy()
+            uv = cam.project(joints[fr][KEYPOINT_INDEX])
+            for k in range(len(KEYPOINT_INDEX)):
+                a = tuple(int(v) for v in np.round(uv[k]))
+                if q.det_score[row_of[fr], c, k] >= q.settings["min_score"]:
+                    b = tuple(int(v) for v in np.round(q.det_xy[row_of[fr], c, k]))
+                    cv2.line(img, a, b, (255, 255, 255), 3, cv2.LINE_AA)
+                    cv2.circle(img, b, 11, (40, 40, 230), -1, cv2.LINE_AA)
+                cv2.circle(img, a, 11, (230, 120, 40), -1, cv2.LINE_AA)
+            r = q.rel[row_of[fr], c]
+            r = r[np.isfinite(r)]
+            tile = cv2.resize(img, (cam.width // 4, cam.height // 4), interpolation=cv2.INTER_AREA)
+            tiles.append(label(tile, f"{rec.camera_names[c]} f{fr} PCK {100 * np.mean(r <= q.pck):.0f}%"
+                               if r.size else f"{rec.camera_names[c]} f{fr}"))
+        rows.append(np.hstack([cv2.resize(t, (270, 480)) for t in tiles]))
+    if rows:
+        cv2.imwrite(str(dest / "views.png"), np.vstack(rows))
+    out = q.summary()
+    out["eval_s"] = round(t_eval, 1)
+    out["detected"], out["from_cache"] = q.settings["detected"], q.settings["from_cache"]
+    return out
 
 
 def write_comparison(out: Path, results: dict) -> None:
@@ -475,6 +530,10 @@ def main(argv=None) -> int:
     ap.add_argument("--compare", default=None, help="comma-separated methods to compare, each into OUT/<method>/")
     ap.add_argument("--threshold", type=float, default=30.0, help="plate difference threshold (0..255)")
     ap.add_argument("--components", type=int, default=3, help="largest silhouette components kept")
+    ap.add_argument("--restless", type=float, default=6.0, help="consensus plates: take the calibration still "
+                    "where the video's temporal spread reaches this many grey levels (0: off)")
+    ap.add_argument("--hull-views", type=int, default=3, help="keep foreground only where this many of the 4 "
+                    "views agree inside the capture volume (realscene.VisualHull; 0: off)")
     ap.add_argument("--pictures", default="0,33,66,99", help="frames shown in the pictures")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tracker", default=None, help="JSON object of extra TrackerConfig fields, e.g. "

@@ -56,6 +56,7 @@ __all__ = [
     "BACKGROUND_METHODS", "EDGE_METHODS", "ProcessingConfig", "BackgroundModel", "StaticPlate",
     "MedianBackground", "AdaptiveBackground", "make_background", "resize_to_tracking",
     "foreground_from_plate", "clean_mask", "silhouette_edges", "distance_map", "build_observation",
+    "observation_from_mask",
     "empty_observation", "ProcessingPool",
 ]
 
@@ -419,10 +420,25 @@ def build_observation(frame_bgr: np.ndarray, background, config: ProcessingConfi
     t1 = clock()
     raw = background.segment(small, cfg)
     t2 = clock()
+    if times is not None:
+        times.update(resize=(t1 - t0) * 1e3, segment=(t2 - t1) * 1e3)
+    return observation_from_mask(small, raw, cfg, times)
+
+
+def observation_from_mask(small: np.ndarray, raw: np.ndarray | None, config: ProcessingConfig | None = None,
+                          times: dict | None = None) -> Observation:
+    """Steps 3-5 of :func:`build_observation` (clean, edges, distance map) for a frame already at
+    tracking resolution and its raw foreground mask (0/255 uint8; None: no observation yet), for
+    callers that change the raw masks between segmentation and cleaning (e.g. across cameras,
+    :class:`trackerd.imaging.realscene.VisualHull`)."""
+    cfg = config if config is not None else ProcessingConfig()
+    clock = time.perf_counter
     if raw is None:
-        if times is not None:
-            times.update(resize=(t1 - t0) * 1e3, segment=(t2 - t1) * 1e3)
         return empty_observation(small.shape[:2])
+    if raw.shape != small.shape[:2]:
+        raise InputError(None, "mask", f"a {small.shape[1]}x{small.shape[0]} mask like the frame",
+                         f"{raw.shape[1]}x{raw.shape[0]}")
+    t2 = clock()
     sil = clean_mask(raw, cfg)
     t3 = clock()
     if cfg.edge_method == "canny":
@@ -435,8 +451,7 @@ def build_observation(frame_bgr: np.ndarray, background, config: ProcessingConfi
     dist = distance_map(edges, cfg.distance_max)
     t5 = clock()
     if times is not None:
-        times.update(resize=(t1 - t0) * 1e3, segment=(t2 - t1) * 1e3, clean=(t3 - t2) * 1e3,
-                     edges=(t4 - t3) * 1e3, distance=(t5 - t4) * 1e3)
+        times.update(clean=(t3 - t2) * 1e3, edges=(t4 - t3) * 1e3, distance=(t5 - t4) * 1e3)
     valid = cfg.min_foreground_px == 0 or int(cv2.countNonZero(sil)) >= cfg.min_foreground_px
     return Observation(silhouette=sil, edges=edges, distance=dist, valid=valid, image=small)
 

@@ -40,8 +40,8 @@ from trackerd.model.camera import Camera
 from trackerd.errors import ConfigError, InputError
 from trackerd.imaging.processing import BackgroundModel, ProcessingConfig, _energy, foreground_from_plate, resize_to_tracking
 
-__all__ = ["CaptureVolume", "match_colors", "compose_plate", "RealScenePlate", "MaskedBackground",
-           "TrainedAdaptive", "PlateInfo"]
+__all__ = ["CaptureVolume", "VisualHull", "fit_still", "register_still", "match_colors", "temporal_spread",
+           "compose_plate", "RealScenePlate", "MaskedBackground", "TrainedAdaptive", "PlateInfo"]
 
 log = logging.getLogger(__name__)
 
@@ -105,6 +105,77 @@ class CaptureVolume:
         return m
 
 
+class VisualHull:
+    """Foreground kept only where the views agree in 3D: a voxel grid fills the capture volume, a
+    voxel is *occupied* in a frame when its centre falls on foreground in at least ``min_views``
+    cameras (a camera that does not see the voxel counts as agreeing), and each camera keeps the
+    foreground pixels within the image of the occupied voxels (:meth:`apply`).
+
+    Something that only one camera sees as foreground -- a blinking LED, a reflection, a person
+    outside the volume who stands in front of it in one view -- has no occupied voxels behind it and
+    is dropped; the subject, seen by the others, stays. ``min_views`` lower than the number of
+    cameras lets a part missing from some views (a plate's ghost, an occlusion) survive in the rest.
+    """
+
+    def __init__(self, cameras: Sequence[Camera], volume: "CaptureVolume", voxel: float = 0.03,
+                 min_views: int | None = None):
+        if not 0.005 <= voxel <= 0.5:
+            raise ConfigError(None, "voxel", "a voxel edge of 0.005..0.5 m", voxel)
+        C = len(cameras)
+        self.min_views = C - 1 if min_views is None else int(min_views)
+        if not 1 <= self.min_views <= C:
+            raise ConfigError(None, "min_views", f"a number of views in 1..{C}", min_views)
+        lo, hi = np.asarray(volume.lo), np.asarray(volume.hi)
+        axes = [np.arange(lo[i] + voxel / 2, hi[i], voxel) for i in range(3)]
+        X = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+        self.voxel, self.n_voxels = float(voxel), len(X)
+        self.sizes = [(c.width, c.height) for c in cameras]
+        self._px, self._inside, self._grow = [], [], []
+        for cam in cameras:
+            uv, z = cam.project(X, return_depth=True)
+            u, v = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+            inside = (z > 0.05) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+            self._inside.append(inside)
+            self._px.append(np.where(inside, v * cam.width + u, 0))
+            # the footprint of one voxel in this camera (pixels), for drawing the occupied ones
+            f = float(np.mean([cam.K[0, 0], cam.K[1, 1]]))
+            zz = z[inside] if inside.any() else np.array([1.0])
+            self._grow.append(max(1, int(np.ceil(0.75 * f * voxel / float(np.median(zz))))))
+
+    def occupied(self, masks: Sequence[np.ndarray]) -> np.ndarray:
+        """(n_voxels,) bool for one frame's raw foreground masks (one per camera, nonzero = foreground)."""
+        if len(masks) != len(self._px):
+            raise InputError(None, "masks", f"{len(self._px)} masks, one per camera", len(masks))
+        votes = np.zeros(self.n_voxels, np.int16)
+        for c, m in enumerate(masks):
+            if m is None:
+                votes += 1
+                continue
+            if (m.shape[1], m.shape[0]) != self.sizes[c]:
+                raise InputError(None, f"masks[{c}]", f"a {self.sizes[c][0]}x{self.sizes[c][1]} mask", m.shape[::-1])
+            fg = m.reshape(-1)[self._px[c]] > 0
+            votes += fg | ~self._inside[c]
+        return votes >= self.min_views
+
+    def apply(self, masks: Sequence[np.ndarray]) -> list[np.ndarray]:
+        """The masks (0/255 uint8) reduced to the image of the occupied voxels, camera by camera."""
+        occ = self.occupied(masks)
+        out = []
+        for c, m in enumerate(masks):
+            if m is None:
+                out.append(None)
+                continue
+            w, h = self.sizes[c]
+            img = np.zeros(h * w, np.uint8)
+            sel = occ & self._inside[c]
+            img[self._px[c][sel]] = 255
+            img = img.reshape(h, w)
+            g = self._grow[c]
+            img = cv2.dilate(img, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * g + 1,) * 2))
+            out.append(cv2.bitwise_and(m, img))
+        return out
+
+
 # --------------------------------------------------------------------------- plate composition
 
 def match_colors(src: np.ndarray, ref: np.ndarray, tol: float = 40.0, rounds: int = 3) -> np.ndarray:
@@ -136,6 +207,59 @@ def match_colors(src: np.ndarray, ref: np.ndarray, tol: float = 40.0, rounds: in
     return out.reshape(src.shape)
 
 
+def fit_still(still: np.ndarray, width: int, height: int, max_pad: int = 16) -> np.ndarray:
+    """A still of a camera at the size of its video frames (``width`` x ``height``, full resolution).
+
+    A still a few pixels larger than the video (at most ``max_pad`` on the right or bottom: the video
+    was cropped by its encoder, as :func:`trackerd.formats.calibration.check_image_size` allows) is
+    cropped there, so that both show the same pixels; any other size is resized (same aspect ratio).
+    """
+    s = np.asarray(still)
+    if s.ndim != 3 or s.shape[2] != 3 or s.dtype != np.uint8:
+        raise InputError(None, "still", "an HxWx3 uint8 BGR image", getattr(s, "shape", None))
+    h, w = s.shape[:2]
+    if (w, h) == (width, height):
+        return s
+    if 0 <= w - width <= max_pad and 0 <= h - height <= max_pad:
+        return np.ascontiguousarray(s[:height, :width])
+    if abs(w / h - width / height) > 0.02:
+        raise InputError(None, "still", f"an image with the video's aspect ratio ({width}x{height})", f"{w}x{h}")
+    return cv2.resize(s, (width, height), interpolation=cv2.INTER_AREA if w > width else cv2.INTER_LINEAR)
+
+
+def register_still(still: np.ndarray, plate: np.ndarray, max_shift: float = 0.03,
+                   iterations: int = 100) -> tuple[np.ndarray, np.ndarray | None]:
+    """``still`` warped onto ``plate`` (same size, BGR) by the homography that best aligns their grey
+    images (OpenCV's ECC, from the identity), for a camera that moved a little between the still and
+    the video. The warp is kept only when it moves no image corner by more than ``max_shift`` of the
+    image diagonal and raises the correlation; otherwise the still is returned as it is.
+
+    Returns (still, homography 3x3 or None when not warped)."""
+    if still.shape != plate.shape:
+        raise InputError(None, "still", f"an image of the plate's size {plate.shape[1]}x{plate.shape[0]}",
+                         f"{still.shape[1]}x{still.shape[0]}")
+    g_s = cv2.cvtColor(still, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    g_p = cv2.cvtColor(plate, cv2.COLOR_BGR2GRAY).astype(np.float32)
+    H = np.eye(3, dtype=np.float32)
+    crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, int(iterations), 1e-5)
+    try:
+        cc, H = cv2.findTransformECC(g_p, g_s, H, cv2.MOTION_HOMOGRAPHY, crit, None, 5)
+    except cv2.error:
+        return still, None
+    h, w = plate.shape[:2]
+    corners = np.array([[0, 0], [w, 0], [0, h], [w, h]], np.float32).reshape(-1, 1, 2)
+    moved = cv2.perspectiveTransform(corners, H.astype(np.float64)).reshape(-1, 2)
+    if np.max(np.linalg.norm(moved - corners.reshape(-1, 2), axis=1)) > max_shift * np.hypot(w, h):
+        return still, None
+    warped = cv2.warpPerspective(still, H, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                 borderMode=cv2.BORDER_REPLICATE)
+    c0 = np.corrcoef(g_s.ravel(), g_p.ravel())[0, 1]
+    c1 = np.corrcoef(cv2.cvtColor(warped, cv2.COLOR_BGR2GRAY).astype(np.float32).ravel(), g_p.ravel())[0, 1]
+    if not c1 > c0:
+        return still, None
+    return warped, H
+
+
 @dataclass
 class PlateInfo:
     """How a composed plate came about (for reports, pictures and tests)."""
@@ -145,6 +269,7 @@ class PlateInfo:
     source: np.ndarray           # (H, W) uint8: 0 = segment consensus, k = still k (1-based)
     support: np.ndarray          # (H, W) float32: fraction of frames within ``tol`` of the plate value
     still_fraction: float        # fraction of pixels taken from a still
+    registered: int = 0          # stills warped onto the video by register_still
 
 
 def _consensus(C: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
@@ -172,9 +297,22 @@ def frame_support(frames: np.ndarray, value: np.ndarray, tol: float, chunk: int 
     return (n / float(frames.shape[0])).astype(np.float32)
 
 
+def temporal_spread(frames: np.ndarray, rows: int = 60) -> np.ndarray:
+    """(H, W) float32: per pixel, the median over ``frames`` (N, H, W, 3) of the largest per-channel
+    deviation from the per-pixel median (grey levels): how much the video changes there."""
+    F = np.asarray(frames)
+    out = np.zeros(F.shape[1:3], np.float32)
+    for a in range(0, F.shape[1], rows):
+        blk = F[:, a:a + rows].astype(np.int16)
+        med = np.median(blk, axis=0).astype(np.int16)
+        out[a:a + rows] = np.median(np.max(np.abs(blk - med[None]), axis=3), axis=0)
+    return out
+
+
 def compose_plate(frames: np.ndarray | Sequence[np.ndarray], stills: Sequence[np.ndarray] = (),
                   segments: int = 5, tol: float = 20.0, confirm: float = 0.05,
-                  match_stills: bool = True) -> tuple[np.ndarray, PlateInfo]:
+                  match_stills: bool = True, register: bool = True,
+                  restless: float | None = None) -> tuple[np.ndarray, PlateInfo]:
     """An empty-scene plate from video frames and optional stills of the same camera.
 
     1. *Segment consensus*: the frames are cut into ``segments`` consecutive runs; each run's per-pixel
@@ -187,6 +325,13 @@ def compose_plate(frames: np.ndarray | Sequence[np.ndarray], stills: Sequence[np
        still is the background and the consensus had the subject in it. Where nothing in the video
        matches the still (another person or a drawn overlay in the still), the consensus stays. Of
        several confirmed stills, the best-confirmed wins.
+    3. *Stills where the video is restless* (``restless`` given): where no still is confirmed but the
+       video keeps changing -- the median absolute deviation of the frames from their per-pixel median
+       (:func:`temporal_spread`) is at least ``restless`` grey levels -- the first still is taken. A
+       subject who never leaves a pixel still moves on it (breathing, swaying, arms), so the
+       consensus there is his ghost; a static background pixel varies by compression noise only
+       (about 2 grey levels in the Pose2Sim videos). The still may be wrong there too (it may show
+       another person), but it is not the subject.
 
     Args:
         frames: (N, H, W, 3) uint8 BGR frames of one camera (tracking resolution).
@@ -196,6 +341,9 @@ def compose_plate(frames: np.ndarray | Sequence[np.ndarray], stills: Sequence[np
         tol: agreement tolerance (0..255) for steps 1 and 2.
         confirm: fraction of frames that must match a still's value for it to be used (step 2).
         match_stills: fit a per-channel gain/offset of each still to the consensus (:func:`match_colors`).
+        register: align each still to the consensus first (:func:`register_still`: the camera moved a
+            little between the still and the video).
+        restless: step 3's threshold (grey levels), or None to skip it.
 
     Returns:
         (plate (H, W, 3) uint8 BGR, :class:`PlateInfo`).
@@ -211,6 +359,10 @@ def compose_plate(frames: np.ndarray | Sequence[np.ndarray], stills: Sequence[np
     cands = [np.median(F[a:b], axis=0).round() for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
     plate, _ = _consensus(np.stack(cands).astype(np.int16), tol)
     source = np.zeros((h, w), np.uint8)
+    registered = 0
+    if restless is not None and not 0.0 < restless <= 255.0:
+        raise ConfigError(None, "restless", "a threshold of (0, 255] grey levels, or None", restless)
+    spread = temporal_spread(F) if restless is not None and len(stills) else None
     best_support = np.full((h, w), -1.0, np.float32)
     for i, s in enumerate(stills):
         s = np.asarray(s)
@@ -220,16 +372,21 @@ def compose_plate(frames: np.ndarray | Sequence[np.ndarray], stills: Sequence[np
             raise InputError(None, f"stills[{i}]", f"an image with the frames' aspect ratio ({w}x{h})",
                              f"{s.shape[1]}x{s.shape[0]}")
         s = resize_to_tracking(s, (w, h))
+        if register:
+            s, Hw = register_still(s, plate)
+            registered += Hw is not None
         if match_stills:
             s = match_colors(s, plate)
         sup = frame_support(F, s, tol)
         use = (sup >= confirm) & (sup > best_support)
+        if spread is not None and i == 0:
+            use |= spread >= restless
         plate[use] = s[use]
         source[use] = i + 1
         best_support = np.where(use, sup, best_support)
     support = frame_support(F, plate, tol)
     info = PlateInfo(segments=len(cands), stills=len(stills), source=source, support=support,
-                     still_fraction=float(np.mean(source > 0)))
+                     still_fraction=float(np.mean(source > 0)), registered=registered)
     return plate, info
 
 
@@ -260,9 +417,11 @@ class RealScenePlate(BackgroundModel):
 
     @classmethod
     def build(cls, frames, stills: Sequence[np.ndarray] = (), roi: np.ndarray | None = None, *,
-              segments: int = 5, tol: float = 20.0, confirm: float = 0.05, source=None) -> "RealScenePlate":
+              segments: int = 5, tol: float = 20.0, confirm: float = 0.05, register: bool = True,
+              restless: float | None = None, source=None) -> "RealScenePlate":
         """Compose the plate from ``frames`` (N, H, W, 3) and ``stills`` (:func:`compose_plate`)."""
-        plate, info = compose_plate(frames, stills, segments=segments, tol=tol, confirm=confirm)
+        plate, info = compose_plate(frames, stills, segments=segments, tol=tol, confirm=confirm, register=register,
+                                    restless=restless)
         return cls(plate, roi, source=source, info=info)
 
     def _at(self, size):

@@ -275,6 +275,8 @@ class ViewQuality:
     bones: dict
     triangulated: dict
     frames_total: int
+    det_xy: np.ndarray | None = None      # (F, C, 13, 2) the detector's points at the tracked frames
+    det_score: np.ndarray | None = None   # (F, C, 13)
     settings: dict = field(default_factory=dict)
 
     @property
@@ -397,7 +399,7 @@ def view_metrics(cams, camera_names, frames, joints, tracking, iou, det_xy, det_
     return ViewQuality(cameras=list(camera_names), detector=detector, frames=ft,
                        iou=np.asarray(iou, float)[t].reshape(len(ft), len(cams)), dist_px=dist, height_px=H,
                        swapped=swapped, pck=pck, limbs=limbs, jitter=jit, bones=bones, triangulated=triangulated,
-                       frames_total=int(len(frames)),
+                       frames_total=int(len(frames)), det_xy=xy, det_score=sc,
                        settings={"pck": pck, "min_score": min_score, "disagree": disagree,
                                  "lost_views": lost_views, "lost_frames": lost_frames})
 
