@@ -19,9 +19,10 @@ import pytest
 
 from trackerd.model.camera import Camera
 from trackerd.errors import ConfigError, InputError
-from trackerd.imaging.processing import ProcessingConfig, StaticPlate, build_observation
-from trackerd.imaging.realscene import (CaptureVolume, MaskedBackground, RealScenePlate, TrainedAdaptive, compose_plate,
-                                frame_support, match_colors)
+from trackerd.imaging.processing import ProcessingConfig, StaticPlate, build_observation, observation_from_mask
+from trackerd.imaging.realscene import (CaptureVolume, MaskedBackground, RealScenePlate, TrainedAdaptive, VisualHull,
+                                        compose_plate, fit_still, frame_support, match_colors, register_still,
+                                        temporal_spread)
 
 H, W = 48, 64
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,6 +112,66 @@ def test_compose_plate_rejects_bad_inputs():
         compose_plate(frames, [still], confirm=0.0)
 
 
+def test_a_still_is_cut_to_its_video_and_registered_onto_it():
+    big = np.zeros((1920, 1088, 3), np.uint8)
+    big[:, 1080:] = 255                                   # the 8 columns a 1080 px video lacks
+    assert fit_still(big, 1080, 1920).shape == (1920, 1080, 3) and fit_still(big, 1080, 1920).max() == 0
+    assert fit_still(big[::2, ::2], 1088, 1920).shape == (1920, 1088, 3)        # half size: resized
+    with pytest.raises(InputError, match="aspect"):
+        fit_still(big, 1920, 1080)
+    rng = np.random.default_rng(3)
+    plate = cv2.GaussianBlur(rng.integers(0, 255, (96, 128, 3), dtype=np.uint8), (0, 0), 2.0)
+    shifted = cv2.warpAffine(plate, np.float32([[1, 0, 2.5], [0, 1, -1.5]]), (128, 96), borderMode=cv2.BORDER_REFLECT)
+    err0 = np.abs(shifted.astype(int) - plate)[8:-8, 8:-8].mean()
+    warped, Hw = register_still(shifted, plate)
+    assert Hw is not None and np.abs(warped.astype(int) - plate)[8:-8, 8:-8].mean() < 0.2 * err0
+    same, H0 = register_still(plate, plate)
+    assert np.abs(same.astype(int) - plate).mean() < 0.5
+    other = cv2.GaussianBlur(rng.integers(0, 255, (96, 128, 3), dtype=np.uint8), (0, 0), 2.0)
+    kept, Hn = register_still(other, plate, max_shift=0.01)
+    assert Hn is None and kept is other
+    with pytest.raises(InputError, match="still"):
+        register_still(plate[:50], plate)
+
+
+def test_a_subject_who_never_leaves_is_replaced_by_the_still_where_the_video_is_restless():
+    bg = background(4)
+    rng = np.random.default_rng(5)
+    frames = []
+    for i in range(30):
+        f = bg.copy()
+        x = 20 + int(round(3 * np.sin(i / 2.0)))                # sways on the spot: columns 23..26 always covered
+        f[10:30, x:x + 10] = np.clip(np.array([60, 80, 190]) + rng.integers(-50, 51, (20, 10, 3)), 0, 255)
+        frames.append(np.clip(f.astype(int) + rng.integers(-2, 3, f.shape), 0, 255).astype(np.uint8))
+    frames = np.stack(frames)
+    still = bg.copy()
+    still[5:40, 50:60] = (40, 200, 40)                         # another person, away from the subject
+    spread = temporal_spread(frames)
+    assert spread[15:25, 23:27].min() > 10 and np.median(spread[:, 40:]) <= 2
+    ghost, _ = compose_plate(frames, [still], segments=5)
+    healed, info = compose_plate(frames, [still], segments=5, restless=6)
+    core = (slice(10, 30), slice(23, 27))
+    assert np.abs(ghost[core].astype(int) - bg[core]).max() > 30          # the consensus keeps the subject
+    assert np.abs(healed[core].astype(int) - bg[core]).max() <= 10        # the still replaces it
+    # where the video is calm, the still's other person is not taken
+    assert np.abs(healed[5:40, 50:60].astype(int) - bg[5:40, 50:60]).max() <= 10
+    assert info.source[core].min() == 1
+    with pytest.raises(ConfigError, match="restless"):
+        compose_plate(frames, [still], restless=0.0)
+
+
+def test_observation_from_mask_is_the_rest_of_build_observation():
+    bg, frames, _ = scene()
+    cfg = ProcessingConfig(tracking_size=None, threshold=25.0)
+    plate = StaticPlate(bg)
+    a = build_observation(frames[3], plate, cfg)
+    b = observation_from_mask(frames[3], plate.segment(frames[3], cfg), cfg)
+    assert np.array_equal(a.silhouette, b.silhouette) and np.array_equal(a.distance, b.distance)
+    assert not observation_from_mask(frames[3], None, cfg).valid
+    with pytest.raises(InputError, match="mask"):
+        observation_from_mask(frames[3], np.zeros((10, 10), np.uint8), cfg)
+
+
 # ----------------------------------------------------------------------------- capture volume
 def rig():
     cams = []
@@ -148,6 +209,37 @@ def test_capture_volume_behind_camera_gives_the_whole_frame_and_bad_boxes_are_re
     with pytest.raises(ConfigError, match="capture_volume"):
         CaptureVolume((0, 0), (1, 1, 1))
     assert CaptureVolume((0, 0, 0), (1, 1, 1)).contains([[0.5, 0.5, 0.5], [2, 0, 0]]).tolist() == [True, False]
+
+
+def test_visual_hull_drops_what_only_one_view_sees():
+    cams = rig()
+    vol = CaptureVolume((-0.6, -0.6, 0.0), (0.6, 0.6, 2.0))
+    body = np.array([[0.0, 0.0, z] for z in np.linspace(0.2, 1.7, 40)])     # a vertical pole of 0.15 m radius
+    ring = np.array([[0.15 * np.cos(t), 0.15 * np.sin(t), 0.0] for t in np.linspace(0, 2 * np.pi, 24)])
+    masks = []
+    for cam in cams:
+        m = np.zeros((cam.height, cam.width), np.uint8)
+        for c in body:
+            uv = cam.project(c + ring)
+            cv2.fillConvexPoly(m, cv2.convexHull(np.round(uv).astype(np.int32)), 255)
+        masks.append(m)
+    pole = [m.copy() for m in masks]
+    masks[0][5:25, 5:25] = 255                                   # a blob that camera 0 alone sees
+    hull = VisualHull(cams, vol, voxel=0.04)
+    assert hull.min_views == 3
+    out = hull.apply(masks)
+    assert out[0][5:25, 5:25].sum() == 0
+    for o, m in zip(out, pole):
+        assert (o > 0).sum() >= 0.9 * (m > 0).sum() and not np.any((o > 0) & (m == 0))
+    # a camera without a mask (not ready) counts as agreeing
+    out2 = hull.apply([None] + pole[1:])
+    assert out2[0] is None and (out2[1] > 0).sum() >= 0.9 * (pole[1] > 0).sum()
+    with pytest.raises(ConfigError, match="min_views"):
+        VisualHull(cams, vol, min_views=5)
+    with pytest.raises(ConfigError, match="voxel"):
+        VisualHull(cams, vol, voxel=2.0)
+    with pytest.raises(InputError, match="masks"):
+        hull.apply(masks[:2])
 
 
 # ----------------------------------------------------------------------------- background models
