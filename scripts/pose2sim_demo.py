@@ -73,6 +73,9 @@ TRACKING_SIZE = (270, 480)
 #: y -0.80..0.61, z 0.13..1.65 m (wrists included); the second person of Demo_Batch/Trial_2 stands at
 #: x 0.03..0.35 m, just beyond the box's +x face.
 VOLUME = CaptureVolume(lo=(-2.3, -1.0, -0.05), hi=(-0.2, 0.8, 2.2))
+#: Where the subject's keypoints were (the extent above, rounded out): --check-foreground looks for
+#: him inside this box's image, so that MediaPipe picks him and not the person next to the treadmill.
+SUBJECT_BOX = CaptureVolume(lo=(-1.7, -0.9, 0.0), hi=(-0.3, 0.7, 2.0))
 METHODS = ("consensus", "median", "mog2", "knn")
 
 
@@ -206,7 +209,7 @@ def read_small_frames(rec: Recording, size, n: int | None, keep: set[int]):
 
 # ----------------------------------------------------------------------------- background models
 def make_models(method: str, frames: list[np.ndarray], stills: list[np.ndarray], rois: list[np.ndarray],
-                restless: float = 6.0):
+                restless: float = 6.0, register: bool = True):
     """One background model per camera for ``method`` (see the module docstring)."""
     base, _, flag = method.partition("-")
     if base not in METHODS or flag not in ("", "noroi"):
@@ -216,7 +219,8 @@ def make_models(method: str, frames: list[np.ndarray], stills: list[np.ndarray],
     for c, F in enumerate(frames):
         roi = rois[c] if use_roi else None
         if base == "consensus":
-            m = RealScenePlate.build(F, [stills[c]], roi, restless=restless or None, source=CAMERAS[c])
+            m = RealScenePlate.build(F, [stills[c]], roi, restless=restless or None, register=register,
+                                     source=CAMERAS[c])
             plates.append((m.plate, m.info))
         elif base == "median":
             plate = np.median(F, axis=0).round().astype(np.uint8)
@@ -280,18 +284,76 @@ def smoothness(joints: np.ndarray, tracking: np.ndarray, fps: float) -> dict:
 
 
 # ----------------------------------------------------------------------------- one run
+def processing_config(args) -> ProcessingConfig:
+    return ProcessingConfig(tracking_size=TRACKING_SIZE, background="plate", threshold=args.threshold,
+                            open_size=3, close_size=7, max_components=args.components, keep_fraction=0.15,
+                            fill_holes_max=0.05, min_component_area=40)
+
+
+def check_foreground(rec: Recording, out: Path, frames, full: dict, stills, args, check_frames: list[int]) -> dict:
+    """The silhouettes at ``check_frames`` against MediaPipe's segmentation of the subject (up to three
+    people looked for inside the image of SUBJECT_BOX per view; the subject is the one whose hips
+    triangulate inside SUBJECT_BOX, quality.views.pick_subject): IoU per camera, foreground.png
+    (green: both, white: silhouette only, red: MediaPipe only) and foreground.json. No tracking."""
+    from trackerd.quality.keypoints import MediaPipePose
+    from trackerd.quality.views import pick_subject
+    out.mkdir(parents=True, exist_ok=True)
+    cams = [c.scaled(*TRACKING_SIZE) for c in rec.cameras]
+    rois = [VOLUME.mask(c, margin_px=4) for c in cams]
+    proc = processing_config(args)
+    t0 = time.perf_counter()
+    models, _ = make_models(args.method, frames, stills, rois, args.restless, not args.no_register)
+    t_model = time.perf_counter() - t0
+    hull = VisualHull(cams, VOLUME, voxel=0.03, min_views=args.hull_views, keep_fraction=args.hull_keep) if args.hull_views else None
+    boxes = []
+    for cam in rec.cameras:
+        x, y, w, h = cv2.boundingRect(SUBJECT_BOX.mask(cam))
+        boxes.append((x, y, x + w, y + h))
+    det = MediaPipePose()
+    iou = np.full((len(check_frames), len(cams)), np.nan)
+    rows = []
+    for k, i in enumerate(check_frames):
+        raws = [models[c].segment(frames[c][i], proc) for c in range(len(cams))]
+        if hull is not None:
+            raws = hull.apply(raws)
+        people = [det.people(full[i][c], boxes[c], n=3, segmentation=True) for c in range(len(cams))]
+        pick = pick_subject(rec.cameras, people, SUBJECT_BOX)
+        row = []
+        for c in range(len(cams)):
+            sil = observation_from_mask(frames[c][i], raws[c], proc).silhouette > 0
+            m = None if pick[c] is None else people[c][pick[c]][2]
+            ref = np.zeros_like(sil) if m is None else \
+                cv2.resize(m, TRACKING_SIZE, interpolation=cv2.INTER_AREA) > 0.5
+            if m is not None:
+                iou[k, c] = (sil & ref).sum() / max(1, (sil | ref).sum())
+            v = (frames[c][i] * 0.35).astype(np.uint8)
+            v[sil & ref] = (120, 220, 120)
+            v[sil & ~ref] = (255, 255, 255)
+            v[~sil & ref] = (40, 40, 230)
+            row.append(label(v, f"{rec.camera_names[c]} f{i} IoU {iou[k, c]:.2f}"))
+        rows.append(np.hstack(row))
+    det.close()
+    cv2.imwrite(str(out / "foreground.png"), np.vstack(rows))
+    res = {"frames": check_frames, "iou_per_camera": dict(zip(rec.camera_names, np.nanmean(iou, axis=0).round(3).tolist())),
+           "iou_mean": float(np.nanmean(iou)), "background_build_s": round(t_model, 1),
+           "foreground": {"method": args.method, "restless": args.restless, "hull_views": args.hull_views,
+                          "hull_keep": args.hull_keep,
+                          "register": not args.no_register}}
+    (out / "foreground.json").write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
+    log.info("foreground check: IoU with MediaPipe's person mask %s, mean %.3f", res["iou_per_camera"], res["iou_mean"])
+    return res
+
+
 def track(rec: Recording, method: str, out: Path, frames: list[np.ndarray], full: dict, stills, args,
           picture_frames: list[int], rrd: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     size = TRACKING_SIZE
     cams = [c.scaled(*size) for c in rec.cameras]
     rois = [VOLUME.mask(c, margin_px=4) for c in cams]
-    proc = ProcessingConfig(tracking_size=size, background="plate", threshold=args.threshold,
-                            open_size=3, close_size=7, max_components=args.components, keep_fraction=0.15,
-                            fill_holes_max=0.05, min_component_area=40)
+    proc = processing_config(args)
     t0 = time.perf_counter()
-    models, plates = make_models(method, frames, stills, rois, args.restless)
-    hull = VisualHull(cams, VOLUME, voxel=0.03, min_views=args.hull_views) if args.hull_views else None
+    models, plates = make_models(method, frames, stills, rois, args.restless, not args.no_register)
+    hull = VisualHull(cams, VOLUME, voxel=0.03, min_views=args.hull_views, keep_fraction=args.hull_keep) if args.hull_views else None
     t_model = time.perf_counter() - t0
     extra = json_option(args.tracker, "--tracker", "TrackerConfig fields")
     cfg = TrackerConfig.from_dict({"particles": args.particles, "iterations": args.iterations, "seed": args.seed,
@@ -365,7 +427,8 @@ def figures(method, ests, cams, rec, t_model, t_proc, t_est, t_all, args) -> dic
         "iou_per_camera": per_cam, "iou_mean": float(allv.mean()) if allv.size else None,
         "fitness_mean": float(fit[tracking].mean()) if tracking.any() else None,
         "smoothness": smoothness(J, tracking, FPS),
-        "foreground": {"restless": args.restless, "hull_views": args.hull_views, "threshold": args.threshold,
+        "foreground": {"restless": args.restless, "hull_views": args.hull_views, "hull_keep": args.hull_keep,
+                       "threshold": args.threshold,
                        "volume": {"lo": list(VOLUME.lo), "hi": list(VOLUME.hi)}},
         "timing": {"device": args.device, "particles": args.particles, "iterations": args.iterations,
                    "tracking_size": list(TRACKING_SIZE), "background_build_s": round(t_model, 2),
@@ -435,10 +498,13 @@ def run_trial(trial: str, out: Path, args, pics: list[int]) -> dict:
     rec = Recording.open(out / "recording")
     # the background models learn from the whole clip (a second pass, as offline analysis allows),
     # however many frames are tracked
-    frames, full = read_small_frames(rec, TRACKING_SIZE, None, set(pics))
+    checks = [int(v) for v in args.check_foreground.split(",")] if args.check_foreground else []
+    frames, full = read_small_frames(rec, TRACKING_SIZE, None, set(pics) | set(checks))
     stills = load_stills(rec)
     log.info("%s: read %d frames x %d cameras in %.1f s", trial, frames[0].shape[0], len(frames),
              time.perf_counter() - t0)
+    if checks:
+        return {args.method: check_foreground(rec, out, frames, full, stills, args, checks)}
     methods = [m.strip() for m in args.compare.split(",")] if args.compare else [args.method]
     results = {}
     for m in methods:
@@ -532,6 +598,13 @@ def main(argv=None) -> int:
     ap.add_argument("--components", type=int, default=3, help="largest silhouette components kept")
     ap.add_argument("--restless", type=float, default=6.0, help="consensus plates: take the calibration still "
                     "where the video's temporal spread reaches this many grey levels (0: off)")
+    ap.add_argument("--no-register", action="store_true", help="consensus plates: use the stills as they are "
+                    "(not registered onto the video)")
+    ap.add_argument("--check-foreground", default=None, metavar="FRAMES",
+                    help="no tracking: compare the silhouettes at these frames (e.g. 10,30,50,70,90) with "
+                         "MediaPipe's person segmentation (needs mediapipe); foreground.png / .json")
+    ap.add_argument("--hull-keep", type=float, default=0.5, help="visual hull: keep the 3D components of at "
+                    "least this fraction of the largest one's voxels")
     ap.add_argument("--hull-views", type=int, default=3, help="keep foreground only where this many of the 4 "
                     "views agree inside the capture volume (realscene.VisualHull; 0: off)")
     ap.add_argument("--pictures", default="0,33,66,99", help="frames shown in the pictures")
@@ -560,7 +633,15 @@ def main(argv=None) -> int:
     for t in trials:
         res = run_trial(t, out / t if args.trial == "all" else out, args, pics)
         summary[t] = res
-    if args.trial == "all":
+    if args.trial == "all" and args.check_foreground:
+        rows = ["| trial | " + " | ".join(f"IoU {c}" for c in CAMERAS) + " | IoU mean |", "|---" * (len(CAMERAS) + 2) + "|"]
+        for t, res in summary.items():
+            f = res[args.method]
+            rows.append(f"| {t} | " + " | ".join(f"{f['iou_per_camera'][c]:.3f}" for c in CAMERAS)
+                        + f" | {f['iou_mean']:.3f} |")
+        (out / "foreground.md").write_text("\n".join(rows) + "\n", encoding="utf-8")
+        print("\n".join(rows))
+    elif args.trial == "all":
         (out / "trials.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
         rows = ["| trial | method | " + " | ".join(f"IoU {c}" for c in CAMERAS) + " | IoU mean | jitter (mm) | states |",
                 "|---" * (len(CAMERAS) + 5) + "|"]

@@ -319,10 +319,27 @@ def demo_script():
     return mod
 
 
+def test_every_trial_unpacks_with_the_borrowed_stills(demo_script, tmp_path):
+    wheel = demo_script.fetch_wheel()
+    roots = {}
+    for name, trial in demo_script.TRIALS.items():
+        root = roots[name] = demo_script.extract_trial(wheel, tmp_path / "x", name)
+        assert root.name == trial.name
+        assert all((root / "videos" / f"{c}.mp4").is_file() and (root / "stills" / f"{c}_ext.png").is_file()
+                   for c in demo_script.CAMERAS)
+        manifest = demo_script.write_recording(root, tmp_path / name, None, name)
+        assert trial.what in manifest.read_text()
+    calib = {n: (r / "Calib.qca.txt").read_bytes() for n, r in roots.items()}
+    assert calib["single"] == calib["batch1"] == calib["batch2"]
+    # batch1 is Demo_SinglePerson's clip (the same bytes)
+    assert (roots["single"] / "videos" / "cam01.mp4").read_bytes() == \
+        (roots["batch1"] / "videos" / "cam01.mp4").read_bytes()
+
+
 def test_demo_runs_on_a_few_frames(demo_script, tmp_path):
     out = tmp_path / "demo"
-    rc = demo_script.main(["--out", str(out), "--frames", "6", "--particles", "128", "--iterations", "6",
-                           "--pictures", "0,5", "--no-rrd"])
+    rc = demo_script.main(["--trial", "batch2", "--out", str(out), "--frames", "6", "--particles", "128",
+                           "--iterations", "6", "--pictures", "0,5", "--no-rrd"])
     assert rc == 0
     lines = (out / "poses.jsonl").read_text().splitlines()
     assert len(lines) == 6
@@ -331,11 +348,12 @@ def test_demo_runs_on_a_few_frames(demo_script, tmp_path):
     assert all(len(r["camera_overlap"]) == 4 for r in recs)
     fig = json.loads((out / "figures.json").read_text())
     assert fig["frames"] == 6 and set(fig["iou_per_camera"]) == {"cam01", "cam02", "cam03", "cam04"}
+    assert fig["trial"] == "batch2" and fig["foreground"]["hull_views"] == 3
     tracked = [r for r in recs if r["tracking_state"] == "tracking"]
     assert tracked, "the automatic start found nobody"
-    # even a tiny swarm overlaps the person: the ROI keeps the other people out
+    # even a tiny swarm overlaps the person: the ROI and the visual hull keep the other people out
     assert np.mean([np.mean(r["camera_overlap"]) for r in tracked]) > 0.3
     for name in ("overlay.png", "silhouettes.png", "plates.png"):
         img = cv2.imread(str(out / name))
         assert img is not None and img.size > 0
-    assert (out / "recording" / "manifest.yaml").is_file()
+    assert "Demo_Batch/Trial_2" in (out / "recording" / "manifest.yaml").read_text()

@@ -115,10 +115,16 @@ class VisualHull:
     outside the volume who stands in front of it in one view -- has no occupied voxels behind it and
     is dropped; the subject, seen by the others, stays. ``min_views`` lower than the number of
     cameras lets a part missing from some views (a plate's ghost, an occlusion) survive in the rest.
+
+    A person outside the volume whom every camera sees *through* it leaves consistent "phantom"
+    voxels where the viewing rays cross. With ``keep_fraction`` set, only the 3D connected
+    components (26-neighbourhood) of occupied voxels with at least that fraction of the largest
+    one's voxels are kept: the subject is the largest consistent body in the volume, and a phantom
+    apart from him goes.
     """
 
     def __init__(self, cameras: Sequence[Camera], volume: "CaptureVolume", voxel: float = 0.03,
-                 min_views: int | None = None):
+                 min_views: int | None = None, keep_fraction: float | None = 0.5):
         if not 0.005 <= voxel <= 0.5:
             raise ConfigError(None, "voxel", "a voxel edge of 0.005..0.5 m", voxel)
         C = len(cameras)
@@ -127,6 +133,11 @@ class VisualHull:
             raise ConfigError(None, "min_views", f"a number of views in 1..{C}", min_views)
         lo, hi = np.asarray(volume.lo), np.asarray(volume.hi)
         axes = [np.arange(lo[i] + voxel / 2, hi[i], voxel) for i in range(3)]
+        if keep_fraction is not None and not 0.0 <= keep_fraction <= 1.0:
+            raise ConfigError(None, "keep_fraction", "a fraction of the largest 3D component in [0, 1], or None",
+                              keep_fraction)
+        self.keep_fraction = keep_fraction
+        self.grid = tuple(len(a) for a in axes)
         X = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
         self.voxel, self.n_voxels = float(voxel), len(X)
         self.sizes = [(c.width, c.height) for c in cameras]
@@ -155,7 +166,17 @@ class VisualHull:
                 raise InputError(None, f"masks[{c}]", f"a {self.sizes[c][0]}x{self.sizes[c][1]} mask", m.shape[::-1])
             fg = m.reshape(-1)[self._px[c]] > 0
             votes += fg | ~self._inside[c]
-        return votes >= self.min_views
+        occ = votes >= self.min_views
+        if self.keep_fraction is None or not occ.any():
+            return occ
+        from scipy import ndimage
+        lab, n = ndimage.label(occ.reshape(self.grid), structure=np.ones((3, 3, 3), bool))
+        if n <= 1:
+            return occ
+        sizes = np.bincount(lab.ravel())[1:]
+        keep = np.zeros(n + 1, bool)
+        keep[1:] = sizes >= self.keep_fraction * sizes.max()
+        return keep[lab.ravel()]
 
     def apply(self, masks: Sequence[np.ndarray]) -> list[np.ndarray]:
         """The masks (0/255 uint8) reduced to the image of the occupied voxels, camera by camera."""

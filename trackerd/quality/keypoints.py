@@ -107,16 +107,17 @@ class MediaPipePose:
         self.model_complexity = int(model_complexity)
         self.central, self.tries = float(central), int(tries)
         self.cache_id = f"mediapipe-{mp.__version__}-c{self.model_complexity}-s{round(100 * self.central)}x{self.tries}"
+        self._mp, self._min_conf, self._seg = mp, float(min_detection_confidence), None
         self._pose = mp.solutions.pose.Pose(static_image_mode=True, model_complexity=self.model_complexity,
-                                            enable_segmentation=False,
-                                            min_detection_confidence=float(min_detection_confidence))
+                                            enable_segmentation=False, min_detection_confidence=self._min_conf)
 
-    def detect(self, image, box=None, *, camera: int = 0, frame: int = 0) -> Keypoints:
-        """The subject inside ``box``. With a box smaller than the image, the person found must have
-        the midpoint of the hips in the box's central part (the middle ``central`` of its width and
-        height: the box is centred on the subject); another person found instead is painted over
-        (grey, the hull of the landmarks widened by a tenth of the box's height) and the crop is
-        detected again, ``tries`` times at most. Nobody accepted: no points."""
+    def _find(self, pose, image, box):
+        """(landmarks (33, 2) full-image pixels, visibilities (33,), result) of the subject inside
+        ``box``, or None. With a box smaller than the image, the person found must have the midpoint
+        of the hips in the box's central part (the middle ``central`` of its width and height: the box
+        is centred on the subject); another person found instead is painted over (grey, the hull of
+        the landmarks widened by a tenth of the box's height) and the crop is detected again,
+        ``tries`` times at most."""
         import cv2
         if image is None or image.ndim != 3 or image.shape[2] != 3:
             raise InputError(None, "image", "an HxWx3 BGR image", getattr(image, "shape", None))
@@ -124,32 +125,88 @@ class MediaPipePose:
         x0, y0, x1, y1 = (0, 0, w, h) if box is None else box
         crop = np.ascontiguousarray(image[y0:y1, x0:x1, ::-1])   # RGB
         if crop.size == 0:
-            return Keypoints.none()
+            return None
         cw, ch = x1 - x0, y1 - y0
         check = (x0, y0, x1, y1) != (0, 0, w, h)
+        lo, hi = 0.5 - self.central / 2, 0.5 + self.central / 2
         for _ in range(self.tries if check else 1):
-            res = self._pose.process(crop)
+            res = pose.process(crop)
             if not res.pose_landmarks:
-                return Keypoints.none()
+                return None
             lm = res.pose_landmarks.landmark
             pts = np.array([(p.x * cw, p.y * ch) for p in lm])
             hip = pts[[23, 24]].mean(axis=0)
-            lo, hi = 0.5 - self.central / 2, 0.5 + self.central / 2
             if not check or (lo * cw <= hip[0] <= hi * cw and lo * ch <= hip[1] <= hi * ch):
-                out = Keypoints.none()
-                for k, name in enumerate(KEYPOINTS):
-                    ids = MEDIAPIPE_LANDMARKS[name]
-                    out.xy[k] = pts[list(ids)].mean(axis=0) + (x0, y0)
-                    out.score[k] = min(float(lm[i].visibility) for i in ids)
-                return out
+                return pts + (x0, y0), np.array([float(p.visibility) for p in lm]), res
             crop = crop.copy()
             hull = cv2.convexHull(np.round(pts).astype(np.int32))
             cv2.fillConvexPoly(crop, hull, (128, 128, 128))
             cv2.polylines(crop, [hull], True, (128, 128, 128), max(1, int(0.1 * ch)))
-        return Keypoints.none()
+        return None
+
+    def people(self, image, box=None, n: int = 3, segmentation: bool = False) -> list:
+        """Up to ``n`` people inside ``box``: each found is painted over before the next is looked for.
+        Each is (landmarks (33, 2) full-image pixels, visibilities (33,), mask (H, W) float32 or None)."""
+        import cv2
+        if segmentation and self._seg is None:
+            self._seg = self._mp.solutions.pose.Pose(static_image_mode=True, model_complexity=self.model_complexity,
+                                                     enable_segmentation=True, min_detection_confidence=self._min_conf)
+        pose = self._seg if segmentation else self._pose
+        h, w = image.shape[:2]
+        x0, y0, x1, y1 = (0, 0, w, h) if box is None else box
+        crop = np.ascontiguousarray(image[y0:y1, x0:x1, ::-1])
+        cw, ch = x1 - x0, y1 - y0
+        out = []
+        for _ in range(n):
+            res = pose.process(crop)
+            if not res.pose_landmarks:
+                break
+            pts = np.array([(p.x * cw, p.y * ch) for p in res.pose_landmarks.landmark])
+            vis = np.array([float(p.visibility) for p in res.pose_landmarks.landmark])
+            mask = None
+            if segmentation and res.segmentation_mask is not None:
+                mask = np.zeros((h, w), np.float32)
+                mask[y0:y1, x0:x1] = res.segmentation_mask
+            out.append((pts + (x0, y0), vis, mask))
+            crop = crop.copy()
+            hull = cv2.convexHull(np.round(pts).astype(np.int32))
+            cv2.fillConvexPoly(crop, hull, (128, 128, 128))
+            cv2.polylines(crop, [hull], True, (128, 128, 128), max(1, int(0.1 * ch)))
+        return out
+
+    def detect(self, image, box=None, *, camera: int = 0, frame: int = 0) -> Keypoints:
+        """The subject's 13 points inside ``box`` (see :meth:`_find`); nobody accepted: no points."""
+        found = self._find(self._pose, image, box)
+        out = Keypoints.none()
+        if found is None:
+            return out
+        pts, vis, _ = found
+        for k, name in enumerate(KEYPOINTS):
+            ids = list(MEDIAPIPE_LANDMARKS[name])
+            out.xy[k] = pts[ids].mean(axis=0)
+            out.score[k] = float(vis[ids].min())
+        return out
+
+    def person_mask(self, image, box=None) -> np.ndarray | None:
+        """MediaPipe's segmentation of the subject found inside ``box`` (as :meth:`detect` finds him):
+        float32 (H, W) in [0, 1] at the image's size (0 outside the box), or None."""
+        if self._seg is None:
+            self._seg = self._mp.solutions.pose.Pose(static_image_mode=True, model_complexity=self.model_complexity,
+                                                     enable_segmentation=True,
+                                                     min_detection_confidence=self._min_conf)
+        found = self._find(self._seg, image, box)
+        if found is None or found[2].segmentation_mask is None:
+            return None
+        h, w = image.shape[:2]
+        x0, y0, x1, y1 = (0, 0, w, h) if box is None else box
+        m = np.zeros((h, w), np.float32)
+        m[y0:y1, x0:x1] = found[2].segmentation_mask
+        return m
 
     def close(self):
         self._pose.close()
+        if self._seg is not None:
+            self._seg.close()
 
 
 class ProjectedTruth:

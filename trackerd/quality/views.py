@@ -45,7 +45,7 @@ from trackerd.errors import ConfigError, RecordingError
 from trackerd.model.body import BONES, JOINT_INDEX, JOINTS
 from trackerd.quality.keypoints import KEYPOINT_INDEX, KEYPOINTS, KeypointCache, KeypointDetector, Keypoints
 
-__all__ = ["LIMBS", "LIMB_JOINTS", "ViewQuality", "body_height", "subject_height_px", "crop_box",
+__all__ = ["LIMBS", "LIMB_JOINTS", "ViewQuality", "body_height", "subject_height_px", "crop_box", "pick_subject",
            "reprojection_px", "limbs_lost", "joint_jitter", "bone_constancy", "triangulate", "view_metrics",
            "detect_all", "evaluate_views"]
 
@@ -168,6 +168,47 @@ def triangulate(cams, det_xy: np.ndarray, det_score: np.ndarray, height: np.ndar
                 if len(views) == 2:
                     break
                 views.pop(int(np.argmax(err)))
+    return out
+
+
+def pick_subject(cams, people, volume, reject_px: float = 0.05):
+    """The candidate per view (index into ``people[c]``, or None) whose hips are one person inside
+    ``volume`` (a :class:`~trackerd.imaging.realscene.CaptureVolume`) in 3D: of all choices of one
+    candidate per view, the hip midpoints' triangulation (:func:`triangulate` on the views that have
+    candidates) that lies in the volume and reprojects best; views whose candidates all reproject
+    farther than ``reject_px`` of the image height from it get None. ``people[c]``: a list of
+    (landmarks (33, 2), ...) as :meth:`MediaPipePose.people` returns. A person standing outside the
+    volume but seen through it in every view is not picked, which no single view can tell."""
+    import itertools
+    C = len(cams)
+    hips = [[np.asarray(p[0])[[23, 24]].mean(axis=0) for p in people[c]] for c in range(C)]
+    views = [c for c in range(C) if hips[c]]
+    best, best_err = None, np.inf
+    for combo in itertools.product(*[range(len(hips[c])) for c in views]):
+        if len(views) < 2:
+            break
+        A, b = np.zeros((3, 3)), np.zeros(3)
+        for c, k in zip(views, combo):
+            d = cams[c].pixel_rays(hips[c][k])
+            M = np.eye(3) - np.outer(d, d)
+            A += M
+            b += M @ cams[c].center
+        try:
+            X = np.linalg.solve(A, b)
+        except np.linalg.LinAlgError:
+            continue
+        if not volume.contains(X)[0]:
+            continue
+        err = np.mean([np.linalg.norm(cams[c].project(X) - hips[c][k]) / cams[c].height for c, k in zip(views, combo)])
+        if err < best_err:
+            best, best_err = X, err
+    out = [None] * C
+    if best is None:
+        return out
+    for c in views:
+        e = [np.linalg.norm(cams[c].project(best) - h) / cams[c].height for h in hips[c]]
+        k = int(np.argmin(e))
+        out[c] = k if e[k] <= reject_px else None
     return out
 
 
