@@ -169,6 +169,26 @@ def test_lost_needs_two_views_and_untracked_frames_are_not_compared(rec, tmp_pat
                      fps=rec.fps, pck=0.0)
 
 
+def test_the_subject_is_the_person_whose_hips_triangulate_inside_the_volume():
+    from trackerd.imaging.realscene import CaptureVolume
+    from trackerd.quality.views import pick_subject
+    cams = [Camera.looking_at(f"c{i}", [4 * np.cos(a), 4 * np.sin(a), 1.5], [0, 0, 1.0], 640, 480)
+            for i, a in enumerate(np.radians([0, 90, 180, 270]))]
+
+    def person(cam, hip):
+        lm = np.zeros((33, 2))
+        lm[[23, 24]] = cam.project(np.array([hip + (0, 0.1, 0), hip - (0, 0.1, 0)]))
+        return (lm, np.ones(33), None)
+
+    subject, other = np.array([0.0, 0.0, 1.0]), np.array([1.2, -1.0, 1.0])
+    people = [[person(c, other), person(c, subject)] if i % 2 else [person(c, subject), person(c, other)]
+              for i, c in enumerate(cams)]
+    people[3] = [person(cams[3], other)]                      # camera 3 found only the other person
+    pick = pick_subject(cams, people, CaptureVolume((-0.5, -0.5, 0.0), (0.5, 0.5, 2.0)))
+    assert pick == [0, 1, 0, None]
+    assert pick_subject(cams, [[], [], [], []], CaptureVolume((-0.5, -0.5, 0.0), (0.5, 0.5, 2.0))) == [None] * 4
+
+
 # ----------------------------------------------------------------------------- cache and command line
 class CountingTruth(ProjectedTruth):
     """The projected truth behind the interface of an image detector (decodes frames, cached)."""

@@ -234,6 +234,28 @@ def test_visual_hull_drops_what_only_one_view_sees():
     # a camera without a mask (not ready) counts as agreeing
     out2 = hull.apply([None] + pole[1:])
     assert out2[0] is None and (out2[1] > 0).sum() >= 0.9 * (pole[1] > 0).sum()
+    # something all views agree on apart from the subject, but smaller: only the largest 3D body stays
+    centre = np.array([0.35, -0.2, 1.9])                         # above the pole's top: no phantom joins them
+    extra = []
+    for cam, m in zip(cams, pole):
+        e = m.copy()
+        for z in np.linspace(-0.06, 0.06, 4):
+            uv = cam.project(centre + (0, 0, z) + ring)
+            cv2.fillConvexPoly(e, cv2.convexHull(np.round(uv).astype(np.int32)), 255)
+        extra.append(e)
+    both = VisualHull(cams, vol, voxel=0.04, keep_fraction=None).apply(extra)
+    largest = VisualHull(cams, vol, voxel=0.04, keep_fraction=0.5).apply(extra)
+    checked = 0
+    for cam, b, l, m in zip(cams, both, largest, pole):
+        u, v = np.round(cam.project(centre)).astype(int)
+        if m[v, u]:
+            continue                                              # the pole hides the small body here
+        assert b[v, u] > 0                                        # the small body is consistent in 3D
+        assert l[v, u] == 0                                       # and dropped as not the largest
+        checked += 1
+    assert checked == len(cams)
+    with pytest.raises(ConfigError, match="keep_fraction"):
+        VisualHull(cams, vol, keep_fraction=2.0)
     with pytest.raises(ConfigError, match="min_views"):
         VisualHull(cams, vol, min_views=5)
     with pytest.raises(ConfigError, match="voxel"):
