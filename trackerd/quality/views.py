@@ -172,23 +172,26 @@ def triangulate(cams, det_xy: np.ndarray, det_score: np.ndarray, height: np.ndar
 
 
 def pick_subject(cams, people, volume, reject_px: float = 0.05):
-    """The candidate per view (index into ``people[c]``, or None) whose hips are one person inside
-    ``volume`` (a :class:`~trackerd.imaging.realscene.CaptureVolume`) in 3D: of all choices of one
-    candidate per view, the hip midpoints' triangulation (:func:`triangulate` on the views that have
-    candidates) that lies in the volume and reprojects best; views whose candidates all reproject
-    farther than ``reject_px`` of the image height from it get None. ``people[c]``: a list of
-    (landmarks (33, 2), ...) as :meth:`MediaPipePose.people` returns. A person standing outside the
-    volume but seen through it in every view is not picked, which no single view can tell."""
+    """The candidate per view (index into ``people[c]``, or None) that is the one person whose hips
+    lie inside ``volume`` (a :class:`~trackerd.imaging.realscene.CaptureVolume`) in 3D.
+
+    Every choice of at most one candidate per view (two views or more) is triangulated from the hip
+    midpoints (least squares over the viewing rays); among the points inside the volume, the one that
+    the most chosen views reproject within ``reject_px`` of the image height wins (then the smallest
+    mean error). Each view then gets its candidate nearest that point's projection, or None when none
+    is within ``reject_px``. ``people[c]``: a list of (landmarks (33, 2), ...) as
+    :meth:`~trackerd.quality.keypoints.MediaPipePose.people` returns. A person outside the volume whom
+    a view sees through it is not picked, which no single view can tell."""
     import itertools
     C = len(cams)
     hips = [[np.asarray(p[0])[[23, 24]].mean(axis=0) for p in people[c]] for c in range(C)]
-    views = [c for c in range(C) if hips[c]]
-    best, best_err = None, np.inf
-    for combo in itertools.product(*[range(len(hips[c])) for c in views]):
-        if len(views) < 2:
-            break
+    best, best_score = None, None
+    for combo in itertools.product(*[[None] + list(range(len(hips[c]))) for c in range(C)]):
+        chosen = [(c, k) for c, k in enumerate(combo) if k is not None]
+        if len(chosen) < 2:
+            continue
         A, b = np.zeros((3, 3)), np.zeros(3)
-        for c, k in zip(views, combo):
+        for c, k in chosen:
             d = cams[c].pixel_rays(hips[c][k])
             M = np.eye(3) - np.outer(d, d)
             A += M
@@ -199,16 +202,18 @@ def pick_subject(cams, people, volume, reject_px: float = 0.05):
             continue
         if not volume.contains(X)[0]:
             continue
-        err = np.mean([np.linalg.norm(cams[c].project(X) - hips[c][k]) / cams[c].height for c, k in zip(views, combo)])
-        if err < best_err:
-            best, best_err = X, err
+        err = [np.linalg.norm(cams[c].project(X) - hips[c][k]) / cams[c].height for c, k in chosen]
+        score = (sum(e <= reject_px for e in err), -float(np.mean(err)))
+        if best_score is None or score > best_score:
+            best, best_score = X, score
     out = [None] * C
-    if best is None:
+    if best is None or best_score[0] < 2:
         return out
-    for c in views:
-        e = [np.linalg.norm(cams[c].project(best) - h) / cams[c].height for h in hips[c]]
-        k = int(np.argmin(e))
-        out[c] = k if e[k] <= reject_px else None
+    for c in range(C):
+        if hips[c]:
+            e = [np.linalg.norm(cams[c].project(best) - h) / cams[c].height for h in hips[c]]
+            k = int(np.argmin(e))
+            out[c] = k if e[k] <= reject_px else None
     return out
 
 
