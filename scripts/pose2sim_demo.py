@@ -400,7 +400,7 @@ def track(rec: Recording, method: str, out: Path, frames: list[np.ndarray], full
     if viewer is not None:
         fig["rrd"] = {"file": "track.rrd", "logged": viewer.stats().get("logged"),
                       "dropped": viewer.stats().get("dropped")}
-    (out / "figures.json").write_text(json.dumps(fig, indent=2) + "\n", encoding="utf-8")
+    write_json(out / "figures.json", fig)
     pictures(out, ests, bodies, cams, rec, full, obs_at, frames, picture_frames, plates, rois)
     return fig
 
@@ -514,7 +514,7 @@ def run_trial(trial: str, out: Path, args, pics: list[int]) -> dict:
         f["trial"] = trial
         if args.views:
             f["views"] = view_quality(rec, dest, args, full, pics)
-            (dest / "figures.json").write_text(json.dumps(f, indent=2) + "\n", encoding="utf-8")
+        write_json(dest / "figures.json", f)
         log.info("%s %s: IoU %s, jitter %.1f mm, states %s, %.1f s", trial, m,
                  {k: round(v["mean"], 3) if v["mean"] is not None else None for k, v in f["iou_per_camera"].items()},
                  f["smoothness"]["jitter_mm"] or float("nan"), f["states"], f["timing"]["total_s"])
@@ -564,6 +564,13 @@ def view_quality(rec: Recording, dest: Path, args, full: dict, picture_frames: l
     out["eval_s"] = round(t_eval, 1)
     out["detected"], out["from_cache"] = q.settings["detected"], q.settings["from_cache"]
     return out
+
+
+def write_json(path: Path, doc) -> None:
+    """``doc`` as JSON into ``path`` (a temporary file renamed over it)."""
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
 
 
 def write_comparison(out: Path, results: dict) -> None:

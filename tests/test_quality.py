@@ -298,7 +298,7 @@ def test_mediapipe_on_a_real_pose2sim_frame_triangulates_a_plausible_body(tmp_pa
     tri = triangulate(cams, xy, sc, np.full((1, 4), 1000.0))[0]
     P = {n: tri[k] for k, n in enumerate(KEYPOINTS)}
     assert np.isfinite(tri).all(axis=1).sum() >= 11
-    # the man balancing on the treadmill (docs/real-recording.md: x -1.3..-0.6, y -0.3..0.1 m)
+    # the man balancing on the treadmill (docs/real-recording.md: his keypoints span x -1.58..-0.41 m)
     assert -1.6 < P["pelvis"][0] < -0.3 and -0.6 < P["pelvis"][1] < 0.4 and 0.6 < P["pelvis"][2] < 1.3
     assert 0.25 < np.linalg.norm(P["l_shoulder"] - P["r_shoulder"]) < 0.55
     for a, b in (("l_hip", "l_knee"), ("r_hip", "r_knee"), ("l_knee", "l_ankle"), ("r_knee", "r_ankle")):

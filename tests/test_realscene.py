@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import yaml
 
 from trackerd.model.camera import Camera
 from trackerd.errors import ConfigError, InputError
@@ -350,7 +351,7 @@ def test_every_trial_unpacks_with_the_borrowed_stills(demo_script, tmp_path):
         assert all((root / "videos" / f"{c}.mp4").is_file() and (root / "stills" / f"{c}_ext.png").is_file()
                    for c in demo_script.CAMERAS)
         manifest = demo_script.write_recording(root, tmp_path / name, None, name)
-        assert trial.what in manifest.read_text()
+        assert yaml.safe_load(manifest.read_text())["info"]["trial"] == trial.what
     calib = {n: (r / "Calib.qca.txt").read_bytes() for n, r in roots.items()}
     assert calib["single"] == calib["batch1"] == calib["batch2"]
     # batch1 is Demo_SinglePerson's clip (the same bytes)
@@ -378,4 +379,5 @@ def test_demo_runs_on_a_few_frames(demo_script, tmp_path):
     for name in ("overlay.png", "silhouettes.png", "plates.png"):
         img = cv2.imread(str(out / name))
         assert img is not None and img.size > 0
-    assert "Demo_Batch/Trial_2" in (out / "recording" / "manifest.yaml").read_text()
+    info = yaml.safe_load((out / "recording" / "manifest.yaml").read_text())["info"]
+    assert "Demo_Batch/Trial_2" in info["origin"] and info["capture_volume"]["hi"][0] == pytest.approx(-0.2)
