@@ -45,7 +45,7 @@ from trackerd.errors import ConfigError, RecordingError
 from trackerd.model.body import BONES, JOINT_INDEX, JOINTS
 from trackerd.quality.keypoints import KEYPOINT_INDEX, KEYPOINTS, KeypointCache, KeypointDetector, Keypoints
 
-__all__ = ["LIMBS", "LIMB_JOINTS", "ViewQuality", "body_height", "subject_height_px", "crop_box", "pick_subject",
+__all__ = ["LIMBS", "LIMB_JOINTS", "ViewQuality", "body_height", "subject_height_px", "crop_box", "pick_subject", "intersect_rays",
            "reprojection_px", "limbs_lost", "joint_jitter", "bone_constancy", "triangulate", "view_metrics",
            "detect_all", "evaluate_views"]
 
@@ -138,27 +138,33 @@ def _swapped_better(cams, joints, det_xy, det_score, height, radius, min_score) 
     return np.nan_to_num(b, nan=0.0) >= np.nan_to_num(a, nan=0.0) + 0.5
 
 
+def intersect_rays(cams, points) -> np.ndarray | None:
+    """The world point nearest (least squares) to the viewing rays of ``points``: (camera index,
+    pixel (2,)) pairs, two or more; None when the rays are parallel."""
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for c, uv in points:
+        d = cams[c].pixel_rays(np.asarray(uv, float))
+        M = np.eye(3) - np.outer(d, d)
+        A += M
+        b += M @ cams[c].center
+    try:
+        return np.linalg.solve(A, b)
+    except np.linalg.LinAlgError:
+        return None
+
+
 def triangulate(cams, det_xy: np.ndarray, det_score: np.ndarray, height: np.ndarray, min_score: float = 0.5,
                 reject: float = 0.10) -> np.ndarray:
     """(F, 13, 3) world points from the detector's points of all views (least squares over the
     viewing rays); NaN where fewer than two views agree (see the module docstring)."""
     F, C = det_xy.shape[:2]
     out = np.full((F, len(KEYPOINTS), 3), np.nan)
-    centers = np.stack([c.center for c in cams])
     for f in range(F):
         for k in range(len(KEYPOINTS)):
             views = [c for c in range(C) if det_score[f, c, k] >= min_score and np.all(np.isfinite(det_xy[f, c, k]))]
             while len(views) >= 2:
-                A = np.zeros((3, 3))
-                b = np.zeros(3)
-                for c in views:
-                    d = cams[c].pixel_rays(det_xy[f, c, k])
-                    M = np.eye(3) - np.outer(d, d)
-                    A += M
-                    b += M @ centers[c]
-                try:
-                    X = np.linalg.solve(A, b)
-                except np.linalg.LinAlgError:
+                X = intersect_rays(cams, [(c, det_xy[f, c, k]) for c in views])
+                if X is None:
                     break
                 err = np.array([np.linalg.norm(cams[c].project(X) - det_xy[f, c, k]) /
                                 max(height[f, c], 1.0) if np.isfinite(height[f, c]) else np.inf for c in views])
@@ -190,17 +196,8 @@ def pick_subject(cams, people, volume, reject_px: float = 0.05):
         chosen = [(c, k) for c, k in enumerate(combo) if k is not None]
         if len(chosen) < 2:
             continue
-        A, b = np.zeros((3, 3)), np.zeros(3)
-        for c, k in chosen:
-            d = cams[c].pixel_rays(hips[c][k])
-            M = np.eye(3) - np.outer(d, d)
-            A += M
-            b += M @ cams[c].center
-        try:
-            X = np.linalg.solve(A, b)
-        except np.linalg.LinAlgError:
-            continue
-        if not volume.contains(X)[0]:
+        X = intersect_rays(cams, [(c, hips[c][k]) for c, k in chosen])
+        if X is None or not volume.contains(X)[0]:
             continue
         err = [np.linalg.norm(cams[c].project(X) - hips[c][k]) / cams[c].height for c, k in chosen]
         score = (sum(e <= reject_px for e in err), -float(np.mean(err)))
