@@ -1,11 +1,14 @@
 #!/usr/bin/env python
-"""Track the Pose2Sim demo (Demo_SinglePerson: four real cameras, 100 frames at 60 fps) end to end.
+"""Track the real trials of the Pose2Sim wheel (four real cameras, 100 frames at 60 fps each) end to end.
 
-    python scripts/pose2sim_demo.py --out runs/pose2sim
+    python scripts/pose2sim_demo.py --trial single --out runs/pose2sim      # Demo_SinglePerson
+    python scripts/pose2sim_demo.py --trial batch1 --out runs/batch1        # Demo_Batch/Trial_1
+    python scripts/pose2sim_demo.py --trial batch2 --out runs/batch2        # Demo_Batch/Trial_2
+    python scripts/pose2sim_demo.py --trial all --out runs/p2s              # all three, OUT/<trial>/
 
 Steps: fetch the ``pose2sim==0.10.49`` wheel from PyPI (``pip download --no-deps``, cached in
-``~/.cache/trackerd/pose2sim`` or ``$TRACKERD_CACHE/pose2sim``), unpack the demo's videos, Qualisys
-calibration and calibration stills, write a recording folder for it (``OUT/recording/manifest.yaml``,
+``~/.cache/trackerd/pose2sim`` or ``$TRACKERD_CACHE/pose2sim``), unpack the trial's videos, Qualisys
+calibration and the calibration stills, write a recording folder for it (``OUT/recording/manifest.yaml``,
 docs/recordings.md), build a background model per camera without any clean plate
 (:mod:`trackerd.imaging.realscene`), track every frame with the automatic start (``body="auto"``) and write into
 OUT:
@@ -16,10 +19,15 @@ OUT:
 * ``plates.png``      -- the composed background plates and where they came from
 * ``track.rrd``       -- the rerun recording (``rerun OUT/track.rrd``)
 * ``figures.json``    -- IoU of the projected model and the silhouette per camera, smoothness, timings
+* ``views.md`` / ``views.json`` -- with ``--views``: ``trackerd eval --views`` (reprojection against a
+  2D keypoint detector, PCK, limbs lost; docs/real-recording.md)
+
+``--views`` also writes ``views.png`` (tracked points blue, the detector's red, at the picture frames).
 
 ``--compare m1,m2,...`` tracks once per method into ``OUT/<method>/`` and writes a table of all of them
 (``OUT/comparison.json`` and ``comparison.md``). Methods: ``consensus`` (default: plate from segment
-medians + confirmed calibration stills, inside the capture-volume ROI), ``median`` (per-pixel median of
+medians + the calibration stills, registered onto the video and taken where the video confirms them or
+is restless, inside the capture-volume ROI; ``--hull-views`` keeps what the views agree on in 3D), ``median`` (per-pixel median of
 all frames + ROI), ``mog2`` / ``knn`` (OpenCV adaptive models learnt over all frames, then frozen, + ROI);
 ``-noroi`` after a name drops the ROI (``median-noroi``). Nothing is written inside the repository
 unless OUT is there (``runs/`` and ``out/`` are git-ignored).
@@ -35,6 +43,7 @@ import subprocess
 import sys
 import time
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -42,9 +51,9 @@ import numpy as np
 
 from trackerd.model.body import BONES, JOINTS, forward_kinematics
 from trackerd.errors import InputError, RecordingError
-from trackerd.imaging.processing import (ProcessingConfig, StaticPlate, build_observation,
-                                 resize_to_tracking)
-from trackerd.imaging.realscene import CaptureVolume, MaskedBackground, RealScenePlate, TrainedAdaptive
+from trackerd.imaging.processing import ProcessingConfig, StaticPlate, observation_from_mask, resize_to_tracking
+from trackerd.imaging.realscene import (CaptureVolume, MaskedBackground, RealScenePlate, TrainedAdaptive,
+                                         VisualHull, fit_still)
 from trackerd.formats.recording import Recording, write_manifest
 from trackerd.commands import json_option
 from trackerd.track.tracker import Tracker, TrackerConfig
@@ -53,7 +62,6 @@ from trackerd.outputs.viewer import RerunViewer, cone_outlines, fitness_color
 log = logging.getLogger("pose2sim_demo")
 
 P2S_VERSION = "0.10.49"
-DEMO = "Pose2Sim/Demo_SinglePerson"
 CAMERAS = ("cam01", "cam02", "cam03", "cam04")
 FPS = 60.0
 #: Tracking resolution: the daemon's default budget of 480x270 = 129,600 pixels per camera, turned
@@ -61,10 +69,43 @@ FPS = 60.0
 #: horizontally, which Camera.scaled models exactly (separate x and y scales).
 TRACKING_SIZE = (270, 480)
 #: The capture volume (world metres, z up): the treadmill the subject balances on plus arm reach.
-#: Found by triangulating the subject's rough silhouette centroids over the clip
-#: (x -1.3..-0.6, y -0.3..0.1, centre height 0.7..1.2 m) and widening by the arm span.
-VOLUME = CaptureVolume(lo=(-2.3, -1.0, -0.05), hi=(0.1, 0.8, 2.2))
+#: MediaPipe's keypoints of Demo_SinglePerson, triangulated over the clip, span x -1.58..-0.41,
+#: y -0.80..0.61, z 0.13..1.65 m (wrists included); the second person of Demo_Batch/Trial_2 stands at
+#: x 0.03..0.35 m, just beyond the box's +x face.
+VOLUME = CaptureVolume(lo=(-2.3, -1.0, -0.05), hi=(-0.2, 0.8, 2.2))
+#: Where the subject's keypoints were (the extent above, rounded out): --check-foreground looks for
+#: him inside this box's image, so that MediaPipe picks him and not the person next to the treadmill.
+SUBJECT_BOX = CaptureVolume(lo=(-1.7, -0.9, 0.0), hi=(-0.3, 0.7, 2.0))
 METHODS = ("consensus", "median", "mog2", "knn")
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One real recording inside the pose2sim wheel (paths relative to the wheel's root)."""
+
+    name: str          # the folder it is unpacked into
+    videos: str        # folder with cam01.mp4 ... cam04.mp4
+    calibration: str   # the Qualisys .qca.txt
+    what: str          # one line for the manifest and the logs
+
+
+#: The calibration stills exist only in Demo_SinglePerson; the Demo_Batch trials were filmed by the
+#: same rig in the same session (their Calib.qca.txt is byte-identical, checked before the stills are
+#: used), so they borrow them.
+STILLS = "Pose2Sim/Demo_SinglePerson/calibration/extrinsics"
+STILLS_CALIBRATION = "Pose2Sim/Demo_SinglePerson/calibration/Calib.qca.txt"
+TRIALS = {
+    "single": Trial("Demo_SinglePerson", "Pose2Sim/Demo_SinglePerson/videos",
+                    "Pose2Sim/Demo_SinglePerson/calibration/Calib.qca.txt",
+                    "Demo_SinglePerson: one man balancing on a treadmill, others standing in the room"),
+    "batch1": Trial("Demo_Batch-Trial_1", "Pose2Sim/Demo_Batch/Trial_1/videos",
+                    "Pose2Sim/Demo_Batch/calibration/Calib.qca.txt",
+                    "Demo_Batch/Trial_1: the same single-person clip as Demo_SinglePerson"),
+    "batch2": Trial("Demo_Batch-Trial_2", "Pose2Sim/Demo_Batch/Trial_2/videos",
+                    "Pose2Sim/Demo_Batch/calibration/Calib.qca.txt",
+                    "Demo_Batch/Trial_2: the man on the treadmill with a woman standing next to it "
+                    "(Demo_MultiPerson's videos)"),
+}
 
 
 # ----------------------------------------------------------------------------- data
@@ -88,12 +129,15 @@ def fetch_wheel(cache: Path | None = None) -> Path:
     return wheels[0]
 
 
-def extract_demo(wheel: Path, dest: Path) -> Path:
-    """Unpack the demo's videos, calibration and calibration stills into ``dest`` (once)."""
-    want = [f"{DEMO}/calibration/Calib.qca.txt"] + [f"{DEMO}/videos/{c}.mp4" for c in CAMERAS] + \
-           [f"{DEMO}/calibration/extrinsics/{c}_ext.png" for c in CAMERAS]
-    root = dest / "Demo_SinglePerson"
-    if all((root / Path(w).relative_to(DEMO)).is_file() for w in want):
+def extract_trial(wheel: Path, dest: Path, trial: Trial | str = "single") -> Path:
+    """Unpack a trial's four videos, its calibration and the calibration stills into
+    ``dest/<trial.name>/`` (``videos/``, ``Calib.qca.txt``, ``stills/``), once."""
+    trial = TRIALS[trial] if isinstance(trial, str) else trial
+    root = dest / trial.name
+    want = {f"{trial.videos}/{c}.mp4": root / "videos" / f"{c}.mp4" for c in CAMERAS}
+    want[trial.calibration] = root / "Calib.qca.txt"
+    want.update({f"{STILLS}/{c}_ext.png": root / "stills" / f"{c}_ext.png" for c in CAMERAS})
+    if all(p.is_file() for p in want.values()):
         return root
     try:
         with zipfile.ZipFile(wheel) as z:
@@ -101,8 +145,10 @@ def extract_demo(wheel: Path, dest: Path) -> Path:
             missing = [w for w in want if w not in names]
             if missing:
                 raise RecordingError(wheel, missing[0], "the Pose2Sim demo file in the wheel", "missing")
-            for w in want:
-                out = root / Path(w).relative_to(DEMO)
+            if z.read(trial.calibration) != z.read(STILLS_CALIBRATION):
+                raise RecordingError(wheel, trial.calibration, f"the calibration of {STILLS_CALIBRATION} "
+                                     "(the calibration stills are borrowed from there)", "a different file")
+            for w, out in want.items():
                 out.parent.mkdir(parents=True, exist_ok=True)
                 tmp = out.with_name(out.name + ".part")
                 with z.open(w) as src, open(tmp, "wb") as dst:
@@ -113,24 +159,40 @@ def extract_demo(wheel: Path, dest: Path) -> Path:
     return root
 
 
-def write_recording(demo: Path, folder: Path, frames: int | None) -> Path:
-    """A trackerd recording folder for the demo (files copied: the manifest's paths stay inside)."""
+def write_recording(demo: Path, folder: Path, frames: int | None, trial: Trial | str = "single") -> Path:
+    """A trackerd recording folder for an unpacked trial (files copied: the manifest's paths stay inside)."""
+    trial = TRIALS[trial] if isinstance(trial, str) else trial
     folder.mkdir(parents=True, exist_ok=True)
-    shutil.copy2(demo / "calibration" / "Calib.qca.txt", folder / "Calib.qca.txt")
+    shutil.copy2(demo / "Calib.qca.txt", folder / "Calib.qca.txt")
     (folder / "stills").mkdir(exist_ok=True)
     for c in CAMERAS:
         shutil.copy2(demo / "videos" / f"{c}.mp4", folder / f"{c}.mp4")
-        shutil.copy2(demo / "calibration" / "extrinsics" / f"{c}_ext.png", folder / "stills" / f"{c}_ext.png")
+        shutil.copy2(demo / "stills" / f"{c}_ext.png", folder / "stills" / f"{c}_ext.png")
     man = {"fps": FPS, "calibration": "Calib.qca.txt",
            "cameras": [{"name": c, "video": f"{c}.mp4"} for c in CAMERAS],
            "source": "real",
-           "info": {"origin": f"pose2sim=={P2S_VERSION} {DEMO} (PyPI wheel)",
-                    "stills": "stills/<camera>_ext.png: Pose2Sim's extrinsic calibration images (other people, "
-                              "drawn overlays); no clean background plates",
-                    "notes": "cam01/cam02 videos are 1080 px wide, the calibration says 1088 (right edge cropped)"}}
+           "info": {"origin": f"pose2sim=={P2S_VERSION} {trial.videos} (PyPI wheel)",
+                    "trial": trial.what,
+                    "stills": f"stills/<camera>_ext.png: Pose2Sim's extrinsic calibration images ({STILLS}; "
+                              "other people, drawn overlays); no clean background plates",
+                    "capture_volume": {"lo": list(VOLUME.lo), "hi": list(VOLUME.hi)},
+                    "notes": "a 1080 px wide video against the calibration's 1088 has its right edge cropped"}}
     if frames is not None:
         man["frames"] = int(frames)
     return write_manifest(folder, man)
+
+
+def load_stills(rec: Recording) -> list[np.ndarray]:
+    """The calibration stills of the recording folder at tracking resolution, each first brought to
+    its video's frame size (a 1088 px wide still of a 1080 px wide video loses its right edge)."""
+    out = []
+    for c, cam in zip(CAMERAS, rec.cameras):
+        path = rec.root / "stills" / f"{c}_ext.png"
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise RecordingError(path, "(file)", "a readable calibration still (PNG)")
+        out.append(resize_to_tracking(fit_still(img, cam.width, cam.height), TRACKING_SIZE))
+    return out
 
 
 def read_small_frames(rec: Recording, size, n: int | None, keep: set[int]):
@@ -146,7 +208,8 @@ def read_small_frames(rec: Recording, size, n: int | None, keep: set[int]):
 
 
 # ----------------------------------------------------------------------------- background models
-def make_models(method: str, frames: list[np.ndarray], stills: list[np.ndarray], rois: list[np.ndarray]):
+def make_models(method: str, frames: list[np.ndarray], stills: list[np.ndarray], rois: list[np.ndarray],
+                restless: float = 6.0, register: bool = True):
     """One background model per camera for ``method`` (see the module docstring)."""
     base, _, flag = method.partition("-")
     if base not in METHODS or flag not in ("", "noroi"):
@@ -156,7 +219,8 @@ def make_models(method: str, frames: list[np.ndarray], stills: list[np.ndarray],
     for c, F in enumerate(frames):
         roi = rois[c] if use_roi else None
         if base == "consensus":
-            m = RealScenePlate.build(F, [stills[c]], roi, source=CAMERAS[c])
+            m = RealScenePlate.build(F, [stills[c]], roi, restless=restless or None, register=register,
+                                     source=CAMERAS[c])
             plates.append((m.plate, m.info))
         elif base == "median":
             plate = np.median(F, axis=0).round().astype(np.uint8)
@@ -220,17 +284,76 @@ def smoothness(joints: np.ndarray, tracking: np.ndarray, fps: float) -> dict:
 
 
 # ----------------------------------------------------------------------------- one run
+def processing_config(args) -> ProcessingConfig:
+    return ProcessingConfig(tracking_size=TRACKING_SIZE, background="plate", threshold=args.threshold,
+                            open_size=3, close_size=7, max_components=args.components, keep_fraction=0.15,
+                            fill_holes_max=0.05, min_component_area=40)
+
+
+def check_foreground(rec: Recording, out: Path, frames, full: dict, stills, args, check_frames: list[int]) -> dict:
+    """The silhouettes at ``check_frames`` against MediaPipe's segmentation of the subject (up to three
+    people looked for inside the image of SUBJECT_BOX per view; the subject is the one whose hips
+    triangulate inside SUBJECT_BOX, quality.views.pick_subject): IoU per camera, foreground.png
+    (green: both, white: silhouette only, red: MediaPipe only) and foreground.json. No tracking."""
+    from trackerd.quality.keypoints import MediaPipePose
+    from trackerd.quality.views import pick_subject
+    out.mkdir(parents=True, exist_ok=True)
+    cams = [c.scaled(*TRACKING_SIZE) for c in rec.cameras]
+    rois = [VOLUME.mask(c, margin_px=4) for c in cams]
+    proc = processing_config(args)
+    t0 = time.perf_counter()
+    models, _ = make_models(args.method, frames, stills, rois, args.restless, not args.no_register)
+    t_model = time.perf_counter() - t0
+    hull = VisualHull(cams, VOLUME, voxel=0.03, min_views=args.hull_views, keep_fraction=args.hull_keep) if args.hull_views else None
+    boxes = []
+    for cam in rec.cameras:
+        x, y, w, h = cv2.boundingRect(SUBJECT_BOX.mask(cam))
+        boxes.append((x, y, x + w, y + h))
+    det = MediaPipePose()
+    iou = np.full((len(check_frames), len(cams)), np.nan)
+    rows = []
+    for k, i in enumerate(check_frames):
+        raws = [models[c].segment(frames[c][i], proc) for c in range(len(cams))]
+        if hull is not None:
+            raws = hull.apply(raws)
+        people = [det.people(full[i][c], boxes[c], n=3, segmentation=True) for c in range(len(cams))]
+        pick = pick_subject(rec.cameras, people, SUBJECT_BOX)
+        row = []
+        for c in range(len(cams)):
+            sil = observation_from_mask(frames[c][i], raws[c], proc).silhouette > 0
+            m = None if pick[c] is None else people[c][pick[c]][2]
+            ref = np.zeros_like(sil) if m is None else \
+                cv2.resize(m, TRACKING_SIZE, interpolation=cv2.INTER_AREA) > 0.5
+            if m is not None:
+                iou[k, c] = (sil & ref).sum() / max(1, (sil | ref).sum())
+            v = (frames[c][i] * 0.35).astype(np.uint8)
+            v[sil & ref] = (120, 220, 120)
+            v[sil & ~ref] = (255, 255, 255)
+            v[~sil & ref] = (40, 40, 230)
+            row.append(label(v, f"{rec.camera_names[c]} f{i} IoU {iou[k, c]:.2f}"))
+        rows.append(np.hstack(row))
+    det.close()
+    cv2.imwrite(str(out / "foreground.png"), np.vstack(rows))
+    res = {"frames": check_frames, "iou_per_camera": dict(zip(rec.camera_names, np.nanmean(iou, axis=0).round(3).tolist())),
+           "iou_mean": float(np.nanmean(iou)), "background_build_s": round(t_model, 1),
+           "foreground": {"method": args.method, "restless": args.restless, "hull_views": args.hull_views,
+                          "hull_keep": args.hull_keep,
+                          "register": not args.no_register}}
+    (out / "foreground.json").write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
+    log.info("foreground check: IoU with MediaPipe's person mask %s, mean %.3f", res["iou_per_camera"], res["iou_mean"])
+    return res
+
+
 def track(rec: Recording, method: str, out: Path, frames: list[np.ndarray], full: dict, stills, args,
           picture_frames: list[int], rrd: bool = True) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     size = TRACKING_SIZE
     cams = [c.scaled(*size) for c in rec.cameras]
     rois = [VOLUME.mask(c, margin_px=4) for c in cams]
-    proc = ProcessingConfig(tracking_size=size, background="plate", threshold=args.threshold,
-                            open_size=3, close_size=7, max_components=args.components, keep_fraction=0.15,
-                            fill_holes_max=0.05, min_component_area=40)
+    proc = processing_config(args)
     t0 = time.perf_counter()
-    models, plates = make_models(method, frames, stills, rois)
+    models, plates = make_models(method, frames, stills, rois, args.restless, not args.no_register)
+    hull = VisualHull(cams, VOLUME, voxel=0.03, min_views=args.hull_views, keep_fraction=args.hull_keep) if args.hull_views else None
     t_model = time.perf_counter() - t0
     extra = json_option(args.tracker, "--tracker", "TrackerConfig fields")
     cfg = TrackerConfig.from_dict({"particles": args.particles, "iterations": args.iterations, "seed": args.seed,
@@ -242,7 +365,10 @@ def track(rec: Recording, method: str, out: Path, frames: list[np.ndarray], full
     with open(out / "poses.jsonl", "w", encoding="utf-8") as fh:
         for i in range(n):
             t1 = time.perf_counter()
-            obs = [build_observation(frames[c][i], models[c], proc) for c in range(len(cams))]
+            raws = [models[c].segment(frames[c][i], proc) for c in range(len(cams))]
+            if hull is not None:
+                raws = hull.apply(raws)
+            obs = [observation_from_mask(frames[c][i], raws[c], proc) for c in range(len(cams))]
             t2 = time.perf_counter()
             est = tracker.step(obs, i)
             t3 = time.perf_counter()
@@ -274,7 +400,7 @@ def track(rec: Recording, method: str, out: Path, frames: list[np.ndarray], full
     if viewer is not None:
         fig["rrd"] = {"file": "track.rrd", "logged": viewer.stats().get("logged"),
                       "dropped": viewer.stats().get("dropped")}
-    (out / "figures.json").write_text(json.dumps(fig, indent=2) + "\n", encoding="utf-8")
+    write_json(out / "figures.json", fig)
     pictures(out, ests, bodies, cams, rec, full, obs_at, frames, picture_frames, plates, rois)
     return fig
 
@@ -301,6 +427,9 @@ def figures(method, ests, cams, rec, t_model, t_proc, t_est, t_all, args) -> dic
         "iou_per_camera": per_cam, "iou_mean": float(allv.mean()) if allv.size else None,
         "fitness_mean": float(fit[tracking].mean()) if tracking.any() else None,
         "smoothness": smoothness(J, tracking, FPS),
+        "foreground": {"restless": args.restless, "hull_views": args.hull_views, "hull_keep": args.hull_keep,
+                       "threshold": args.threshold,
+                       "volume": {"lo": list(VOLUME.lo), "hi": list(VOLUME.hi)}},
         "timing": {"device": args.device, "particles": args.particles, "iterations": args.iterations,
                    "tracking_size": list(TRACKING_SIZE), "background_build_s": round(t_model, 2),
                    "processing_ms_per_frame": float(np.mean(t_proc)) if t_proc else None,
@@ -361,10 +490,111 @@ def pictures(out: Path, ests, bodies, cams, rec, full, obs_at, frames, picture_f
 
 
 # ----------------------------------------------------------------------------- main
+def run_trial(trial: str, out: Path, args, pics: list[int]) -> dict:
+    """Unpack, write the recording folder, build the plates and track one trial into ``out``."""
+    t0 = time.perf_counter()
+    demo = extract_trial(fetch_wheel(), cache_dir() / P2S_VERSION, trial)
+    write_recording(demo, out / "recording", None, trial)
+    rec = Recording.open(out / "recording")
+    # the background models learn from the whole clip (a second pass, as offline analysis allows),
+    # however many frames are tracked
+    checks = [int(v) for v in args.check_foreground.split(",")] if args.check_foreground else []
+    frames, full = read_small_frames(rec, TRACKING_SIZE, None, set(pics) | set(checks))
+    stills = load_stills(rec)
+    log.info("%s: read %d frames x %d cameras in %.1f s", trial, frames[0].shape[0], len(frames),
+             time.perf_counter() - t0)
+    if checks:
+        return {args.method: check_foreground(rec, out, frames, full, stills, args, checks)}
+    methods = [m.strip() for m in args.compare.split(",")] if args.compare else [args.method]
+    results = {}
+    for m in methods:
+        dest = out / m if args.compare else out
+        results[m] = track(rec, m, dest, frames, full, stills, args, pics, rrd=not args.no_rrd)
+        f = results[m]
+        f["trial"] = trial
+        if args.views:
+            f["views"] = view_quality(rec, dest, args, full, pics)
+        write_json(dest / "figures.json", f)
+        log.info("%s %s: IoU %s, jitter %.1f mm, states %s, %.1f s", trial, m,
+                 {k: round(v["mean"], 3) if v["mean"] is not None else None for k, v in f["iou_per_camera"].items()},
+                 f["smoothness"]["jitter_mm"] or float("nan"), f["states"], f["timing"]["total_s"])
+    if args.compare:
+        write_comparison(out, results)
+    return results
+
+
+def view_quality(rec: Recording, dest: Path, args, full: dict, picture_frames: list[int]) -> dict:
+    """``trackerd eval --views`` on the run just written (the detector's outputs cached in the recording);
+    views.png: the tracked points (blue) and the detector's (red) at the picture frames."""
+    from trackerd.quality.keypoints import KEYPOINT_INDEX, make_detector
+    from trackerd.quality.views import evaluate_views
+    from trackerd.outputs.export import read_poses
+    t0 = time.perf_counter()
+    q = evaluate_views(rec, dest / "poses.jsonl", make_detector(args.detector, rec))
+    t_eval = time.perf_counter() - t0
+    (dest / "views.md").write_text(q.table() + "\n", encoding="utf-8")
+    (dest / "views.json").write_text(json.dumps(q.to_dict(), indent=1) + "\n", encoding="utf-8")
+    print(q.table())
+    joints = {e.frame: np.asarray(e.joints) for e in read_poses(dest / "poses.jsonl")}
+    row_of = {int(f): i for i, f in enumerate(q.frames)}
+    rows = []
+    for fr in picture_frames:
+        if fr not in full or fr not in row_of:
+            continue
+        tiles = []
+        for c, cam in enumerate(rec.cameras):
+            img = full[fr][c].copy()
+            uv = cam.project(joints[fr][KEYPOINT_INDEX])
+            for k in range(len(KEYPOINT_INDEX)):
+                a = tuple(int(v) for v in np.round(uv[k]))
+                if q.det_score[row_of[fr], c, k] >= q.settings["min_score"]:
+                    b = tuple(int(v) for v in np.round(q.det_xy[row_of[fr], c, k]))
+                    cv2.line(img, a, b, (255, 255, 255), 3, cv2.LINE_AA)
+                    cv2.circle(img, b, 11, (40, 40, 230), -1, cv2.LINE_AA)
+                cv2.circle(img, a, 11, (230, 120, 40), -1, cv2.LINE_AA)
+            r = q.rel[row_of[fr], c]
+            r = r[np.isfinite(r)]
+            tile = cv2.resize(img, (cam.width // 4, cam.height // 4), interpolation=cv2.INTER_AREA)
+            tiles.append(label(tile, f"{rec.camera_names[c]} f{fr} PCK {100 * np.mean(r <= q.pck):.0f}%"
+                               if r.size else f"{rec.camera_names[c]} f{fr}"))
+        rows.append(np.hstack([cv2.resize(t, (270, 480)) for t in tiles]))
+    if rows:
+        cv2.imwrite(str(dest / "views.png"), np.vstack(rows))
+    out = q.summary()
+    out["eval_s"] = round(t_eval, 1)
+    out["detected"], out["from_cache"] = q.settings["detected"], q.settings["from_cache"]
+    return out
+
+
+def write_json(path: Path, doc) -> None:
+    """``doc`` as JSON into ``path`` (a temporary file renamed over it)."""
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def write_comparison(out: Path, results: dict) -> None:
+    (out / "comparison.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+    lines = ["| method | " + " | ".join(f"IoU {c}" for c in CAMERAS) + " | IoU mean | jitter (mm) | "
+             "accel (m/s²) | tracking frames | states |",
+             "|---" * (len(CAMERAS) + 6) + "|"]
+    for m, f in results.items():
+        ious = [f["iou_per_camera"][c]["mean"] for c in CAMERAS]
+        sm = f["smoothness"]
+        lines.append(f"| {m} | " + " | ".join("-" if v is None else f"{v:.3f}" for v in ious)
+                     + f" | {f['iou_mean'] or float('nan'):.3f} | {sm['jitter_mm'] or float('nan'):.1f} | "
+                       f"{sm['mean_accel_ms2'] or float('nan'):.1f} | {f['tracking_frames']} | {f['states']} |")
+    (out / "comparison.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    print("\n".join(lines))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="output folder (outside the repository, or under runs/ or out/)")
-    ap.add_argument("--frames", type=int, default=100, help="number of frames tracked (the demo has 100; the "
+    ap.add_argument("--trial", default="single", choices=[*TRIALS, "all"],
+                    help="which recording: single (Demo_SinglePerson), batch1 / batch2 (Demo_Batch Trial_1 / "
+                         "Trial_2), or all three, each into OUT/<trial>/")
+    ap.add_argument("--frames", type=int, default=100, help="number of frames tracked (the trials have 100; the "
                     "background models always learn from all of them)")
     ap.add_argument("--particles", type=int, default=300)
     ap.add_argument("--iterations", type=int, default=10)
@@ -373,52 +603,63 @@ def main(argv=None) -> int:
     ap.add_argument("--compare", default=None, help="comma-separated methods to compare, each into OUT/<method>/")
     ap.add_argument("--threshold", type=float, default=30.0, help="plate difference threshold (0..255)")
     ap.add_argument("--components", type=int, default=3, help="largest silhouette components kept")
+    ap.add_argument("--restless", type=float, default=6.0, help="consensus plates: take the calibration still "
+                    "where the video's temporal spread reaches this many grey levels (0: off)")
+    ap.add_argument("--no-register", action="store_true", help="consensus plates: use the stills as they are "
+                    "(not registered onto the video)")
+    ap.add_argument("--check-foreground", default=None, metavar="FRAMES",
+                    help="no tracking: compare the silhouettes at these frames (e.g. 10,30,50,70,90) with "
+                         "MediaPipe's person segmentation (needs mediapipe); foreground.png / .json")
+    ap.add_argument("--hull-keep", type=float, default=0.5, help="visual hull: keep the 3D components of at "
+                    "least this fraction of the largest one's voxels")
+    ap.add_argument("--hull-views", type=int, default=3, help="keep foreground only where this many of the 4 "
+                    "views agree inside the capture volume (realscene.VisualHull; 0: off)")
     ap.add_argument("--pictures", default="0,33,66,99", help="frames shown in the pictures")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--tracker", default=None, help="JSON object of extra TrackerConfig fields, e.g. "
-                    "'{\"appearance\": 0.3, \"trunk_coupling\": 1.0}'")
+                    "'{\"iterations\": 20, \"advanced\": {\"pose_prior\": 0.5}}'")
+    ap.add_argument("--views", action="store_true", help="also measure the quality without ground truth "
+                    "(trackerd eval --views: IoU, reprojection against a 2D keypoint detector, limbs lost) into "
+                    "views.md / views.json and figures.json")
+    ap.add_argument("--detector", default="mediapipe", help="the 2D keypoint detector of --views")
     ap.add_argument("--no-rrd", action="store_true", help="do not write track.rrd")
     ap.add_argument("--verbose", "-v", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     for name in ("trackerd.formats.calibration", "trackerd.formats.recording"):
         logging.getLogger(name).setLevel(logging.ERROR)   # the known 1080 vs 1088 px note, once per open
+    if args.frames < 1:
+        raise SystemExit("--frames: expected a number of frames >= 1")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    demo = extract_demo(fetch_wheel(), cache_dir() / P2S_VERSION)
-    write_recording(demo, out / "recording", None)
-    rec = Recording.open(out / "recording")
     pics = [int(s) for s in args.pictures.split(",") if s.strip()]
     pics = sorted({min(max(p, 0), args.frames - 1) for p in pics})
-    # the background models learn from the whole clip (a second pass, as offline analysis allows),
-    # however many frames are tracked
-    frames, full = read_small_frames(rec, TRACKING_SIZE, None, set(pics))
-    stills = [cv2.imread(str(out / "recording" / "stills" / f"{c}_ext.png"), cv2.IMREAD_COLOR) for c in CAMERAS]
-    stills = [resize_to_tracking(s, TRACKING_SIZE) for s in stills]
-    log.info("read %d frames x %d cameras in %.1f s", frames[0].shape[0], len(frames), time.perf_counter() - t0)
-    methods = [m.strip() for m in args.compare.split(",")] if args.compare else [args.method]
-    results = {}
-    for m in methods:
-        dest = out / m if args.compare else out
-        results[m] = track(rec, m, dest, frames, full, stills, args, pics, rrd=not args.no_rrd)
-        f = results[m]
-        log.info("%s: IoU %s, jitter %.1f mm, states %s, %.1f s", m,
-                 {k: round(v["mean"], 3) if v["mean"] is not None else None for k, v in f["iou_per_camera"].items()},
-                 f["smoothness"]["jitter_mm"] or float("nan"), f["states"], f["timing"]["total_s"])
-    if args.compare:
-        (out / "comparison.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
-        lines = ["| method | " + " | ".join(f"IoU {c}" for c in CAMERAS) + " | IoU mean | jitter (mm) | "
-                 "accel (m/s²) | tracking frames | states |",
-                 "|---" * (len(CAMERAS) + 6) + "|"]
-        for m, f in results.items():
-            ious = [f["iou_per_camera"][c]["mean"] for c in CAMERAS]
-            sm = f["smoothness"]
-            lines.append(f"| {m} | " + " | ".join("-" if v is None else f"{v:.3f}" for v in ious)
-                         + f" | {f['iou_mean'] or float('nan'):.3f} | {sm['jitter_mm'] or float('nan'):.1f} | "
-                           f"{sm['mean_accel_ms2'] or float('nan'):.1f} | {f['tracking_frames']} | {f['states']} |")
-        (out / "comparison.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
-        print("\n".join(lines))
+    trials = list(TRIALS) if args.trial == "all" else [args.trial]
+    summary = {}
+    for t in trials:
+        res = run_trial(t, out / t if args.trial == "all" else out, args, pics)
+        summary[t] = res
+    if args.trial == "all" and args.check_foreground:
+        rows = ["| trial | " + " | ".join(f"IoU {c}" for c in CAMERAS) + " | IoU mean |", "|---" * (len(CAMERAS) + 2) + "|"]
+        for t, res in summary.items():
+            f = res[args.method]
+            rows.append(f"| {t} | " + " | ".join(f"{f['iou_per_camera'][c]:.3f}" for c in CAMERAS)
+                        + f" | {f['iou_mean']:.3f} |")
+        (out / "foreground.md").write_text("\n".join(rows) + "\n", encoding="utf-8")
+        print("\n".join(rows))
+    elif args.trial == "all":
+        (out / "trials.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        rows = ["| trial | method | " + " | ".join(f"IoU {c}" for c in CAMERAS) + " | IoU mean | jitter (mm) | states |",
+                "|---" * (len(CAMERAS) + 5) + "|"]
+        for t, res in summary.items():
+            for m, f in res.items():
+                ious = [f["iou_per_camera"][c]["mean"] for c in CAMERAS]
+                rows.append(f"| {t} | {m} | " + " | ".join("-" if v is None else f"{v:.3f}" for v in ious)
+                            + f" | {f['iou_mean'] or float('nan'):.3f} | "
+                              f"{f['smoothness']['jitter_mm'] or float('nan'):.1f} | {f['states']} |")
+        (out / "trials.md").write_text("\n".join(rows) + "\n", encoding="utf-8")
+        print("\n".join(rows))
     print(f"done in {time.perf_counter() - t0:.1f} s -> {out}")
     return 0
 
