@@ -8,7 +8,7 @@ exact for a truncated cone in front of the camera), the projected cone outlines
 (:func:`trackerd.outputs.viewer.cone_outlines`) and the projected skeleton, coloured by fitness as the viewer
 does. Everything goes through :meth:`trackerd.model.camera.Camera.project`.
 
-    python scripts/render_overlay.py --out docs/img/viewer_overlay.png
+    python scripts/render_overlay.py --out docs/img/viewer_overlay.jpg
 """
 from __future__ import annotations
 
@@ -86,7 +86,7 @@ def camera_overlay(cam: Camera, fk, joints, fitness):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="docs/img/viewer_overlay.png")
+    ap.add_argument("--out", default="docs/img/viewer_overlay.jpg")
     ap.add_argument("--camera", type=int, default=0, help="which of the 4 cameras to overlay")
     ap.add_argument("--fitness", type=float, default=0.18, help="fitness for the colouring (0 best)")
     ap.add_argument("--body", default="medium")

@@ -6,7 +6,7 @@ cameras (read with tesseract OCR: the viewer draws its UI into a canvas, so ther
 
 Needs ``chromium`` and ``tesseract-ocr`` (Debian) and ``playwright`` (PyPI); .ci/run installs them.
 Without one, the test skips and names what is missing. ``TRACKERD_WEB_SHOTS=DIR`` also copies the
-screenshots there (docs/img/web_viewer*.png come from that).
+screenshots there (docs/img/web_viewer*.jpg are those, saved as JPEG).
 """
 from __future__ import annotations
 
@@ -356,8 +356,8 @@ def test_browser_draws_the_replay_body_and_lists_the_entities(recording, tmp_pat
     with viewer_page(recording, tmp_path) as (rp, url, page, shots):
         assert url.startswith("http://127.0.0.1:") and "url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A" in url
         path, img = _wait_for_body(page, rp, eye, target, tmp_path)
-        shutil.copy(path, tmp_path / "web_viewer.png")
-        shots.append(tmp_path / "web_viewer.png")
+        shutil.copy(path, tmp_path / "web_viewer.jpg")
+        shots.append(tmp_path / "web_viewer.jpg")
 
         # the blueprint tree: the views, then (opened) the entities under the 3D view
         words = ocr_words(img, PANEL)
@@ -388,7 +388,7 @@ def test_browser_draws_the_swarm_with_rerun_swarm(recording, tmp_path):
     eye, target = _eye(recording)
     with viewer_page(recording, tmp_path, ["--rerun-swarm"]) as (rp, url, page, shots):
         path, img = _wait_for_body(page, rp, eye, target, tmp_path, swarm=True)
-        shutil.copy(path, tmp_path / "web_viewer_swarm.png")
-        shots.append(tmp_path / "web_viewer_swarm.png")
+        shutil.copy(path, tmp_path / "web_viewer_swarm.jpg")
+        shots.append(tmp_path / "web_viewer_swarm.jpg")
         words = ocr_words(img, PANEL)
         assert find_word(words, "gbest"), f"no 'PSO gbest' view in the tree; read: {sorted({w[0] for w in words})}"
