@@ -174,37 +174,39 @@ def _translate(text: str, doc, typ, source, prefix: str, error) -> InputError:
     return error(source, key, expected, _value_at(doc, parts))
 
 
-def _description(t: Any) -> str | None:
-    """The ``Meta(description=...)`` of an annotated field: what its value means (e.g. "[width, height]")."""
+def _metas(t: Any) -> tuple[list, Any]:
+    """The ``msgspec.Meta`` annotations of a field type (outermost first, through ``X | None``) and
+    the type they annotate."""
     args = getattr(t, "__args__", None)
     if args and type(None) in args and len(args) == 2 and getattr(t, "__metadata__", None) is None:
         t = next(a for a in args if a is not type(None))
+    metas = []
     while getattr(t, "__metadata__", None) is not None:
-        for meta in t.__metadata__:
-            if isinstance(meta, msgspec.Meta) and meta.description:
-                return meta.description
+        metas += [m for m in t.__metadata__ if isinstance(m, msgspec.Meta)]
         t = t.__origin__
-    return None
+    return metas, t
+
+
+def _description(t: Any) -> str | None:
+    """The ``Meta(description=...)`` of an annotated field: what its value means (e.g. "[width, height]")."""
+    return next((m.description for m in _metas(t)[0] if m.description), None)
 
 
 def _range_text(t: Any) -> str | None:
-    """"a number in (0.0, 1.0]" for a field bounded on both sides (msgspec names only the side the
+    """"a number in (0, 1]" for a field bounded on both sides (msgspec names only the side the
     value broke)."""
     lo = hi = None
     lo_open = hi_open = False
-    base = t
-    while getattr(base, "__metadata__", None) is not None:
-        for meta in base.__metadata__:
-            if isinstance(meta, msgspec.Meta):
-                if meta.ge is not None:
-                    lo = meta.ge
-                if meta.gt is not None:
-                    lo, lo_open = meta.gt, True
-                if meta.le is not None:
-                    hi = meta.le
-                if meta.lt is not None:
-                    hi, hi_open = meta.lt, True
-        base = base.__origin__
+    metas, base = _metas(t)
+    for meta in metas:
+        if meta.ge is not None:
+            lo = meta.ge
+        if meta.gt is not None:
+            lo, lo_open = meta.gt, True
+        if meta.le is not None:
+            hi = meta.le
+        if meta.lt is not None:
+            hi, hi_open = meta.lt, True
     if lo is None or hi is None:
         return None
     word = "an integer" if base is int else "a number"

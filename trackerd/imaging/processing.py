@@ -543,12 +543,7 @@ class ProcessingPool:
             obs[c] = o
             for k, v in times.items():
                 stage_max[k] = max(stage_max.get(k, 0.0), v)
-        shape = self._shape or self._tracking_shape(frameset.images) or (1, 1)
-        obs = [o if o is not None else empty_observation(shape) for o in obs]
-        for k, v in stage_max.items():
-            frameset.timings[f"processing.{k}"] = v
-        frameset.timings["processing"] = (time.perf_counter() - t0) * 1e3
-        return ObservationSet(seq=frameset.seq, index=frameset.index, observations=obs, frameset=frameset)
+        return self._finish(frameset, obs, stage_max, t0)
 
     def process_serial(self, frameset: FrameSet) -> ObservationSet:
         """The same as :meth:`process` on the calling thread (reference for tests and benchmarks)."""
@@ -570,6 +565,10 @@ class ProcessingPool:
                 obs.append(o)
             else:
                 obs.append(None)
+        return self._finish(frameset, obs, stage_max, t0)
+
+    def _finish(self, frameset: FrameSet, obs: list, stage_max: dict, t0: float) -> ObservationSet:
+        """The set's observations (an empty one where a camera has none) and its stage timings."""
         shape = self._shape or self._tracking_shape(frameset.images) or (1, 1)
         obs = [o if o is not None else empty_observation(shape) for o in obs]
         for k, v in stage_max.items():

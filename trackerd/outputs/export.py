@@ -350,13 +350,18 @@ def write_trc(poses: PoseFile, path, fps: float, convention: str = "trackerd") -
     return _atomic_write_text(path, out.getvalue())
 
 
+def _read_text(path: Path, expected: str) -> str:
+    """The file's UTF-8 text; a missing file is an InputError naming it."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(path, "(file)", expected) from None
+
+
 def read_trc(path) -> TRCData:
     """Parse a TRC file (the layout :func:`write_trc` and Pose2Sim write); strict about the header."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(path, "(file)", "an existing TRC file") from None
+    text = _read_text(path, "an existing TRC file")
     lines = text.split("\n")
     if len(lines) < 5:
         raise InputError(path, "(header)", "5 header lines (PathFileType, rate names, rate values, markers, axes)",
@@ -534,10 +539,7 @@ def write_csv(poses: PoseFile, path, fps: float) -> Path:
 def read_csv(path) -> CSVData:
     """Parse a CSV written by :func:`write_csv` (strict about the header)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(path, "(file)", "an existing CSV file") from None
+    text = _read_text(path, "an existing CSV file")
     rows = list(csv.reader(io.StringIO(text)))
     if not rows or rows[0] != csv_columns():
         raise InputError(path, "line 1", "the header of trackerd's CSV export", rows[0][:6] if rows else None)

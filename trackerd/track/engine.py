@@ -148,7 +148,8 @@ class SwarmEngine:
         arr = lambda a, dt=float: wp.array(np.asarray(a, dtype=f32) if dt is float else a, dtype=dt, device=d)
         pinned = self.is_cuda
         a = self.config.advanced
-        self.body = arr(np.tile(body.as_vector(), (P, 1)))     # one row per particle
+        self.body_rows = np.tile(body.as_vector(), (P, 1)).astype(np.float32)   # one row per particle
+        self.body = arr(self.body_rows)
         self.lo = arr(DOF_LOWER)
         self.hi = arr(DOF_UPPER)
         self.sigma = arr(sampling.sigma)
@@ -479,7 +480,8 @@ class SwarmEngine:
 
     def set_body(self, body: BodyDims) -> None:
         """Every particle's body dimensions."""
-        self._write(self.body, np.tile(body.as_vector(), (self.P, 1)))
+        self.body_rows = np.tile(body.as_vector(), (self.P, 1)).astype(np.float32)
+        self._write(self.body, self.body_rows)
 
     def set_sampling(self, sigma=None, sigma_v=None, vmax=None, motion=None) -> None:
         """New configured spreads (and motion gains); the adaptive spread starts again from them."""
@@ -562,14 +564,13 @@ class SwarmEngine:
         n = states.shape[0]
         if n > self.P or bodies.shape[0] != n:
             raise ValueError(f"{n} states and {bodies.shape[0]} bodies: expected as many, at most {self.P}")
-        saved_body = self.body.numpy().copy()
-        rows = saved_body.copy()
+        rows = self.body_rows.copy()
         rows[:n] = bodies
         self._write(self.body, rows)
         try:
             f, _, _, iou = self.evaluate_states(states)
         finally:
-            self._write(self.body, saved_body)
+            self._write(self.body, self.body_rows)
         return f, iou
 
     def projected(self, depth: bool = False):
