@@ -8,6 +8,8 @@
 #   pipeline   trackerd bench --pipeline and the daemon replaying a synthetic recording
 #   cudatests  the tests marked cuda (tests/test_cuda.py): the CUDA path against the CPU reference
 #              (needs pytest, pyzmq and msgspec wheels under /tmp/site)
+#   batch      trackerd batch of N (default 32) seeds of one synthetic recording on the local backend
+#              (CPUS workers sharing the GPU) against trackerd track one seed at a time
 #   replay     replay --speed max --lossless of a synthetic recording (SIZE, default 480x270; FRAMES,
 #              default 240) with host and with device processing, and the timing summaries
 # Full output goes to OUTDIR/PART*.log and OUTDIR/*.json; the card is in OUTDIR/card.txt.
@@ -35,6 +37,29 @@ case $PART in
       | grep -v "$F" | tee "$OUT/pipeline.log" | tail -30 ;;
   cudatests)
     python3 -m pytest -q -m cuda tests/ -p no:cacheprovider 2>&1 | grep -v "$F" | tee "$OUT/cudatests.log" | tail -30 ;;
+  batch)
+    REC=/tmp/rec_batch; N=${N:-32}
+    [ -d "$REC" ] || python3 -m trackerd synth --out "$REC" --cameras 4 > "$OUT/synth_batch.log" 2>&1
+    T0=$(date +%s.%N)
+    for S in 1 2; do
+      python3 -m trackerd track "$REC" --device cuda:0 --seed $S --out "/tmp/seq_$S.jsonl" > "$OUT/seq_$S.log" 2>&1
+    done
+    T1=$(date +%s.%N)
+    python3 -m trackerd batch "$REC" --out /tmp/batch_out --seeds "1-$N" --device cuda:0 --backend local \
+      --cpus "${CPUS:-16}" --quiet > "$OUT/batch.log" 2>&1
+    T2=$(date +%s.%N)
+    cp /tmp/batch_out/summary.json "$OUT/batch_summary.json"
+    python3 - "$T0" "$T1" "$T2" "$N" /tmp/rec_batch <<'PY' | tee "$OUT/batch.txt"
+import json, sys
+t0, t1, t2, n = float(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
+frames = sum(1 for _ in open("/tmp/seq_1.jsonl"))
+seq = 2 * frames / (t1 - t0)
+bat = n * frames / (t2 - t1)
+print(json.dumps({"frames_per_track": frames, "sequential_tracks": 2, "sequential_s": round(t1 - t0, 2),
+                  "sequential_fps": round(seq, 1), "batch_tracks": n, "batch_s": round(t2 - t1, 2),
+                  "batch_fps": round(bat, 1), "speedup": round(bat / seq, 2)}))
+PY
+    ;;
   replay)
     SIZE=${SIZE:-480x270}; REC=/tmp/rec_$SIZE
     [ -d "$REC" ] || python3 -m trackerd synth --out "$REC" --cameras 4 --size "$SIZE" --frames "${FRAMES:-240}" \

@@ -287,7 +287,23 @@ def smoothness(joints: np.ndarray, tracking: np.ndarray, fps: float) -> dict:
 def processing_config(args) -> ProcessingConfig:
     return ProcessingConfig(tracking_size=TRACKING_SIZE, background="plate", threshold=args.threshold,
                             open_size=3, close_size=7, max_components=args.components, keep_fraction=0.15,
-                            fill_holes_max=0.05, min_component_area=40)
+                            fill_holes_max=0.05, min_component_area=40, floor_shadows=not args.no_floor)
+
+
+def rig_floor(cams, proc: ProcessingConfig):
+    """The floor test over the capture volume's floor (trackerd.imaging.floor), unless switched off."""
+    if not (proc.floor_shadows and proc.shadow_suppression):
+        return None
+    from trackerd.imaging.floor import FloorCheck
+    return FloorCheck(cams, (VOLUME.lo[0], VOLUME.lo[1], VOLUME.hi[0], VOLUME.hi[1]))
+
+
+def segment_all(models, images, proc: ProcessingConfig, floor):
+    """Each camera's raw mask against its model, with the floor test when ``floor`` is given."""
+    if floor is None:
+        return [m.segment(im, proc) for m, im in zip(models, images)]
+    parts = [m.segment_parts(im, proc) for m, im in zip(models, images)]
+    return floor.restore([p[0] for p in parts], [p[1] for p in parts], [p[2] for p in parts])
 
 
 def check_foreground(rec: Recording, out: Path, frames, full: dict, stills, args, check_frames: list[int]) -> dict:
@@ -305,6 +321,7 @@ def check_foreground(rec: Recording, out: Path, frames, full: dict, stills, args
     models, _ = make_models(args.method, frames, stills, rois, args.restless, not args.no_register)
     t_model = time.perf_counter() - t0
     hull = VisualHull(cams, VOLUME, voxel=0.03, min_views=args.hull_views, keep_fraction=args.hull_keep) if args.hull_views else None
+    floor = rig_floor(cams, proc)
     boxes = []
     for cam in rec.cameras:
         x, y, w, h = cv2.boundingRect(SUBJECT_BOX.mask(cam))
@@ -313,7 +330,7 @@ def check_foreground(rec: Recording, out: Path, frames, full: dict, stills, args
     iou = np.full((len(check_frames), len(cams)), np.nan)
     rows = []
     for k, i in enumerate(check_frames):
-        raws = [models[c].segment(frames[c][i], proc) for c in range(len(cams))]
+        raws = segment_all(models, [frames[c][i] for c in range(len(cams))], proc, floor)
         if hull is not None:
             raws = hull.apply(raws)
         people = [det.people(full[i][c], boxes[c], n=3, segmentation=True) for c in range(len(cams))]
@@ -354,6 +371,7 @@ def track(rec: Recording, method: str, out: Path, frames: list[np.ndarray], full
     t0 = time.perf_counter()
     models, plates = make_models(method, frames, stills, rois, args.restless, not args.no_register)
     hull = VisualHull(cams, VOLUME, voxel=0.03, min_views=args.hull_views, keep_fraction=args.hull_keep) if args.hull_views else None
+    floor = rig_floor(cams, proc)
     t_model = time.perf_counter() - t0
     extra = json_option(args.tracker, "--tracker", "TrackerConfig fields")
     cfg = TrackerConfig.from_dict({"particles": args.particles, "iterations": args.iterations, "seed": args.seed,
@@ -365,7 +383,7 @@ def track(rec: Recording, method: str, out: Path, frames: list[np.ndarray], full
     with open(out / "poses.jsonl", "w", encoding="utf-8") as fh:
         for i in range(n):
             t1 = time.perf_counter()
-            raws = [models[c].segment(frames[c][i], proc) for c in range(len(cams))]
+            raws = segment_all(models, [frames[c][i] for c in range(len(cams))], proc, floor)
             if hull is not None:
                 raws = hull.apply(raws)
             obs = [observation_from_mask(frames[c][i], raws[c], proc) for c in range(len(cams))]
@@ -602,6 +620,7 @@ def main(argv=None) -> int:
     ap.add_argument("--method", default="consensus", help="background method (see the module docstring)")
     ap.add_argument("--compare", default=None, help="comma-separated methods to compare, each into OUT/<method>/")
     ap.add_argument("--threshold", type=float, default=30.0, help="plate difference threshold (0..255)")
+    ap.add_argument("--no-floor", action="store_true", help="without the floor test (trackerd.imaging.floor)")
     ap.add_argument("--components", type=int, default=3, help="largest silhouette components kept")
     ap.add_argument("--restless", type=float, default=6.0, help="consensus plates: take the calibration still "
                     "where the video's temporal spread reaches this many grey levels (0: off)")

@@ -49,6 +49,30 @@ def test_processing_cuda_equals_cpu(render, size):
                 assert not exact and (c.edges == g.edges).mean() >= 0.999
 
 
+def test_floor_test_cuda_equals_cpu(tmp_path):
+    """The floor test and the near rule in the CUDA graph, against the CPU device, on a 4-camera
+    capsule render in the room's colours."""
+    from test_imaging_device import BVH
+    from trackerd.formats.recording import Recording
+    from trackerd.imaging.floor import rig_floor
+    from trackerd.sim.synth import synthesize
+    from trackerd.track.offline import tracking_cameras
+
+    size = (192, 108)
+    synthesize(BVH, tmp_path / "rec", cameras=4, size=size, frames=3, seed=7, fmt="png", body_render="capsules",
+               clothing="camouflage", subject="mocap", layout="ring", noise=2.0, shadow=0.5)
+    rec = Recording.open(tmp_path / "rec")
+    cfg = ProcessingConfig(tracking_size=size)
+    floor = rig_floor(tracking_cameras(rec, size))
+    kw = dict(plates=rec.backgrounds(), input_sizes=[size] * 4, floor=floor)
+    cpu, gpu = DeviceProcessor(4, cfg, "cpu", **kw), DeviceProcessor(4, cfg, DEV, **kw)
+    assert gpu.graphs is not None and gpu.floor_index is not None
+    frames = list(rec.iter_frames())
+    for oc, og in zip(_process(cpu, frames), _process(gpu, frames)):
+        for c, g in zip(oc, og):
+            assert np.array_equal(c.silhouette, g.silhouette)
+
+
 def test_processing_graph_equals_direct_launches(render):
     plates, frames = render
     cfg = ProcessingConfig(tracking_size=(96, 54))

@@ -104,6 +104,9 @@ def _blobs(rng, h, w):
     {"open_size": 0, "close_size": 0, "fill_holes_max": 1.0, "max_components": 0, "keep_fraction": 0.0,
      "min_component_area": 0},
     {"fill_holes_max": 0.0, "close_size": 3, "open_size": 5},
+    {"near_fraction": 0.0},
+    {"near_fraction": 0.6, "max_components": 2, "min_component_area": 5},
+    {"near_fraction": 1.5, "max_components": 0, "keep_fraction": 0.5},
 ])
 def test_cleanup_matches_host_bit_for_bit(options):
     """Random blobs with holes and speckle (a white-on-black frame against a black plate: the raw
@@ -120,6 +123,43 @@ def test_cleanup_matches_host_bit_for_bit(options):
         assert hst.silhouette.any()
         assert np.array_equal(hst.silhouette, d.silhouette)
         assert np.array_equal(hst.edges, d.edges)
+
+
+def test_floor_test_matches_host_bit_for_bit(tmp_path):
+    """The floor test and the near rule on a 4-camera capsule render with cast shadows and clothes in
+    the room's colours (where the test restores the most): the device's silhouettes are the
+    host's, camera for camera, also with a camera missing."""
+    from trackerd.formats.recording import Recording
+    from trackerd.imaging.floor import rig_floor
+    from trackerd.imaging.processing import build_observations
+    from trackerd.sim.synth import synthesize
+    from trackerd.track.offline import tracking_cameras
+
+    size = (192, 108)
+    synthesize(BVH, tmp_path / "rec", cameras=4, size=size, frames=3, seed=7, fmt="png", body_render="capsules",
+               clothing="camouflage", subject="mocap", layout="ring", noise=2.0, shadow=0.5)
+    rec = Recording.open(tmp_path / "rec")
+    plates = rec.backgrounds()
+    cfg = ProcessingConfig(tracking_size=size)
+    floor = rig_floor(tracking_cameras(rec, size))
+    dp = DeviceProcessor(4, cfg, "cpu", plates=plates, input_sizes=[size] * 4, floor=floor)
+    bgs = [StaticPlate(p) for p in plates]
+    restored = 0
+    for k, frames in enumerate(rec.iter_frames()):
+        for missing in (None, 2):
+            imgs = [None if c == missing else f for c, f in enumerate(frames)]
+            valid = [c != missing for c in range(4)]
+            dev = dp.process_host(frameset([f if f is not None else frames[0] for f in imgs], seq=k,
+                                           valid=valid)).observations
+            host = build_observations(imgs, bgs, cfg, floor, [(size[1], size[0])] * 4)
+            plain = build_observations(imgs, bgs, cfg, None, [(size[1], size[0])] * 4)
+            for c in range(4):
+                if c == missing:
+                    assert not dev[c].valid
+                    continue
+                assert np.array_equal(host[c].silhouette, dev[c].silhouette), (k, missing, c)
+                restored += int(host[c].silhouette.sum()) - int(plain[c].silhouette.sum())
+    assert restored > 500          # the test does restore pixels here
 
 
 def _canny(gray: np.ndarray, low: float, high: float, d: str = "cpu") -> np.ndarray:

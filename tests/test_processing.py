@@ -283,6 +283,13 @@ def _clean_full_frame(mask, cfg):
             if areas[i] >= cfg.min_component_area and areas[i] >= cfg.keep_fraction * areas[order[0]]]
     if cfg.max_components > 0:
         keep = keep[:cfg.max_components]
+    if keep and cfg.near_fraction > 0:        # pieces near the largest one's box
+        x, y, bw, bh = stats[int(order[0]) + 1, :4]
+        g = int(cfg.near_fraction * bh)
+        ys, xs = np.nonzero(labels)
+        inside = (xs >= x - g) & (xs < x + bw + g) & (ys >= y - g) & (ys < y + bh + g)
+        near = {int(j) for j in labels[ys[inside], xs[inside]] if stats[j, cv2.CC_STAT_AREA] >= cfg.min_component_area}
+        keep = sorted(set(keep) | near)
     lut = np.zeros(n, np.uint8)
     lut[keep] = 1
     sil = lut[labels]
@@ -302,7 +309,8 @@ def test_roi_clean_and_distance_equal_whole_frame(seed):
         cv2.ellipse(m, c, ax, float(rng.uniform(0, 180)), 0, 360, 255, -1)
     m[rng.random((h, w)) < 0.01 * (seed % 3)] = 255            # speckle noise
     cfg = ProcessingConfig(tracking_size=None, close_size=int(rng.choice([0, 5, 7, 11])),
-                           max_components=int(rng.integers(0, 3)), min_component_area=10)
+                           max_components=int(rng.integers(0, 3)), min_component_area=10,
+                           near_fraction=float(rng.choice([0.0, 0.25, 0.6])))
     sil = clean_mask(m, cfg)
     np.testing.assert_array_equal(sil, _clean_full_frame(m, cfg))
     edges = silhouette_edges(sil)

@@ -264,7 +264,8 @@ def _track(task: dict) -> list[dict]:
             break
         cfg = tracker_config(settings, seed, rec.fps)
         if seq is None:
-            seq = [(idx, obs) for idx, _, obs, _ in recording_observations(rec, proc)]
+            seq = [(idx, obs) for idx, _, obs, _ in recording_observations(rec, proc,
+                                                                            volume=(cfg.volume_min, cfg.volume_max))]
         t0 = time.perf_counter()
         tracker = Tracker(cams, settings.body, cfg, device=settings.device)
         ests = track_observations(tracker, seq)

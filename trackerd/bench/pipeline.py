@@ -89,7 +89,9 @@ def stage_times(rec, device: str, tracking_size, tracker_cfg, n_sets: int, warmu
     plates = rec.backgrounds()
     nwork = workers or processing_workers(C)
     host_obs = []
-    with ProcessingPool(C, pcfg, workers=nwork, plates=plates) as pool:
+    from trackerd.imaging.floor import rig_floor
+    floor = rig_floor(cams)
+    with ProcessingPool(C, pcfg, workers=nwork, plates=plates, floor=floor) as pool:
         ms = []
         for k, images in enumerate(sets):
             t0 = time.perf_counter()
@@ -98,7 +100,8 @@ def stage_times(rec, device: str, tracking_size, tracker_cfg, n_sets: int, warmu
         out[f"processing host ({nwork} threads)"] = _stats(ms[warmup:])
     dp = None
     if "device" in paths and device_supported(pcfg) is None:
-        dp = DeviceProcessor(C, pcfg, device, plates=plates, input_sizes=[(c.width, c.height) for c in rec.cameras])
+        dp = DeviceProcessor(C, pcfg, device, plates=plates, input_sizes=[(c.width, c.height) for c in rec.cameras],
+                             floor=floor)
         ms = []
         for k, images in enumerate(sets):
             t0 = time.perf_counter()

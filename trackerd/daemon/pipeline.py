@@ -303,6 +303,10 @@ class Pipeline:
 
         # the hand-overs and the stages
         box_size = 2 if lossless else 1
+        floor = None
+        if pcfg.floor_shadows and pcfg.shadow_suppression and pcfg.background in ("plate", "median"):
+            from trackerd.imaging.floor import rig_floor
+            floor = rig_floor(cams_trk, tcfg.volume_min, tcfg.volume_max)
         proc_dev, why = processing_device(cfg.processing.device, self.devices, pcfg, cfg.source)
         if proc_dev is not None:
             from trackerd.imaging.device import DeviceProcessor
@@ -310,13 +314,14 @@ class Pipeline:
             t1 = time.monotonic()
             # slots: one being processed, the mailbox's, one being estimated
             self.pool = DeviceProcessor(len(rig.cameras), pcfg, proc_dev, plates=rig.plates,
-                                        input_sizes=[(c.width, c.height) for c in rig.cameras], slots=box_size + 2)
+                                        input_sizes=[(c.width, c.height) for c in rig.cameras], slots=box_size + 2,
+                                        floor=floor)
             self.trackers[0].engine.attach_maps(self.pool.slots)
             log.info("processing on %s (device path; %s): maps handed to the tracker on the device, ready in "
                      "%.2f s", proc_dev, why, time.monotonic() - t1)
         else:
             workers = cfg.processing.workers or processing_workers(len(rig.cameras))
-            self.pool = ProcessingPool(len(rig.cameras), pcfg, workers=workers, plates=rig.plates)
+            self.pool = ProcessingPool(len(rig.cameras), pcfg, workers=workers, plates=rig.plates, floor=floor)
             log.info("processing on the host (%d OpenCV threads; %s)", workers, why)
         self.ring = TeeRing(cfg.ring_buffer.capacity, cfg.ring_buffer.policy,
                              tee=self.recorder.submit if self.recorder is not None else None,

@@ -29,6 +29,8 @@ class ProcessingConfig(Struct, frozen=True, forbid_unknown_fields=True, kw_only=
     """Plate models: foreground candidate when max over B, G, R of |frame - plate| exceeds this (0..255)."""
     shadow_suppression: bool = True
     """Remove shadow pixels (plate: Horprasert test; MOG2/KNN: their shadow label)."""
+    floor_shadows: bool = True
+    """Plate models with a calibrated rig: keep a shadow pixel as foreground when another camera sees its floor point (z = 0, inside the tracker's volume) lit (trackerd.imaging.floor)."""
     shadow_brightness_min: Unit = 0.6
     """Darkest shadow accepted, as the brightness ratio alpha = I.E / E.E (a darker pixel is foreground)."""
     shadow_brightness_max: Unit = 0.97
@@ -57,6 +59,8 @@ class ProcessingConfig(Struct, frozen=True, forbid_unknown_fields=True, kw_only=
     """Keep components with at least this fraction of the largest component's area."""
     min_component_area: NonNegInt = 50
     """Drop components smaller than this (pixels at tracking resolution)."""
+    near_fraction: Annotated[float, Meta(ge=0.0, le=2.0)] = 0.25
+    """Also keep every component of at least min_component_area with a pixel inside the largest one's bounding box grown by this fraction of its height on every side: the pieces of a subject that segmentation split (0: off)."""
     fill_holes_max: Unit = 0.05
     """Fill holes of at most this fraction of the silhouette area (0: no filling, 1: fill every hole)."""
     min_foreground_px: NonNegInt = 0

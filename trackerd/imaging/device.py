@@ -38,7 +38,8 @@ from trackerd.errors import ConfigError, InputError
 from trackerd.imaging import kernels as K
 from trackerd.imaging.config import ProcessingConfig
 from trackerd.imaging.processing import (BackgroundModel, MedianBackground, StaticPlate, _check_frame, _ellipse,
-                                         _energy, empty_observation, make_background, resize_to_tracking)
+                                         _energy, empty_observation, make_background, resize_to_tracking,
+                                         use_floor)
 from trackerd.records import FrameSet, Observation, ObservationSet
 
 __all__ = ["DeviceMaps", "DeviceProcessor", "LazyObservations", "device_supported", "load_kernels"]
@@ -139,6 +140,8 @@ class _Work:
     best: wp.array
     count: wp.array
     fg_count: wp.array
+    code: wp.array
+    nbox: wp.array
 
 
 def _offsets(size: int, device) -> wp.array | None:
@@ -162,12 +165,15 @@ class DeviceProcessor:
             staging buffers; a larger frame later grows them (logged). Default: the tracking size.
         slots: output slots that go round (at least 2).
         use_graph: capture one CUDA graph per slot (CUDA only; CPU launches directly).
+        floor: a :class:`~trackerd.imaging.floor.FloorCheck` of the rig at tracking resolution (the
+            floor test, when ``config.floor_shadows``), or None.
     """
 
     def __init__(self, n_cameras: int, config: ProcessingConfig | None = None, device: str = "cuda:0", *,
                  plates: list[np.ndarray | None] | None = None,
                  backgrounds: list[BackgroundModel] | None = None,
-                 input_sizes: list[tuple[int, int]] | None = None, slots: int = 3, use_graph: bool = True):
+                 input_sizes: list[tuple[int, int]] | None = None, slots: int = 3, use_graph: bool = True,
+                 floor=None):
         from contextlib import nullcontext
 
         from trackerd.track.engine import device_lock, resolve_device
@@ -224,7 +230,14 @@ class DeviceProcessor:
             box=wp.zeros((C, 4), dtype=wp.int32, device=d),
             full_box=wp.array(np.tile(np.array([[0, 0, W - 1, H - 1]], np.int32), (C, 1)), dtype=wp.int32, device=d),
             largest=wp.zeros(C, dtype=wp.uint64, device=d), best=wp.zeros(C, dtype=wp.uint64, device=d),
-            count=wp.zeros(C, dtype=wp.int32, device=d), fg_count=wp.zeros(C, dtype=wp.int32, device=d))
+            count=wp.zeros(C, dtype=wp.int32, device=d), fg_count=wp.zeros(C, dtype=wp.int32, device=d),
+            code=wp.zeros((C, H, W), dtype=wp.uint8, device=d), nbox=wp.zeros((C, 4), dtype=wp.int32, device=d))
+        self.floor_index = None
+        if use_floor(cfg, floor):
+            if (floor.n_cameras, floor.width, floor.height) != (C, W, H):
+                raise ConfigError(None, "floor", f"a floor test for {C} cameras at {W}x{H}",
+                                  f"{floor.n_cameras} cameras at {floor.width}x{floor.height}")
+            self.floor_index = wp.array(floor.index, dtype=wp.int32, device=d)
         self.plate = wp.zeros((C, H, W, 3), dtype=wp.uint8, device=d)
         self.energy = wp.full((C, H, W), 100.0, dtype=float, device=d)
         self.present = wp.zeros(C, dtype=wp.int32, device=d)
@@ -314,7 +327,9 @@ class DeviceProcessor:
         self._launch(K.plate_foreground, px, [slot.image, self.plate, self.energy, float(cfg.threshold),
                                               int(cfg.shadow_suppression), float(cfg.shadow_brightness_min),
                                               float(cfg.shadow_brightness_max), float(cfg.shadow_chroma_max ** 2),
-                                              w.fg])
+                                              w.fg, w.code])
+        if self.floor_index is not None:
+            self._launch(K.floor_restore, px, [w.code, self.floor_index, self.present, w.fg])
         if self._open is not None:
             self._launch(K.morph, px, [w.fg, self._open, 0, w.tmp])
             self._launch(K.morph, px, [w.tmp, self._open, 1, w.fg])
@@ -322,7 +337,7 @@ class DeviceProcessor:
             self._launch(K.morph, px, [w.fg, self._close, 1, w.tmp])
             self._launch(K.morph, px, [w.tmp, self._close, 0, w.fg])
         # connected components (8-connected) and the selection
-        self._launch(K.reset_cameras, C, [w.box, W, H, w.largest, w.best, w.count, w.fg_count])
+        self._launch(K.reset_cameras, C, [w.box, W, H, w.largest, w.best, w.count, w.fg_count, w.nbox])
         self._uf(w.fg, 1, w.full_box, 1)
         self._launch(K.comp_largest, (C, H * W), [w.labels, w.area, w.largest])
         kf = wp.float64(cfg.keep_fraction)
@@ -334,6 +349,10 @@ class DeviceProcessor:
                 self._launch(K.comp_round, (C, H * W), [w.labels, w.area, w.largest, int(cfg.min_component_area),
                                                          kf, w.flag, w.best])
                 self._launch(K.comp_mark, C, [w.best, w.flag])
+        if cfg.near_fraction > 0:
+            self._launch(K.comp_largest_box, (C, H * W), [w.labels, w.largest, W, w.nbox])
+            self._launch(K.comp_near, (C, H * W), [w.labels, w.area, w.nbox, W, wp.float64(cfg.near_fraction),
+                                                    int(cfg.min_component_area), w.flag])
         self._launch(K.comp_apply, px, [w.labels, w.flag, slot.silhouette, w.box, w.count])
         if cfg.fill_holes_max > 0:
             self._uf(slot.silhouette, 0, w.box, 0)

@@ -20,12 +20,13 @@ The steps and how they match the host path (OpenCV):
   centres aligned when enlarging (OpenCV's fixed-point rounding is not reproduced: +-1 grey level);
   grey levels by OpenCV's fixed-point BGR2GRAY weights (bit for bit);
 * plate difference and the Horprasert shadow test in float32, the same operations as the host's;
+  the floor test (trackerd.imaging.floor) over the same index maps, bit for bit;
 * morphology with the host's elliptical structuring elements (outside the image is ignored);
 * connected components by union-find (Playne and Hawick 2018: lock-free unions with atomic_min,
   then path compression; each pixel starts out pointing at the first pixel of its row run, so only
   the unions with the row above remain) with the host's selection rule (largest first, ``keep_fraction`` of the
   largest, ``min_component_area``, at most ``max_components``; equal areas in raster order of
-  their first pixel); hole filling by union-find over the background inside the silhouette's
+  their first pixel; then the components near the largest one, ``near_fraction``); hole filling by union-find over the background inside the silhouette's
   bounding box (a region touching the box's edge is outside);
 * Canny: 3x3 Sobel with replicated borders, L1 magnitude, OpenCV's integer non-maximum suppression,
   hysteresis as union-find over the candidates (a component with a strong pixel is edge);
@@ -167,9 +168,11 @@ def resize_frames(frames: wp.array4d(dtype=wp.uint8), in_size: wp.array(dtype=wp
 def plate_foreground(small: wp.array4d(dtype=wp.uint8), plate: wp.array4d(dtype=wp.uint8),
                      energy: wp.array3d(dtype=float), threshold: float, shadows: int,
                      alpha_min: float, alpha_max: float, chroma2_max: float,
-                     fg: wp.array3d(dtype=wp.uint8)):
+                     fg: wp.array3d(dtype=wp.uint8), code: wp.array3d(dtype=wp.uint8)):
     """Foreground candidates (max over B, G, R of |I - E| > threshold) minus Horprasert shadows
-    (alpha_min <= I.E / E.E <= alpha_max and I.I / E.E - alpha^2 <= chroma2_max)."""
+    (alpha_min <= I.E / E.E <= alpha_max and I.I / E.E - alpha^2 <= chroma2_max). ``code``: bit 0
+    foreground, bit 1 a candidate removed as shadow, bit 2 quiet (the difference at most half the
+    threshold): the floor test's inputs."""
     c, y, x = wp.tid()
     d = int(0)
     ie = float(0.0)
@@ -181,15 +184,52 @@ def plate_foreground(small: wp.array4d(dtype=wp.uint8), plate: wp.array4d(dtype=
         ie += float(i) * float(e)
         ii += float(i) * float(i)
     out = wp.uint8(0)
+    bits = int(0)
     if float(d) > threshold:
         out = wp.uint8(1)
+        bits = 1
         if shadows != 0:
             ee = energy[c, y, x]
             alpha = ie / ee
             cd2 = ii / ee - alpha * alpha
             if alpha >= alpha_min and alpha <= alpha_max and cd2 <= chroma2_max:
                 out = wp.uint8(0)
+                bits = 2
+    elif float(d) <= 0.5 * threshold:
+        bits = 4
     fg[c, y, x] = out
+    code[c, y, x] = wp.uint8(bits)
+
+
+@wp.kernel
+def floor_restore(code: wp.array3d(dtype=wp.uint8), index: wp.array3d(dtype=wp.int32),
+                  present: wp.array(dtype=wp.int32), fg: wp.array3d(dtype=wp.uint8)):
+    """The floor test (trackerd.imaging.floor): a shadow pixel of camera a is foreground again when
+    a present camera b sees its floor point (index[a, b, pixel], -1: none) quiet together with its
+    eight neighbours inside the image."""
+    a, y, x = wp.tid()
+    if (int(code[a, y, x]) & 2) == 0:
+        return
+    C = code.shape[0]
+    H = code.shape[1]
+    W = code.shape[2]
+    p = y * W + x
+    for b in range(C):
+        if b != a and present[b] != 0:
+            j = index[a, b, p]
+            if j >= 0:
+                yb = j // W
+                xb = j - yb * W
+                lit = int(1)
+                for dy in range(-1, 2):
+                    for dx in range(-1, 2):
+                        yy = yb + dy
+                        xx = xb + dx
+                        if yy >= 0 and yy < H and xx >= 0 and xx < W:
+                            if (int(code[b, yy, xx]) & 4) == 0:
+                                lit = 0
+                if lit != 0:
+                    fg[a, y, x] = wp.uint8(1)
 
 
 @wp.kernel
@@ -331,13 +371,18 @@ def uf_compress(labels: wp.array2d(dtype=wp.int32), with_area: int, area: wp.arr
 @wp.kernel
 def reset_cameras(box: wp.array2d(dtype=wp.int32), width: int, height: int,
                   largest: wp.array(dtype=wp.uint64), best: wp.array(dtype=wp.uint64),
-                  count: wp.array(dtype=wp.int32), fg_count: wp.array(dtype=wp.int32)):
-    """Per camera: an empty bounding box (grown by atomics), no component keys, zero counts."""
+                  count: wp.array(dtype=wp.int32), fg_count: wp.array(dtype=wp.int32),
+                  nbox: wp.array2d(dtype=wp.int32)):
+    """Per camera: empty bounding boxes (grown by atomics), no component keys, zero counts."""
     c = wp.tid()
     box[c, 0] = width
     box[c, 1] = height
     box[c, 2] = -1
     box[c, 3] = -1
+    nbox[c, 0] = width
+    nbox[c, 1] = height
+    nbox[c, 2] = -1
+    nbox[c, 3] = -1
     largest[c] = KEY_NONE
     best[c] = KEY_NONE
     count[c] = 0
@@ -406,6 +451,41 @@ def comp_mark(best: wp.array(dtype=wp.uint64), flag: wp.array2d(dtype=wp.int32))
     if k != KEY_NONE:
         flag[c, key_root(k)] = 1
     best[c] = KEY_NONE
+
+
+@wp.kernel
+def comp_largest_box(labels: wp.array2d(dtype=wp.int32), largest: wp.array(dtype=wp.uint64), width: int,
+                     nbox: wp.array2d(dtype=wp.int32)):
+    """The bounding box (x0, y0, x1, y1 inclusive) of each camera's largest component."""
+    c, i = wp.tid()
+    k = largest[c]
+    if k != KEY_NONE:
+        if labels[c, i] == key_root(k):
+            y = i // width
+            x = i - y * width
+            wp.atomic_min(nbox, c, 0, x)
+            wp.atomic_min(nbox, c, 1, y)
+            wp.atomic_max(nbox, c, 2, x)
+            wp.atomic_max(nbox, c, 3, y)
+
+
+@wp.kernel
+def comp_near(labels: wp.array2d(dtype=wp.int32), area: wp.array2d(dtype=wp.int32),
+              nbox: wp.array2d(dtype=wp.int32), width: int, near: wp.float64, min_area: int,
+              flag: wp.array2d(dtype=wp.int32)):
+    """near_fraction: every component of at least min_area pixels with a pixel inside the largest
+    one's box grown by ``near`` of its height is kept too."""
+    c, i = wp.tid()
+    r = labels[c, i]
+    if r == NONE or nbox[c, 2] < nbox[c, 0]:
+        return
+    if area[c, r] < min_area:
+        return
+    g = int(near * wp.float64(nbox[c, 3] - nbox[c, 1] + 1))
+    y = i // width
+    x = i - y * width
+    if x >= nbox[c, 0] - g and x <= nbox[c, 2] + g and y >= nbox[c, 1] - g and y <= nbox[c, 3] + g:
+        flag[c, r] = 1
 
 
 @wp.kernel

@@ -56,7 +56,7 @@ __all__ = [
     "BACKGROUND_METHODS", "EDGE_METHODS", "ProcessingConfig", "BackgroundModel", "StaticPlate",
     "MedianBackground", "AdaptiveBackground", "make_background", "resize_to_tracking",
     "foreground_from_plate", "clean_mask", "silhouette_edges", "distance_map", "build_observation",
-    "observation_from_mask",
+    "build_observations", "segment_frame", "observation_from_mask",
     "empty_observation", "ProcessingPool",
 ]
 
@@ -97,36 +97,42 @@ def resize_to_tracking(frame: np.ndarray, size: tuple[int, int] | None) -> np.nd
 
 
 def foreground_from_plate(small: np.ndarray, plate: np.ndarray, cfg: ProcessingConfig,
-                          plate_energy: np.ndarray | None = None) -> np.ndarray:
+                          plate_energy: np.ndarray | None = None, parts: bool = False):
     """Raw foreground mask (uint8 0/255) of ``small`` against ``plate`` (both BGR, same size).
 
     ``plate_energy`` (E.E per pixel, float32) can be passed precomputed; see the module docstring
-    for the shadow test.
+    for the shadow test. With ``parts``: (mask, shadow, quiet), ``shadow`` the candidates the shadow
+    test removed and ``quiet`` the pixels within half the threshold of the plate (both 0/255; the
+    floor test's inputs, :mod:`trackerd.imaging.floor`).
     """
     d = cv2.absdiff(small, plate)
     b, g, r = cv2.split(d)
     dmax = cv2.max(cv2.max(b, g), r)
     _, cand = cv2.threshold(dmax, cfg.threshold, 255, cv2.THRESH_BINARY)
-    if not cfg.shadow_suppression:
+    shadow_full = np.zeros_like(cand) if parts else None
+    if cfg.shadow_suppression:
+        # The shadow test only matters where there are candidates: work on their bounding box.
+        x, y, w, h = cv2.boundingRect(cand)
+        if w > 0 and h > 0:
+            I = small[y:y + h, x:x + w].astype(np.float32)
+            E = plate[y:y + h, x:x + w].astype(np.float32)
+            EE = (plate_energy if plate_energy is not None else _energy(plate.astype(np.float32)))[y:y + h, x:x + w]
+            IE = cv2.transform(cv2.multiply(I, E), _SUM3)
+            II = cv2.transform(cv2.multiply(I, I), _SUM3)
+            alpha = cv2.divide(IE, EE)
+            # |I - alpha E|^2 / |E|^2 = I.I / E.E - alpha^2
+            cd2 = cv2.subtract(cv2.divide(II, EE), cv2.multiply(alpha, alpha))
+            shadow = cv2.inRange(alpha, cfg.shadow_brightness_min, cfg.shadow_brightness_max)
+            chroma_ok = cv2.compare(cd2, cfg.shadow_chroma_max ** 2, cv2.CMP_LE)
+            shadow = cv2.bitwise_and(shadow, chroma_ok)
+            roi = cand[y:y + h, x:x + w]
+            if parts:
+                cv2.bitwise_and(roi, shadow, dst=shadow_full[y:y + h, x:x + w])
+            cv2.bitwise_and(roi, cv2.bitwise_not(shadow), dst=roi)
+    if not parts:
         return cand
-    # The shadow test only matters where there are candidates: work on their bounding box.
-    x, y, w, h = cv2.boundingRect(cand)
-    if w == 0 or h == 0:
-        return cand
-    I = small[y:y + h, x:x + w].astype(np.float32)
-    E = plate[y:y + h, x:x + w].astype(np.float32)
-    EE = (plate_energy if plate_energy is not None else _energy(plate.astype(np.float32)))[y:y + h, x:x + w]
-    IE = cv2.transform(cv2.multiply(I, E), _SUM3)
-    II = cv2.transform(cv2.multiply(I, I), _SUM3)
-    alpha = cv2.divide(IE, EE)
-    # |I - alpha E|^2 / |E|^2 = I.I / E.E - alpha^2
-    cd2 = cv2.subtract(cv2.divide(II, EE), cv2.multiply(alpha, alpha))
-    shadow = cv2.inRange(alpha, cfg.shadow_brightness_min, cfg.shadow_brightness_max)
-    chroma_ok = cv2.compare(cd2, cfg.shadow_chroma_max ** 2, cv2.CMP_LE)
-    shadow = cv2.bitwise_and(shadow, chroma_ok)
-    roi = cand[y:y + h, x:x + w]
-    cv2.bitwise_and(roi, cv2.bitwise_not(shadow), dst=roi)
-    return cand
+    _, quiet = cv2.threshold(dmax, 0.5 * cfg.threshold, 255, cv2.THRESH_BINARY_INV)
+    return cand, shadow_full, quiet
 
 
 def _energy(E: np.ndarray) -> np.ndarray:
@@ -161,6 +167,8 @@ def clean_mask(mask: np.ndarray, cfg: ProcessingConfig) -> np.ndarray:
         keep = keep[:cfg.max_components]
     if not keep:
         return np.zeros(full.shape, np.uint8)
+    if cfg.near_fraction > 0:
+        keep = _with_near(keep, labels, stats, int(order[0]) + 1, cfg)
     if len(keep) == n - 1:
         box = cv2.compare(labels, 0, cv2.CMP_GT) // 255
     elif len(keep) == 1:
@@ -174,6 +182,19 @@ def clean_mask(mask: np.ndarray, cfg: ProcessingConfig) -> np.ndarray:
     if cfg.fill_holes_max > 0:
         sil = _fill_holes(sil, cfg.fill_holes_max)
     return sil
+
+
+def _with_near(keep: list[int], labels: np.ndarray, stats: np.ndarray, largest: int,
+               cfg: ProcessingConfig) -> list[int]:
+    """``keep`` and every component of at least ``min_component_area`` pixels with a pixel inside
+    the bounding box of component ``largest`` grown by ``near_fraction`` of its height."""
+    x, y, w, h = (int(v) for v in stats[largest, :4])
+    g = int(cfg.near_fraction * h)
+    H, W = labels.shape
+    x0, y0, x1, y1 = max(x - g, 0), max(y - g, 0), min(x + w + g, W), min(y + h + g, H)
+    near = np.unique(labels[y0:y1, x0:x1])
+    near = [int(j) for j in near if j > 0 and stats[j, cv2.CC_STAT_AREA] >= cfg.min_component_area]
+    return sorted(set(keep) | set(near))
 
 
 def _pad_rect(x: int, y: int, w: int, h: int, pad: int, shape) -> tuple[int, int, int, int]:
@@ -267,6 +288,11 @@ class BackgroundModel(abc.ABC):
     def segment(self, small: np.ndarray, cfg: ProcessingConfig) -> np.ndarray | None:
         """Implemented by each subclass."""
 
+    def segment_parts(self, small: np.ndarray, cfg: ProcessingConfig):
+        """(mask, shadow, quiet) for the floor test (:mod:`trackerd.imaging.floor`); a model without
+        a plate test gives (mask, None, None)."""
+        return self.segment(small, cfg), None, None
+
     @property
     def ready(self) -> bool:
         return True
@@ -300,6 +326,10 @@ class StaticPlate(BackgroundModel):
         plate, energy = self._at((small.shape[1], small.shape[0]))
         return foreground_from_plate(small, plate, cfg, energy)
 
+    def segment_parts(self, small, cfg):
+        plate, energy = self._at((small.shape[1], small.shape[0]))
+        return foreground_from_plate(small, plate, cfg, energy, parts=True)
+
 
 class MedianBackground(BackgroundModel):
     """Per-pixel median of the first ``n_frames`` frames becomes a :class:`StaticPlate`."""
@@ -315,17 +345,23 @@ class MedianBackground(BackgroundModel):
     def ready(self) -> bool:
         return self.plate is not None
 
-    def segment(self, small, cfg):
+    def _learn(self, small) -> bool:
         if self.plate is None:
             if self._frames and self._frames[0].shape != small.shape:
                 self._frames.clear()
             self._frames.append(small.copy())
             if len(self._frames) < self.n_frames:
-                return None
+                return False
             stack = np.stack(self._frames)
             self._frames = []
             self.plate = StaticPlate(np.median(stack, axis=0).round().astype(np.uint8))
-        return self.plate.segment(small, cfg)
+        return True
+
+    def segment(self, small, cfg):
+        return self.plate.segment(small, cfg) if self._learn(small) else None
+
+    def segment_parts(self, small, cfg):
+        return self.plate.segment_parts(small, cfg) if self._learn(small) else (None, None, None)
 
 
 class AdaptiveBackground(BackgroundModel):
@@ -406,6 +442,15 @@ def build_observation(frame_bgr: np.ndarray, background, config: ProcessingConfi
         silhouette has fewer than ``config.min_foreground_px`` pixels.
     """
     cfg = config if config is not None else ProcessingConfig()
+    small, raw, _, _ = segment_frame(frame_bgr, background, cfg, times)
+    return observation_from_mask(small, raw, cfg, times)
+
+
+def segment_frame(frame_bgr: np.ndarray, background, cfg: ProcessingConfig, times: dict | None = None,
+                  parts: bool = False):
+    """Steps 1-2 of :func:`build_observation`: (frame at tracking resolution, raw mask 0/255 or None
+    while the model warms up, shadow, quiet); with ``parts`` the last two are the floor test's inputs
+    (:meth:`BackgroundModel.segment_parts`), else None."""
     frame = _check_frame(frame_bgr)
     if isinstance(background, np.ndarray):
         background = StaticPlate(background)
@@ -418,11 +463,41 @@ def build_observation(frame_bgr: np.ndarray, background, config: ProcessingConfi
     t0 = clock()
     small = np.ascontiguousarray(resize_to_tracking(frame, cfg.tracking_size))
     t1 = clock()
-    raw = background.segment(small, cfg)
+    if parts:
+        raw, shadow, quiet = background.segment_parts(small, cfg)
+    else:
+        raw, shadow, quiet = background.segment(small, cfg), None, None
     t2 = clock()
     if times is not None:
         times.update(resize=(t1 - t0) * 1e3, segment=(t2 - t1) * 1e3)
-    return observation_from_mask(small, raw, cfg, times)
+    return small, raw, shadow, quiet
+
+
+def build_observations(images, backgrounds, config: ProcessingConfig | None = None, floor=None,
+                       shapes=None) -> list[Observation]:
+    """One frame set: :func:`build_observation` per camera, with the floor test
+    (:class:`trackerd.imaging.floor.FloorCheck`) between segmentation and cleaning when ``floor``
+    is given and ``config.floor_shadows`` is on. ``images[c]`` None: an invalid observation of
+    ``shapes[c]`` (h, w)."""
+    cfg = config if config is not None else ProcessingConfig()
+    if not use_floor(cfg, floor):
+        return [build_observation(im, bg, cfg) if im is not None else empty_observation(shape)
+                for im, bg, shape in zip(images, backgrounds, shapes)]
+    segs = [segment_frame(im, bg, cfg, parts=True) if im is not None else None
+            for im, bg in zip(images, backgrounds)]
+    return [empty_observation(shape) if sg is None else observation_from_mask(sg[0], m, cfg)
+            for sg, m, shape in zip(segs, restore_floor(floor, segs), shapes)]
+
+
+def use_floor(cfg: ProcessingConfig, floor) -> bool:
+    """Whether the floor test runs: a FloorCheck is given and the options ask for it."""
+    return floor is not None and cfg.floor_shadows and cfg.shadow_suppression
+
+
+def restore_floor(floor, segs: list) -> list:
+    """The raw masks of :func:`segment_frame` results (None for a missing camera) after the floor test."""
+    pick = lambda k: [None if sg is None else sg[k] for sg in segs]      # noqa: E731
+    return floor.restore(pick(1), pick(2), pick(3))
 
 
 def observation_from_mask(small: np.ndarray, raw: np.ndarray | None, config: ProcessingConfig | None = None,
@@ -472,6 +547,25 @@ def _worker_init():
     cv2.setNumThreads(1)
 
 
+class _Done:
+    """A future already resolved: :meth:`ProcessingPool.process_serial` runs each task at once."""
+
+    def __init__(self, fn, args):
+        try:
+            self._value, self._error = fn(*args), None
+        except Exception as e:      # re-raised by result(), as a pool's future does
+            self._value, self._error = None, e
+
+    @classmethod
+    def run(cls, fn, *args) -> "_Done":
+        return cls(fn, args)
+
+    def result(self):
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+
 class ProcessingPool:
     """Turns FrameSets into ObservationSets on ``workers`` threads, one task per camera.
 
@@ -484,8 +578,9 @@ class ProcessingPool:
 
     def __init__(self, n_cameras: int, config: ProcessingConfig | None = None, *, workers: int = 2,
                  plates: list[np.ndarray | None] | None = None,
-                 backgrounds: list[BackgroundModel] | None = None):
+                 backgrounds: list[BackgroundModel] | None = None, floor=None):
         self.config = config if config is not None else ProcessingConfig()
+        self.floor = floor if use_floor(self.config, floor) else None
         self.n_cameras = int(n_cameras)
         if backgrounds is None:
             plates = plates if plates is not None else [None] * self.n_cameras
@@ -513,59 +608,64 @@ class ProcessingPool:
                 return im.shape[:2]
         return None
 
-    def _one(self, c: int, image: np.ndarray) -> tuple[Observation, dict]:
+    def _segment(self, c: int, image: np.ndarray) -> tuple[tuple, dict]:
         times: dict = {}
         with self._locks[c]:
-            obs = build_observation(image, self.backgrounds[c], self.config, times)
-        return obs, times
+            seg = segment_frame(image, self.backgrounds[c], self.config, times, parts=self.floor is not None)
+        return seg, times
 
-    def process(self, frameset: FrameSet) -> ObservationSet:
-        """All cameras of ``frameset`` in parallel; returns once every camera is done."""
+    def _observe(self, small: np.ndarray, raw, times: dict) -> tuple[Observation, dict]:
+        return observation_from_mask(small, raw, self.config, times), times
+
+    def _one(self, c: int, image: np.ndarray) -> tuple[Observation, dict]:
+        (small, raw, _, _), times = self._segment(c, image)
+        return self._observe(small, raw, times)
+
+    def _run(self, frameset: FrameSet, submit) -> ObservationSet:
+        """Both phases for every present camera through ``submit(fn, *args) -> future``: without the
+        floor test one task per camera; with it the segmentations, the floor test over all of them,
+        then the cleaning. A camera whose task fails is logged, counted and marked invalid; the
+        others go on."""
         t0 = time.perf_counter()
         n = len(frameset.images)
         if n != self.n_cameras:
             raise InputError(None, "frameset.images", f"{self.n_cameras} cameras", n)
-        futures = {}
-        for c, (im, ok) in enumerate(zip(frameset.images, frameset.valid)):
-            if ok and im is not None:
-                futures[c] = self._pool.submit(self._one, c, im)
+        cams = [c for c, (im, ok) in enumerate(zip(frameset.images, frameset.valid)) if ok and im is not None]
         obs: list[Observation | None] = [None] * n
         stage_max: dict[str, float] = {}
-        for c, fut in futures.items():
-            try:
-                o, times = fut.result()
-            except Exception:
-                # One camera's failure (a bad frame, a wrong plate) must not stop the others:
-                # log it with the traceback, count it, and mark that camera invalid for this set.
-                self.errors += 1
-                log.error("processing camera %d of frame set %d failed", c, frameset.seq, exc_info=True)
-                continue
+
+        def collect(futures: dict) -> dict:
+            done = {}
+            for c, fut in futures.items():
+                try:
+                    done[c] = fut.result()
+                except Exception:
+                    # One camera's failure (a bad frame, a wrong plate) must not stop the others:
+                    # log it with the traceback, count it, and mark that camera invalid for this set.
+                    self.errors += 1
+                    log.error("processing camera %d of frame set %d failed", c, frameset.seq, exc_info=True)
+            return done
+
+        if self.floor is None:
+            results = collect({c: submit(self._one, c, frameset.images[c]) for c in cams})
+        else:
+            segs = collect({c: submit(self._segment, c, frameset.images[c]) for c in cams})
+            listed = [segs[c][0] if c in segs else None for c in range(n)]
+            raws = restore_floor(self.floor, listed)
+            results = collect({c: submit(self._observe, segs[c][0][0], raws[c], segs[c][1]) for c in segs})
+        for c, (o, times) in results.items():
             obs[c] = o
             for k, v in times.items():
                 stage_max[k] = max(stage_max.get(k, 0.0), v)
         return self._finish(frameset, obs, stage_max, t0)
 
+    def process(self, frameset: FrameSet) -> ObservationSet:
+        """All cameras of ``frameset`` in parallel; returns once every camera is done."""
+        return self._run(frameset, self._pool.submit)
+
     def process_serial(self, frameset: FrameSet) -> ObservationSet:
         """The same as :meth:`process` on the calling thread (reference for tests and benchmarks)."""
-        t0 = time.perf_counter()
-        obs = []
-        stage_max: dict[str, float] = {}
-        for c, (im, ok) in enumerate(zip(frameset.images, frameset.valid)):
-            if ok and im is not None:
-                try:
-                    o, times = self._one(c, im)
-                except Exception:
-                    self.errors += 1
-                    log.error("processing camera %d of frame set %d failed", c, frameset.seq,
-                              exc_info=True)
-                    obs.append(None)
-                    continue
-                for k, v in times.items():
-                    stage_max[k] = max(stage_max.get(k, 0.0), v)
-                obs.append(o)
-            else:
-                obs.append(None)
-        return self._finish(frameset, obs, stage_max, t0)
+        return self._run(frameset, _Done.run)
 
     def _finish(self, frameset: FrameSet, obs: list, stage_max: dict, t0: float) -> ObservationSet:
         """The set's observations (an empty one where a camera has none) and its stage timings."""

@@ -459,11 +459,17 @@ class RealScenePlate(BackgroundModel):
         return hit
 
     def segment(self, small, cfg: ProcessingConfig):
+        return self.segment_parts(small, cfg)[0]
+
+    def segment_parts(self, small, cfg: ProcessingConfig):
+        """(mask, shadow, quiet) as a plate's (the floor test's inputs); the mask and the shadow
+        inside the ROI, the quiet pixels everywhere (another camera's floor test may look there)."""
         plate, energy, roi = self._at((small.shape[1], small.shape[0]))
-        fg = foreground_from_plate(small, plate, cfg, energy)
+        fg, shadow, quiet = foreground_from_plate(small, plate, cfg, energy, parts=True)
         if roi is not None:
             cv2.bitwise_and(fg, roi, dst=fg)
-        return fg
+            cv2.bitwise_and(shadow, roi, dst=shadow)
+        return fg, shadow, quiet
 
 
 class MaskedBackground(BackgroundModel):

@@ -16,7 +16,7 @@ import numpy as np
 
 from trackerd import schema
 from trackerd.model.body import JOINTS
-from trackerd.imaging.processing import ProcessingConfig, build_observation, empty_observation, make_background
+from trackerd.imaging.processing import ProcessingConfig, make_background
 from trackerd.formats.recording import Recording
 from trackerd.outputs.posefile import PoseTarget
 from trackerd.track.config import TrackerConfig, edge_cue_warning
@@ -67,18 +67,25 @@ class Progress:
             sys.stderr.write("\n")
 
 
-def recording_observations(rec: Recording, proc: ProcessingConfig, start: int = 0, stop: int | None = None):
+def recording_observations(rec: Recording, proc: ProcessingConfig, start: int = 0, stop: int | None = None,
+                           volume: tuple | None = None):
     """Yield (frame index, images, observations, processing ms) for frames ``start`` to ``stop`` of
-    ``rec``, each camera's background model kept across frames (the recording's plates, if any).
+    ``rec``, each camera's background model kept across frames (the recording's plates, if any),
+    with the floor test (:mod:`trackerd.imaging.floor`) over ``volume`` ((min, max) corners, the
+    tracker's; its defaults when None) as the daemon runs it.
     The frames go on until the recording's last camera ends; a camera that ended earlier has None
     for its image and an invalid observation from then on (as the daemon's acquisition marks it)."""
+    from trackerd.imaging.floor import rig_floor
+    from trackerd.imaging.processing import build_observations
     backgrounds = [make_background(proc, rec.background(i), source=e.media) for i, e in enumerate(rec.entries)]
     shapes = [(proc.tracking_size[1], proc.tracking_size[0]) if proc.tracking_size else (c.height, c.width)
               for c in rec.cameras]
+    floor = None
+    if proc.floor_shadows and proc.shadow_suppression:
+        floor = rig_floor(tracking_cameras(rec, proc.tracking_size), *(volume or (None, None)))
     for i, images in enumerate(rec.iter_frames(start, stop, until_last=True)):
         t0 = time.perf_counter()
-        obs = [build_observation(im, bg, proc) if im is not None else empty_observation(shape)
-               for im, bg, shape in zip(images, backgrounds, shapes)]
+        obs = build_observations(images, backgrounds, proc, floor, shapes)
         yield start + i, images, obs, (time.perf_counter() - t0) * 1e3
 
 
@@ -248,7 +255,8 @@ def track_recording(recording, out_path, tracker_cfg: TrackerConfig | None = Non
     n, t_all, states = 0, time.perf_counter(), {}
     try:
         with open(target.partial, "w", encoding="utf-8") as fh:
-            for idx, images, obs, ms in recording_observations(rec, proc, start, stop):
+            for idx, images, obs, ms in recording_observations(rec, proc, start, stop,
+                                                               volume=(cfg.volume_min, cfg.volume_max)):
                 t1 = time.perf_counter()
                 est = tracker.step(obs, idx)
                 t2 = time.perf_counter()
