@@ -4,7 +4,7 @@
 #   check      scripts/gpu_check.py: CUDA against CPU kernels, graph replay, per-kernel profile
 #   bench      trackerd bench --defaults: the shipped tracker and the paper's configuration
 #   accuracy   trackerd bench accuracy over the clips in ./mocap (TRACKER: extra tracker JSON,
-#              SEEDS, LIMIT seconds, TAG names the output)
+#              PROCESSING: extra processing JSON, SPLIT, SEEDS, LIMIT seconds, TAG names the output)
 #   pipeline   trackerd bench --pipeline and the daemon replaying a synthetic recording
 #   cudatests  the tests marked cuda (tests/test_cuda.py): the CUDA path against the CPU reference
 #              (needs pytest, pyzmq and msgspec wheels under /tmp/site)
@@ -27,10 +27,10 @@ case $PART in
     python3 -m trackerd bench --devices cuda:0 --defaults --frames 100 --json "$OUT/bench.json" 2>&1 \
       | grep -v "$F" | tee "$OUT/bench.log" | tail -25 ;;
   accuracy)
-    TAG=${TAG:-defaults}; TRACKER=${TRACKER:-"{}"}
+    TAG=${TAG:-defaults}; TRACKER=${TRACKER:-"{}"}; PROCESSING=${PROCESSING:-"{}"}
     python3 -m trackerd bench accuracy --mocap mocap --device cuda:0 --seeds "${SEEDS:-1-8}" \
-      --workers "${WORKERS:-8}" --time-limit "${LIMIT:-420}" --renders /tmp/acc-renders \
-      --tracker "$TRACKER" --json "$OUT/accuracy_$TAG.json" 2>&1 | grep -v "$F" \
+      --workers "${WORKERS:-8}" --time-limit "${LIMIT:-420}" --renders /tmp/acc-renders --split "${SPLIT:-all}" \
+      --tracker "$TRACKER" --processing "$PROCESSING" --json "$OUT/accuracy_$TAG.json" 2>&1 | grep -v "$F" \
       | tee "$OUT/accuracy_$TAG.log" | tail -60 ;;
   pipeline)
     python3 -m trackerd bench --pipeline --device cuda:0 --json "$OUT/pipeline.json" 2>&1 \

@@ -287,7 +287,8 @@ def smoothness(joints: np.ndarray, tracking: np.ndarray, fps: float) -> dict:
 def processing_config(args) -> ProcessingConfig:
     return ProcessingConfig(tracking_size=TRACKING_SIZE, background="plate", threshold=args.threshold,
                             open_size=3, close_size=7, max_components=args.components, keep_fraction=0.15,
-                            fill_holes_max=0.05, min_component_area=40, floor_shadows=not args.no_floor)
+                            fill_holes_max=0.05, min_component_area=40, floor_shadows=not args.no_floor,
+                            near_fraction=args.near_fraction)
 
 
 def rig_floor(cams, proc: ProcessingConfig):
@@ -621,6 +622,8 @@ def main(argv=None) -> int:
     ap.add_argument("--compare", default=None, help="comma-separated methods to compare, each into OUT/<method>/")
     ap.add_argument("--threshold", type=float, default=30.0, help="plate difference threshold (0..255)")
     ap.add_argument("--no-floor", action="store_true", help="without the floor test (trackerd.imaging.floor)")
+    ap.add_argument("--near-fraction", type=float, default=ProcessingConfig().near_fraction,
+                    help="processing.near_fraction: components near the largest one kept (0: off)")
     ap.add_argument("--components", type=int, default=3, help="largest silhouette components kept")
     ap.add_argument("--restless", type=float, default=6.0, help="consensus plates: take the calibration still "
                     "where the video's temporal spread reaches this many grey levels (0: off)")

@@ -49,23 +49,39 @@ def test_rule_restores_a_shadow_only_where_another_camera_sees_the_floor_lit():
     H, W = a.height, a.width
     ia = fc.index[0, 1].reshape(H, W)
     ys, xs = np.nonzero(ia >= 0)
-    p = (ys[len(ys) // 2], xs[len(xs) // 2])           # a pixel of a whose floor point b sees
-    mask = np.zeros((H, W), np.uint8)
-    shadow = np.zeros((H, W), np.uint8)
-    shadow[p] = 255
+    y, x = ys[len(ys) // 2], xs[len(xs) // 2]          # a pixel of a whose floor point b sees
     zero = np.zeros((H, W), np.uint8)
-    # b quiet everywhere: the floor there is lit, so a's "shadow" is a body pixel
-    out = fc.restore([mask.copy(), zero.copy()], [shadow, None], [zero, np.full((H, W), 255, np.uint8)])
-    assert out[0][p] == 255 and out[0].sum() == 255
-    # b changed (dark or covered) at that floor point or one of its neighbours: a real shadow, stays removed
-    qb = np.full((H, W), 255, np.uint8)
-    yb, xb = divmod(int(ia[p]), W)
-    qb[min(yb + 1, H - 1), xb] = 0
-    out = fc.restore([mask.copy(), zero.copy()], [shadow, None], [zero, qb])
-    assert out[0].sum() == 0
+    quiet_b = np.full((H, W), 255, np.uint8)
+    block = zero.copy()
+    block[y - 2:y + 3, x - 2:x + 3] = 255              # a 5x5 patch the shadow test removed
+
+    def run(shadow, quiet, present=True):
+        masks = [zero.copy(), zero.copy() if present else None]
+        return fc.restore(masks, [shadow, None], [zero, quiet if present else None])[0]
+
+    # b sees the floor there lit: the patch was body, it comes back whole
+    assert np.array_equal(run(block, quiet_b), block)
+    # b sees that floor changed (dark, or covered): a real shadow, it stays removed
+    assert run(block, zero).sum() == 0
+    # a seam one or two pixels wide (the blur's mixed pixels along an edge) has no core: it stays out
+    seam = zero.copy()
+    seam[y - 2:y + 3, x] = 255
+    seam[y - 2:y + 3, x + 1] = 255
+    assert run(seam, quiet_b).sum() == 0
     # a camera without a frame says nothing
-    out = fc.restore([mask.copy(), None], [shadow, None], [zero, None])
-    assert out[0].sum() == 0
+    assert run(block, quiet_b, present=False).sum() == 0
+
+
+def test_with_core_keeps_whole_regions_that_hold_a_core():
+    from trackerd.imaging.floor import with_core
+    m = np.zeros((20, 30), np.uint8)
+    m[2:8, 2:8] = 255                  # a blob with a core
+    m[8:15, 7] = 255                   # a one-pixel tail of the blob: kept with it
+    m[15:19, 20:22] = 255              # a separate two-pixel-wide strip: no core
+    out = with_core(m)
+    assert (out[2:8, 2:8] == 255).all() and (out[8:15, 7] == 255).all()
+    assert (out[15:19, 20:22] == 0).all()
+    assert with_core(np.zeros((5, 5), np.uint8)).sum() == 0
 
 
 def test_rig_floor_needs_two_cameras_of_one_size():

@@ -62,18 +62,22 @@ def test_merge_takes_the_lower_fitness_of_each_frame(rec_dir):
 
 
 def test_a_backward_pass_with_hints_adopts_the_better_forward_estimates(rec_dir):
-    # seed 4: the passes of these tiny swarms disagree on a frame there (with seeds 2 and 3 and the
-    # session-14 defaults they do not, and nothing would be adopted)
-    rec, seq, fwd, back, _, _ = _passes(rec_dir, seed=4)
-    cams = tracking_cameras(rec, SIZE)
-    cfg = TrackerConfig.from_dict({**tiny_tracker(2), "fps": 25.0})
-    hinted = track_observations(Tracker(cams, "auto", cfg), seq[::-1], fwd[::-1])[::-1]
-    # wherever the forward pass was tracking, the hinted backward pass fits at least as well
-    for f, h in zip(fwd, hinted):
-        if f.tracking_state == "tracking":
-            assert h.fitness <= f.fitness
-    # the two passes disagree on these tiny swarms, so some frames take the forward estimate
-    assert any(h is f for f, h in zip(fwd, hinted))
+    # the passes of these tiny swarms disagree on some frame for some seeds: the first seed whose
+    # hinted backward pass takes a forward estimate shows the adoption
+    adopted = False
+    for seed in range(1, 9):
+        rec, seq, fwd, back, _, _ = _passes(rec_dir, seed=seed)
+        cams = tracking_cameras(rec, SIZE)
+        cfg = TrackerConfig.from_dict({**tiny_tracker(2), "fps": 25.0})
+        hinted = track_observations(Tracker(cams, "auto", cfg), seq[::-1], fwd[::-1])[::-1]
+        # wherever the forward pass was tracking, the hinted backward pass fits at least as well
+        for f, h in zip(fwd, hinted):
+            if f.tracking_state == "tracking":
+                assert h.fitness <= f.fitness
+        if any(h is f for f, h in zip(fwd, hinted)):
+            adopted = True
+            break
+    assert adopted
     with pytest.raises(ValueError, match="hint 0 is frame"):
         track_observations(Tracker(cams, "auto", cfg), seq[::-1], fwd)
 

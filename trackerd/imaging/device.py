@@ -220,6 +220,7 @@ class DeviceProcessor:
         self._open = _offsets(cfg.open_size, self.device)
         self._close = _offsets(cfg.close_size, self.device)
         self._dilate = _offsets(cfg.canny_dilate, self.device) if "canny" in cfg.edge_method else None
+        self._cross = _offsets(3, self.device)         # the floor test's core (a 3x3 cross)
         H, W, d = self.height, self.width, self.device
         self.work = _Work(
             gray=wp.zeros((C, H, W), dtype=wp.uint8, device=d), fg=wp.zeros((C, H, W), dtype=wp.uint8, device=d),
@@ -329,7 +330,11 @@ class DeviceProcessor:
                                               float(cfg.shadow_brightness_max), float(cfg.shadow_chroma_max ** 2),
                                               w.fg, w.code])
         if self.floor_index is not None:
-            self._launch(K.floor_restore, px, [w.code, self.floor_index, self.present, w.fg])
+            self._launch(K.floor_restore, px, [w.code, self.floor_index, self.present, w.region])
+            self._launch(K.morph, px, [w.region, self._cross, 0, w.tmp])      # the cores
+            self._uf(w.region, 1, w.full_box, 1, with_area=0)
+            self._launch(K.core_roots, px, [w.labels, w.tmp, w.flag])
+            self._launch(K.rest_apply, px, [w.labels, w.flag, w.fg])
         if self._open is not None:
             self._launch(K.morph, px, [w.fg, self._open, 0, w.tmp])
             self._launch(K.morph, px, [w.tmp, self._open, 1, w.fg])

@@ -13,7 +13,10 @@ behind a camera have no image). Per frame set, a shadow pixel of camera *a* is r
 foreground when some other camera *b* sees its floor point *lit*: that pixel and its eight
 neighbours within ``quiet`` of b's plate (the max-channel difference at most half the foreground
 threshold; the neighbours absorb the calibration's error and the nearest-pixel rounding). A camera
-that is missing from the set says nothing.
+that is missing from the set says nothing. Of the pixels so restored only the regions at least
+three pixels thick somewhere come back (:func:`with_core`): the one- and two-pixel seam along the
+silhouette's edge, where the lens blur mixes body and background into a shadow-like colour, stays
+out, as without the test.
 
 The device path (:mod:`trackerd.imaging.kernels`, ``floor_restore``) reads the same index maps and
 gives the same result bit for bit.
@@ -28,9 +31,10 @@ import numpy as np
 from trackerd.errors import ConfigError, InputError
 from trackerd.model.camera import Camera
 
-__all__ = ["FloorCheck", "floor_index", "rig_floor"]
+__all__ = ["FloorCheck", "floor_index", "rig_floor", "with_core"]
 
 _RECT3 = np.ones((3, 3), np.uint8)
+_CROSS3 = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
 def floor_index(src: Camera, dst: Camera, region: tuple[float, float, float, float], height: float = 0.0) -> np.ndarray:
@@ -109,8 +113,25 @@ class FloorCheck:
                 seen = j >= 0
                 back[seen] |= lit[b][j[seen]] != 0
             if back.any():
-                masks[a].reshape(-1)[px[back]] = 255
+                restored = np.zeros(masks[a].size, np.uint8)
+                restored[px[back]] = 255
+                cv2.bitwise_or(masks[a], with_core(restored.reshape(masks[a].shape)), dst=masks[a])
         return masks
+
+
+def with_core(restored: np.ndarray) -> np.ndarray:
+    """The 8-connected regions of ``restored`` (0/255) that hold a core pixel (one whose 3x3 cross
+    lies in ``restored``; outside the image does not count against it): a garment comes back
+    whole, a thin seam along the silhouette's edge (the blur's mixed pixels, which the shadow test
+    takes for shadow) does not."""
+    core = cv2.erode(restored, _CROSS3)
+    if not core.any():
+        return np.zeros_like(restored)
+    n, labels = cv2.connectedComponents(restored, connectivity=8)
+    keep = np.zeros(n, np.uint8)
+    keep[np.unique(labels[core > 0])] = 255
+    keep[0] = 0
+    return keep[labels]
 
 
 def rig_floor(cameras: Sequence[Camera], volume_min=None, volume_max=None) -> FloorCheck | None:

@@ -203,11 +203,12 @@ def plate_foreground(small: wp.array4d(dtype=wp.uint8), plate: wp.array4d(dtype=
 
 @wp.kernel
 def floor_restore(code: wp.array3d(dtype=wp.uint8), index: wp.array3d(dtype=wp.int32),
-                  present: wp.array(dtype=wp.int32), fg: wp.array3d(dtype=wp.uint8)):
-    """The floor test (trackerd.imaging.floor): a shadow pixel of camera a is foreground again when
-    a present camera b sees its floor point (index[a, b, pixel], -1: none) quiet together with its
-    eight neighbours inside the image."""
+                  present: wp.array(dtype=wp.int32), rest: wp.array3d(dtype=wp.uint8)):
+    """The floor test (trackerd.imaging.floor): rest = 1 where a shadow pixel of camera a is seen by
+    a present camera b (index[a, b, pixel], -1: none) as quiet floor, together with its eight
+    neighbours inside the image; rest_apply then takes the regions of rest that hold a core."""
     a, y, x = wp.tid()
+    rest[a, y, x] = wp.uint8(0)
     if (int(code[a, y, x]) & 2) == 0:
         return
     C = code.shape[0]
@@ -229,7 +230,29 @@ def floor_restore(code: wp.array3d(dtype=wp.uint8), index: wp.array3d(dtype=wp.i
                             if (int(code[b, yy, xx]) & 4) == 0:
                                 lit = 0
                 if lit != 0:
-                    fg[a, y, x] = wp.uint8(1)
+                    rest[a, y, x] = wp.uint8(1)
+
+
+@wp.kernel
+def core_roots(labels: wp.array2d(dtype=wp.int32), core: wp.array3d(dtype=wp.uint8),
+               flag: wp.array2d(dtype=wp.int32)):
+    """Flag the components (of the restored pixels) that hold a core pixel."""
+    c, y, x = wp.tid()
+    if core[c, y, x] != wp.uint8(0):
+        r = labels[c, y * core.shape[2] + x]
+        if r != NONE:
+            flag[c, r] = 1
+
+
+@wp.kernel
+def rest_apply(labels: wp.array2d(dtype=wp.int32), flag: wp.array2d(dtype=wp.int32),
+               fg: wp.array3d(dtype=wp.uint8)):
+    """The foreground gains the restored components that hold a core (trackerd.imaging.floor.with_core)."""
+    c, y, x = wp.tid()
+    r = labels[c, y * fg.shape[2] + x]
+    if r != NONE:
+        if flag[c, r] != 0:
+            fg[c, y, x] = wp.uint8(1)
 
 
 @wp.kernel
