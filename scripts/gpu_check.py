@@ -3,7 +3,8 @@
 
 1. the CUDA kernels against the CPU kernels on the same inputs, with the paper's fitness and with
    the shipped defaults' terms (inner edges, appearance off here: it needs learned colours): pixel
-   counts exactly, fitness to 1e-5;
+   counts equal but for edge pixels (at most 2 px in at most 1 % of the particle-camera pairs),
+   fitness to 1e-5 where the counts agree and to 1e-3 where an edge pixel moved;
 2. graph replay against direct launches, and two graph replays against each other (same seed, same
    poses, bit for bit);
 3. a per-kernel profile of one frame (direct launches, wp.timing_begin/end) at 300 and 1000 particles.
@@ -46,11 +47,21 @@ for name, cfg in (("paper", paper_config(256, 1)),
         eng = SwarmEngine(cams, body, cfg, device=dev, use_graph=False)
         eng.set_observations(sils, dists)
         out.append(eng.evaluate_states(states))
-    r = {"max_abs_fitness_diff": float(np.abs(out[0][0] - out[1][0]).max()),
-         "count_mismatches": int((out[0][2] != out[1][2]).any(axis=-1).sum()),
-         "pairs": int(out[0][2].shape[0] * out[0][2].shape[1])}
+    dfit = np.abs(out[0][0] - out[1][0])
+    dcount = np.abs(out[0][2].astype(np.int64) - out[1][2].astype(np.int64))   # (particles, cameras, terms)
+    differs = (dcount != 0).any(axis=-1)                                        # (particles, cameras)
+    same = ~differs.any(axis=-1)                                                # particles with equal counts
+    r = {"max_abs_fitness_diff": float(dfit.max()),
+         "max_abs_fitness_diff_equal_counts": float(dfit[same].max()) if same.any() else 0.0,
+         "count_mismatches": int(differs.sum()), "max_count_diff_px": int(dcount.max()),
+         "pairs": int(differs.size)}
     res[f"cuda_vs_cpu_{name}"] = r
-    ok &= r["max_abs_fitness_diff"] < 1e-5 and r["count_mismatches"] == 0
+    # A pixel centre on a trapezoid's edge can fall either side with the GPU's fused multiply-adds:
+    # allowed are a few such pixels in at most 1 % of the (particle, camera) pairs, each moving that
+    # particle's fitness by about one pixel over the silhouette's area; where every count agrees the
+    # fitness must agree to 1e-5.
+    ok &= (r["max_abs_fitness_diff_equal_counts"] < 1e-5 and r["max_count_diff_px"] <= 2
+           and r["count_mismatches"] <= 0.01 * r["pairs"] and r["max_abs_fitness_diff"] < 1e-3)
     print(f"CUDA vs CPU ({name} fitness):", r)
 
 runs = {}
