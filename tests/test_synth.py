@@ -299,3 +299,40 @@ def test_body_option_is_used(tmp_path):
     assert b.model_height() == pytest.approx(1.9, abs=1e-4)
     assert b.torso_r1 / b.upper_leg_len == pytest.approx(get_body("large").torso_r1 / get_body("large").upper_leg_len,
                                                          rel=1e-4)
+
+
+def test_masks_are_the_body_pixels_and_score_the_silhouettes(tmp_path):
+    """``trackerd synth --masks``: masks.npz holds each camera's body mask per frame; on a render
+    without noise and shadow they are where the image differs from the plate (up to the lens blur's
+    rim), and scripts/foreground_truth.py scores the silhouettes against them."""
+    import subprocess
+    import sys
+
+    from tiny import env_for_subprocess
+    from trackerd.sim.synth import read_masks
+
+    out = tmp_path / "rec"
+    assert main(["synth", "--out", str(out), "--cameras", "2", "--size", "160x90", "--frames", "3",
+                 "--body-render", "capsules", "--clothing", "plain", "--noise", "0", "--shadow", "0",
+                 "--format", "png", "--masks"]) == 0
+    rec = Recording.open(out)
+    masks = read_masks(out)
+    assert sorted(masks) == sorted(rec.camera_names)
+    plates = rec.backgrounds()
+    for k, frames in enumerate(rec.iter_frames()):
+        for name, frame, plate in zip(rec.camera_names, frames, plates):
+            m = masks[name][k]
+            assert m.shape == (90, 160) and m.sum() > 100
+            changed = cv2.absdiff(frame, plate).max(axis=2) > 3
+            rim = cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+            assert (m & changed).sum() >= 0.95 * m.sum()            # the body's pixels changed ...
+            assert (changed & rim).sum() >= 0.95 * changed.sum()    # ... and nothing else, but the blur's rim
+    res = subprocess.run([sys.executable, "scripts/foreground_truth.py", str(out), "--every", "1",
+                          "--json", str(tmp_path / "fg.json")],
+                         cwd=Path(__file__).resolve().parent.parent, env=env_for_subprocess(),
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    row = __import__("json").loads((tmp_path / "fg.json").read_text())[0]
+    assert row["views"] == 6 and row["iou"] >= 0.7 and row["precision"] >= 0.8
+    with pytest.raises(Exception, match="masks"):
+        read_masks(tmp_path)

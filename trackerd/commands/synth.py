@@ -6,7 +6,7 @@
                    [--body-render cones|capsules] [--subject PRESET]
                    [--body medium] [--body-height H] [--adapt-body]                 (cones)
                    [--subject-height H] [--build B] [--proportions P] [--clothing STYLE]  (capsules)
-                   [--shadow 0.35] [--format mp4|png] [--unit-scale 0.056444] [--overwrite]
+                   [--shadow 0.35] [--format mp4|png] [--unit-scale 0.056444] [--masks] [--overwrite]
 
 Writes DIR/manifest.yaml, calibration.toml, camN.mp4 (or camN/%06d.png), camN_bg.png and
 ground_truth.jsonl (see docs/recordings.md). Bad arguments or input raise ConfigError / BVHError,
@@ -74,6 +74,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--adapt-body", action="store_true",
                         help="cones: take segment lengths from the BVH skeleton (smaller retarget residual)")
     parser.add_argument("--shadow", type=float, default=0.35, help="floor shadow strength 0..1 (0: none)")
+    parser.add_argument("--masks", action="store_true",
+                        help="also write masks.npz: each camera's body mask per frame, the silhouettes' ground truth "
+                             "(scripts/foreground_truth.py)")
     parser.add_argument("--format", choices=("mp4", "png"), default="mp4",
                         help="mp4v videos (default) or PNG image sequences")
     parser.add_argument("--unit-scale", type=float, default=CMU_UNIT,
@@ -110,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
                      noise=args.noise, seed=args.seed, body=args.body, body_height=args.body_height,
                      adapt_body=args.adapt_body, shadow=args.shadow, fmt=args.format,
                      unit_scale=args.unit_scale, overwrite=args.overwrite, body_render=args.body_render,
-                     layout=args.layout, subject=subject_option(args), clothing=args.clothing)
+                     layout=args.layout, subject=subject_option(args), clothing=args.clothing, masks=args.masks)
     print(f"wrote {res.manifest}: {res.frames} frames x {len(res.cameras)} cameras at {size[0]}x{size[1]}, "
           f"{args.fps:g} fps, {args.layout} layout")
     t = res.timings

@@ -45,7 +45,7 @@ import cv2
 import numpy as np
 
 from trackerd import __version__
-from trackerd.errors import ConfigError
+from trackerd.errors import ConfigError, RecordingError
 from trackerd.formats.calibration import load_calibration, save_calibration
 from trackerd.formats.recording import MANIFEST_NAME, write_manifest
 from trackerd.model.body import JOINTS, BodyDims, forward_kinematics, joints_dict
@@ -62,7 +62,7 @@ from trackerd.sim.sinks import VideoSink, mp4v_works
 from trackerd.sim.subject import SUBJECTS, Subject, SubjectSpec, build_subject, measurements, subject_preset
 from trackerd.sim.surface import DressedSubject
 
-__all__ = ["CMU_CREDIT", "BODY_RENDERERS", "VOLUME_CENTRE", "make_rig", "Room", "BodyRenderer", "ShadowCaster",
+__all__ = ["MASKS_FILE", "read_masks", "CMU_CREDIT", "BODY_RENDERERS", "VOLUME_CENTRE", "make_rig", "Room", "BodyRenderer", "ShadowCaster",
            "Palette", "SynthResult", "synthesize", "render_frame"]
 
 log = logging.getLogger(__name__)
@@ -250,13 +250,29 @@ def _check_options(body_render: str, layout: str, cameras: int, subject, clothin
                               "proportions)", given[0][1])
 
 
+MASKS_FILE = "masks.npz"
+
+
+def read_masks(folder: str | Path) -> dict[str, np.ndarray]:
+    """The body masks that ``synthesize(..., masks=True)`` wrote into ``folder``: per camera name a
+    (frames, height, width) bool array."""
+    path = Path(folder) / MASKS_FILE
+    if not path.exists():
+        raise RecordingError(path, "masks", f"a {MASKS_FILE} (trackerd synth --masks)", "no such file")
+    with np.load(path) as z:
+        w, h = (int(v) for v in z["size"])
+        return {k: np.unpackbits(z[k], axis=1, count=w * h).reshape(-1, h, w).astype(bool)
+                for k in z.files if k != "size"}
+
+
 def synthesize(motion: str | Path, out: str | Path, *, cameras: int = 4, size: tuple[int, int] = (480, 270),
                fps: float = 25.0, seconds: float | None = None, frames: int | None = None, start: float = 0.0,
                radius: float = 4.0, cam_height: float = 2.2, noise: float = 2.0, seed: int = 0,
                body: str | BodyDims | None = None, body_height: float | None = None, adapt_body: bool = False,
                shadow: float = 0.35, fmt: str = "mp4", unit_scale: float = CMU_UNIT,
                overwrite: bool = False, body_render: str = "cones", layout: str = "ring",
-               subject: str | SubjectSpec | None = None, clothing: str | None = None) -> SynthResult:
+               subject: str | SubjectSpec | None = None, clothing: str | None = None,
+               masks: bool = False) -> SynthResult:
     """Render a synthetic recording of ``motion`` (a BVH file) into the folder ``out``.
 
     ``body_render``: ``cones`` (the tracker's model, shaped by ``body``, ``body_height``,
@@ -264,7 +280,9 @@ def synthesize(motion: str | Path, out: str | Path, *, cameras: int = 4, size: t
     skeleton's own body: ``subject``, a preset name of :data:`trackerd.sim.subject.SUBJECTS` or a
     :class:`SubjectSpec`, default ``mocap``; ``clothing`` a style of
     :data:`trackerd.sim.clothing.STYLES`, default ``random``). ``layout``: one of
-    :data:`trackerd.sim.rig.LAYOUTS`."""
+    :data:`trackerd.sim.rig.LAYOUTS`. ``masks``: also write ``masks.npz``, each camera's body
+    mask per frame (the pixels the body covers before blur and noise; :func:`read_masks`), the
+    ground truth of the silhouettes."""
     t_start = time.perf_counter()
     out = Path(out)
     width, height = int(size[0]), int(size[1])
@@ -357,9 +375,13 @@ def synthesize(motion: str | Path, out: str | Path, *, cameras: int = 4, size: t
         sinks = [VideoSink(out, cam.name, fps, (width, height), fmt) for cam in rig]
         gt_tmp = out / "ground_truth.jsonl.tmp"
 
+        packed = [[] for _ in rig] if masks else None
+
         def render_camera(k: int) -> dict:
             for i in range(n):
                 colour, mask = scene_body.draw(scenes[k].renderer, i)
+                if packed is not None:
+                    packed[k].append(np.packbits(mask.reshape(-1)))
                 sinks[k].write(render_frame(scenes[k], colour, mask, shadows[i], noise, cam_rngs[k]))
             return sinks[k].close()
 
@@ -372,6 +394,11 @@ def synthesize(motion: str | Path, out: str | Path, *, cameras: int = 4, size: t
                 entry.update(m)
                 media[entry["name"]] = next(iter(m))
             os.replace(gt_tmp, out / "ground_truth.jsonl")
+            if packed is not None:
+                tmp = out / "masks.tmp.npz"
+                np.savez_compressed(tmp, size=np.array([width, height]),
+                                    **{cam.name: np.stack(p) for cam, p in zip(rig, packed)})
+                os.replace(tmp, out / MASKS_FILE)
         finally:
             for sk in sinks:
                 if sk.writer is not None:
@@ -409,6 +436,7 @@ def synthesize(motion: str | Path, out: str | Path, *, cameras: int = 4, size: t
         "rig": {"layout": layout, "radius": float(radius), "height": float(cam_height)},
         **scene_body.info(),
         "joints": list(JOINTS),
+        **({"masks": MASKS_FILE} if masks else {}),
     }
     mpath = write_manifest(out, manifest)
     total = time.perf_counter() - t_start
