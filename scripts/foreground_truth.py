@@ -16,6 +16,7 @@ import json
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from trackerd.commands import json_option
@@ -37,7 +38,6 @@ def scores(folder: str, every: int, frames: int | None, extra: dict) -> dict:
         for o, name in zip(obs, rec.camera_names):
             m = masks[name][idx]
             if m.shape != o.silhouette.shape:
-                import cv2
                 m = cv2.resize(m.astype(np.uint8), o.silhouette.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0
             s = o.silhouette > 0
             i, g, f, u = int((s & m).sum()), int(m.sum()), int(s.sum()), int((s | m).sum())

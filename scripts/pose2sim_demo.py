@@ -293,10 +293,8 @@ def processing_config(args) -> ProcessingConfig:
 
 def rig_floor(cams, proc: ProcessingConfig):
     """The floor test over the capture volume's floor (trackerd.imaging.floor), unless switched off."""
-    if not (proc.floor_shadows and proc.shadow_suppression):
-        return None
-    from trackerd.imaging.floor import FloorCheck
-    return FloorCheck(cams, (VOLUME.lo[0], VOLUME.lo[1], VOLUME.hi[0], VOLUME.hi[1]))
+    from trackerd.imaging.floor import rig_floor as floor_for
+    return floor_for(cams, VOLUME.lo, VOLUME.hi, proc)
 
 
 def segment_all(models, images, proc: ProcessingConfig, floor):

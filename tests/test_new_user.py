@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import yaml
 
-from tiny import env_for_subprocess, pipeline_doc, read_jsonl, tiny_recording, tiny_tracker
+from tiny import FakeClock, env_for_subprocess, pipeline_doc, read_jsonl, tiny_recording, tiny_tracker
 from trackerd.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -235,20 +235,12 @@ def test_a_text_file_named_yaml_as_an_opencv_calibration_is_a_clear_error(tmp_pa
 
 
 # ============================================================================ silences and noise
-class _FakeClock:
-    def __init__(self):
-        self.t = 1000.0
-
-    def __call__(self):
-        return self.t
-
-
 def test_a_live_replay_that_cannot_keep_the_pace_says_so_once(monkeypatch, caplog):
     """The pace check: 25 frame sets/s arriving, one estimate every 0.5 s: one warning with both
     rates and what to do; a tracker fast enough: no warning."""
     from trackerd.commands import replay
 
-    clock = _FakeClock()
+    clock = FakeClock()
     monkeypatch.setattr(replay.time, "monotonic", clock)
     check = replay.PaceCheck(25.0, "300 particles x 10 iterations on cpu", window=4)
     check.t_ready = clock.t

@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from trackerd.daemon.notify import Watchdog, sd_notify, watchdog_interval
+from tiny import FakeClock
 
 
 @pytest.fixture
@@ -80,14 +81,6 @@ def test_watchdog_interval():
     assert watchdog_interval({"WATCHDOG_USEC": "ten"}) is None
     assert watchdog_interval({"WATCHDOG_USEC": "0"}) is None
     assert watchdog_interval({"WATCHDOG_USEC": "1000", "WATCHDOG_PID": "x"}) is None
-
-
-class FakeClock:
-    def __init__(self):
-        self.t = 1000.0
-
-    def __call__(self):
-        return self.t
 
 
 def test_watchdog_pings_only_while_heartbeat_is_fresh(notify_socket, tmp_path):

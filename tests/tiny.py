@@ -75,3 +75,13 @@ def tracker_config(base: dict | None = None, **over):
         else:
             doc["advanced"][k] = v
     return TrackerConfig.from_dict(doc, source="test")
+
+
+class FakeClock:
+    """A monotonic clock the test moves by hand (``clock.t += dt``)."""
+
+    def __init__(self):
+        self.t = 1000.0
+
+    def __call__(self):
+        return self.t

@@ -90,7 +90,7 @@ def stage_times(rec, device: str, tracking_size, tracker_cfg, n_sets: int, warmu
     nwork = workers or processing_workers(C)
     host_obs = []
     from trackerd.imaging.floor import rig_floor
-    floor = rig_floor(cams)
+    floor = rig_floor(cams, config=pcfg)
     with ProcessingPool(C, pcfg, workers=nwork, plates=plates, floor=floor) as pool:
         ms = []
         for k, images in enumerate(sets):

@@ -303,10 +303,8 @@ class Pipeline:
 
         # the hand-overs and the stages
         box_size = 2 if lossless else 1
-        floor = None
-        if pcfg.floor_shadows and pcfg.shadow_suppression and pcfg.background in ("plate", "median"):
-            from trackerd.imaging.floor import rig_floor
-            floor = rig_floor(cams_trk, tcfg.volume_min, tcfg.volume_max)
+        from trackerd.imaging.floor import rig_floor
+        floor = rig_floor(cams_trk, tcfg.volume_min, tcfg.volume_max, pcfg)
         proc_dev, why = processing_device(cfg.processing.device, self.devices, pcfg, cfg.source)
         if proc_dev is not None:
             from trackerd.imaging.device import DeviceProcessor

@@ -98,12 +98,12 @@ class FloorCheck:
         C = self.n_cameras
         if not (len(masks) == len(shadows) == len(quiet) == C):
             raise InputError(None, "masks", f"{C} masks, shadow and quiet maps (one per camera)", len(masks))
+        pixels = [None if m is None or s is None else np.flatnonzero(s.reshape(-1)) for m, s in zip(masks, shadows)]
+        if not any(px is not None and px.size for px in pixels):
+            return masks
         lit = [None if q is None else cv2.erode(q, _RECT3).reshape(-1) for q in quiet]
-        for a in range(C):
-            if masks[a] is None or shadows[a] is None:
-                continue
-            px = np.flatnonzero(shadows[a].reshape(-1))
-            if px.size == 0:
+        for a, px in enumerate(pixels):
+            if px is None or px.size == 0:
                 continue
             back = np.zeros(px.size, bool)
             for b in range(C):
@@ -134,11 +134,15 @@ def with_core(restored: np.ndarray) -> np.ndarray:
     return keep[labels]
 
 
-def rig_floor(cameras: Sequence[Camera], volume_min=None, volume_max=None) -> FloorCheck | None:
+def rig_floor(cameras: Sequence[Camera], volume_min=None, volume_max=None, config=None) -> FloorCheck | None:
     """The floor test for a rig at tracking resolution over the tracker's volume (its x and y
     extent; the defaults of :class:`~trackerd.track.config.TrackerConfig` when not given), or None
-    where it cannot run (one camera, cameras of several tracking sizes)."""
+    where it cannot run (one camera, cameras of several tracking sizes) or where ``config`` (a
+    ProcessingConfig) does not ask for it."""
+    from trackerd.imaging.processing import floor_wanted
     cams = list(cameras)
+    if config is not None and not floor_wanted(config):
+        return None
     if len(cams) < 2 or len({(c.width, c.height) for c in cams}) != 1:
         return None
     if volume_min is None or volume_max is None:

@@ -489,9 +489,15 @@ def build_observations(images, backgrounds, config: ProcessingConfig | None = No
             for sg, m, shape in zip(segs, restore_floor(floor, segs), shapes)]
 
 
+def floor_wanted(cfg: ProcessingConfig) -> bool:
+    """Whether the options ask for the floor test: ``floor_shadows`` with the shadow test of a plate
+    model (MOG2/KNN label their own shadows)."""
+    return cfg.floor_shadows and cfg.shadow_suppression and cfg.background in ("plate", "median")
+
+
 def use_floor(cfg: ProcessingConfig, floor) -> bool:
     """Whether the floor test runs: a FloorCheck is given and the options ask for it."""
-    return floor is not None and cfg.floor_shadows and cfg.shadow_suppression
+    return floor is not None and floor_wanted(cfg)
 
 
 def restore_floor(floor, segs: list) -> list:

@@ -80,9 +80,7 @@ def recording_observations(rec: Recording, proc: ProcessingConfig, start: int = 
     backgrounds = [make_background(proc, rec.background(i), source=e.media) for i, e in enumerate(rec.entries)]
     shapes = [(proc.tracking_size[1], proc.tracking_size[0]) if proc.tracking_size else (c.height, c.width)
               for c in rec.cameras]
-    floor = None
-    if proc.floor_shadows and proc.shadow_suppression:
-        floor = rig_floor(tracking_cameras(rec, proc.tracking_size), *(volume or (None, None)))
+    floor = rig_floor(tracking_cameras(rec, proc.tracking_size), *(volume or (None, None)), proc)
     for i, images in enumerate(rec.iter_frames(start, stop, until_last=True)):
         t0 = time.perf_counter()
         obs = build_observations(images, backgrounds, proc, floor, shapes)

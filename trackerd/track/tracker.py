@@ -231,7 +231,6 @@ class Tracker:
         self.engine.set_observations(sils, dists, valid, images)
         res = self.engine.run_frame()
         state = res.state
-        status = "tracking"
         yaw = state[DOF_INDEX["root_yaw"]]
         if abs(yaw) > np.pi and np.isfinite(yaw):   # keep the heading inside the limits
             wrapped = state.copy()
@@ -239,26 +238,30 @@ class Tracker:
             self.engine.set_center(wrapped)
             state = wrapped
             res.state = state
-        bad = (not np.isfinite(res.fitness)) or not self._inside_volume(state)
-        if res.fitness > self.config.advanced.lost_fitness:
-            self.lost_count += 1
-        else:
-            self.lost_count = 0
-        if bad or self.lost_count >= self.config.advanced.lost_frames:
-            status = "lost"
-            log.warning("frame %d: track lost (fitness %.3f, pose %s); re-initialising", frame, res.fitness,
-                        "invalid" if bad else "valid")
-            held = self.last_state          # read before reset() forgets it
-            self.reset()                    # the next start's start_at -> adopt resets the spread
-            if bad:
-                state = held if held is not None else state
-                res.state = np.nan_to_num(state)
-        else:
-            self.last_state = state
+        status, _ = self._judge(frame, res, state)
+        if status == "tracking":
             if self.config.advanced.appearance_update > 0:
                 self.learn_appearance(state, observations)
             self._collect_for_fit(frame, state, lambda: (sils, dists, valid, images))
         return self._masked(frame, res, valid, status, t0)
+
+    def _judge(self, frame: int, res, state) -> tuple[str, bool]:
+        """("tracking" | "lost", whether the pose is invalid) of a tracking frame's result. Tracking:
+        ``state`` becomes the last good pose. Lost: the tracker is reset for a new start, and an
+        invalid pose is replaced in ``res`` by the last good one."""
+        a = self.config.advanced
+        bad = (not np.isfinite(res.fitness)) or not self._inside_volume(state)
+        self.lost_count = self.lost_count + 1 if res.fitness > a.lost_fitness else 0
+        if not (bad or self.lost_count >= a.lost_frames):
+            self.last_state = state
+            return "tracking", False
+        log.warning("frame %d: track lost (fitness %.3f, pose %s); re-initialising", frame, res.fitness,
+                    "invalid" if bad else "valid")
+        held = self.last_state          # read before reset() forgets it
+        self.reset()                    # the next start's start_at -> adopt resets the spread
+        if bad:
+            res.state = np.nan_to_num(held if held is not None else state)
+        return "lost", bad
 
     def _collect_for_fit(self, frame, state, maps) -> None:
         """Put every ``body_fit_spacing``-th tracked frame into the window; a full window starts a fit,
@@ -326,21 +329,11 @@ class Tracker:
         a = self.config.advanced
         if a.appearance > 0 and a.appearance_update > 0 and self._appearance is not None:
             self._appearance_on_device = True
-        status = "tracking"
-        bad = (not np.isfinite(res.fitness)) or not self._inside_volume(state)
-        self.lost_count = self.lost_count + 1 if res.fitness > a.lost_fitness else 0
         joints = res.joints
-        if bad or self.lost_count >= a.lost_frames:
-            status = "lost"
-            log.warning("frame %d: track lost (fitness %.3f, pose %s); re-initialising", frame, res.fitness,
-                        "invalid" if bad else "valid")
-            held = self.last_state
-            self.reset()
-            if bad:
-                res.state = np.nan_to_num(held if held is not None else state)
-                joints = None           # not the graph's pose: the host's forward kinematics
-        else:
-            self.last_state = state
+        status, bad = self._judge(frame, res, state)
+        if bad:
+            joints = None               # not the graph's pose: the host's forward kinematics
+        elif status == "tracking":
             self._collect_for_fit(frame, state, lambda: self._obs_arrays(observations))
             if self._new_body:
                 joints = None           # the fit changed the body: the joints of the new one, as on the host
