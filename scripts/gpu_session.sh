@@ -12,6 +12,9 @@
 #              (CPUS workers sharing the GPU) against trackerd track one seed at a time
 #   replay     replay --speed max --lossless of a synthetic recording (SIZE, default 480x270; FRAMES,
 #              default 240) with host and with device processing, and the timing summaries
+#   long       replay --speed 0.1 --live of the quick-start clip rendered at 250 fps (REC, default
+#              /tmp/long250: 2069 frame sets released 25 a second, a 25 fps rig's rate over a run of
+#              more than 2,000 sets without a loop), and the summary after the first 25 sets
 # Full output goes to OUTDIR/PART*.log and OUTDIR/*.json; the card is in OUTDIR/card.txt.
 set -uo pipefail
 OUT=${1:?out dir}; PART=${2:?part}
@@ -60,6 +63,13 @@ print(json.dumps({"frames_per_track": frames, "sequential_tracks": 2, "sequentia
                   "batch_fps": round(bat, 1), "speedup": round(bat / seq, 2)}))
 PY
     ;;
+  long)
+    REC=${REC:-/tmp/long250}
+    [ -d "$REC" ] || python3 -m trackerd synth --out "$REC" --cameras 4 --fps 250 > "$OUT/synth_long.log" 2>&1
+    python3 -m trackerd replay "$REC" --speed 0.1 --live --device cuda:0 --timing "$OUT/replay_long.jsonl" \
+      --poses "$OUT/poses_long.jsonl" > "$OUT/replay_long.log" 2>&1
+    grep "body fit" "$OUT/replay_long.log" | cut -c1-120
+    python3 scripts/timing_after_warmup.py "$OUT/replay_long.jsonl" --skip 25 | tee "$OUT/timing_long.json" ;;
   replay)
     SIZE=${SIZE:-480x270}; REC=/tmp/rec_$SIZE
     [ -d "$REC" ] || python3 -m trackerd synth --out "$REC" --cameras 4 --size "$SIZE" --frames "${FRAMES:-240}" \

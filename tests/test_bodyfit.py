@@ -59,6 +59,31 @@ def test_fit_moves_the_proportions_towards_the_subjects():
     assert np.allclose(eng.body.numpy()[0], start.as_vector().astype(np.float32))
 
 
+def test_fit_on_the_kept_window_equals_the_fit_on_host_arrays():
+    """The tracker's window stays on the device (SwarmEngine.keep_observations after each frame it
+    takes, FitFrame.slot): the fit scores the same observations as from host arrays, to the bit,
+    and a frame tracked after a kept one does not change what was kept."""
+    _, start, truth, cams, window = _scene(seed=7, frames=5)
+    host = SwarmEngine(cams, start, paper_config(48, 1), device=DEV, use_graph=False)
+    want = fit_body(host, start, window, rng=np.random.default_rng(11), population=48, generations=3)
+    dev = SwarmEngine(cams, start, paper_config(48, 1), device=DEV, use_graph=False)
+    assert dev.kept_slots == dev.config.advanced.body_fit_window >= len(window)
+    kept = []
+    for k, fr in enumerate(window):
+        dev.set_observations(fr.sils, fr.dists, fr.valid, fr.images)
+        dev.run_frame()
+        dev.keep_observations(k)
+        kept.append(FitFrame(fr.state, slot=k))
+    other = window[0]
+    dev.set_observations(np.zeros_like(other.sils), np.ones_like(other.dists), other.valid)
+    dev.run_frame()                                      # the frame after: its own maps, not kept
+    got = fit_body(dev, start, kept, rng=np.random.default_rng(11), population=48, generations=3)
+    assert got.scales == want.scales and got.dz == want.dz
+    assert got.fitness_before == want.fitness_before and got.fitness_after == want.fitness_after
+    with pytest.raises(ValueError, match="slot"):
+        dev.keep_observations(dev.kept_slots)
+
+
 def test_fit_of_the_right_body_stays_put():
     rng, start, truth, cams, window = _scene(seed=5, frames=3)
     eng = SwarmEngine(cams, truth, paper_config(32, 1), device=DEV, use_graph=False)

@@ -268,8 +268,8 @@ def test_appearance_kernel_matches_reference(along, tau, w3):
     for p in range(len(states)):
         for c in range(3):
             # the sampled cones with a colour
-            f3 = ref.appearance_score(quads[p, c], ok[p, c], depth[p, c], geometry.chromaticity(images[c]), models,
-                                      along, tau, cone_mask=mask)
+            f3 = ref.appearance_score(quads[p, c], ok[p, c], depth[p, c], geometry.chromaticity(images[c]),
+                                      sils[c], models, along, tau, cone_mask=mask)
             f3s.append(f3)
             assert cf[p, c] == pytest.approx(1.0 - (1.0 - cf0[p, c]) * f3 ** w3, abs=2e-5), (p, c)
     f3s = np.array(f3s).reshape(len(states), 3)
@@ -301,6 +301,31 @@ def test_appearance_sees_a_forearm_the_silhouette_cannot():
     f0 = base.evaluate_states(np.stack([truth, wrong]))[0]
     assert np.allclose(plain, f0, atol=1e-6)              # no models yet: the paper's fitness
     assert fit[1] - fit[0] > 0.02 and fit[1] - fit[0] > 10 * abs(f0[1] - f0[0]), (f0, fit)
+
+
+def test_appearance_ignores_the_colours_off_the_silhouette():
+    """A wall in the skin's colour (a pink wall behind a bare arm) must not pull a forearm off the
+    person: the samples off the silhouette score as hidden, so the fitness of every pose is the same
+    whatever colour the background has, and a forearm held out over the wall gains nothing from it."""
+    rng = np.random.default_rng(61)
+    body = BodyDims()
+    cams = random_rig(rng, 3)
+    truth = random_states(rng, 1, body)[0]
+    sils, dists = observations_for(rng, cams, body, truth, blobs=False)
+    shirt, skin, trousers = (40, 40, 190), (140, 170, 225), (60, 50, 40)
+    colours = np.array([trousers, shirt, skin, shirt, skin, shirt, skin] + [trousers] * 4)
+    quads_t, ok_t, depth_t = geometry.project_trapezoids(truth[None], body, cams, return_depth=True)
+    states = np.concatenate([truth[None], random_states(rng, 15, body, spread=1.0)])
+    fits = []
+    for wall in (skin, (200, 90, 30)):
+        images = np.stack([_painted(quads_t[0, c], ok_t[0, c], depth_t[0, c], cam, colours, background=wall)
+                           for c, cam in enumerate(cams)])
+        eng = SwarmEngine(cams, body, paper_config(len(states), 1, appearance=1.0), device=DEV, use_graph=False)
+        eng.set_appearance(geometry.chromaticity(colours), np.ones(11, bool))
+        eng.set_observations(sils, dists, np.ones(3), images)
+        fits.append(eng.evaluate_states(states)[1])
+    assert np.allclose(fits[0], fits[1], atol=1e-6)       # the wall's colour changes nothing
+    assert fits[0][0].mean() < fits[0][1:].mean()         # the painted truth still scores best
 
 
 def test_fitness_counts_pixels_once_and_uses_only_valid_cameras():

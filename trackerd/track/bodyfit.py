@@ -47,13 +47,16 @@ _ROOT_Z = DOF_INDEX["root_z"]
 
 @dataclass
 class FitFrame:
-    """One tracked frame of the window: its pose and the observations it was tracked on."""
+    """One tracked frame of the window: its pose and the observations it was tracked on, either as
+    host arrays or as the engine's kept-observation slot (SwarmEngine.keep_observations: the
+    tracker's window stays on the device)."""
 
-    state: np.ndarray       # (26,)
-    sils: list
-    dists: list
-    valid: np.ndarray       # (C,) int32
-    images: list            # colour images (the appearance term), None where a camera has none
+    state: np.ndarray                   # (26,)
+    sils: list | None = None
+    dists: list | None = None
+    valid: np.ndarray | None = None     # (C,) int32
+    images: list | None = None          # colour images (the appearance term), None where a camera has none
+    slot: int | None = None             # the engine's slot holding them, in place of the arrays
 
 
 @dataclass
@@ -130,8 +133,11 @@ def fit_steps(engine, body: BodyDims, frames: list[FitFrame], *, rng: np.random.
         for fr in frames:
             states = np.tile(fr.state, (len(cands), 1))
             states[:, _ROOT_Z] += cands[:, G]
-            engine.set_observations(fr.sils, fr.dists, fr.valid, fr.images)
-            out += engine.evaluate_bodies(states, rows)[0]
+            if fr.slot is None:
+                engine.set_observations(fr.sils, fr.dists, fr.valid, fr.images)
+            else:
+                engine.load_kept(fr.slot)
+            out += engine.evaluate_bodies(states, rows, staged=fr.slot is None)[0]
             yield
         out /= len(frames)
         out += prior * (cands[:, :G] ** 2).sum(axis=1)

@@ -191,6 +191,16 @@ class SwarmEngine:
         self.image = wp.zeros(ci, dtype=wp.uint8, device=d)
         self.h_image = wp.zeros(ci, dtype=wp.uint8, device="cpu", pinned=pinned)
         self.models = wp.zeros(NSEG, dtype=wp.vec4, device=d)
+        # the body fit's window (trackerd.track.bodyfit): the observations of the frames it scores,
+        # kept on the device (keep_observations / load_kept), so a fit step uploads nothing;
+        # kept_slots: advanced.body_fit_window with the body fit on, else 0
+        k = int(a.body_fit_window) if a.body_fit_rounds > 0 else 0
+        self.kept_slots = k
+        self.kept_sil = wp.zeros((k * C, H, W), dtype=wp.uint8, device=d)     # slot-major: slot k is rows kC..
+        self.kept_dist = wp.zeros((k * C, H, W), dtype=float, device=d)
+        self.kept_valid = wp.zeros(k * C, dtype=wp.int32, device=d)
+        self.kept_image = wp.zeros((k * C,) + ci[1:], dtype=wp.uint8, device=d)
+        self.x_hold = wp.zeros((P, NDOF), dtype=float, device=d)   # the swarm, kept while given states are scored
         self.sil_area = wp.zeros(C, dtype=wp.int32, device=d)
         self.chunk_sum = wp.zeros((C, H, kfit.PREFIX_CHUNKS), dtype=wp.int32, device=d)
         # swarm
@@ -291,7 +301,7 @@ class SwarmEngine:
                         block_dim=self.block_dim, device=self.device, stream=self.stream)
         if self.use_appearance:
             wp.launch_tiled(kfit.appearance_fitness, dim=[P, C],
-                            inputs=[self.quads, self.quad_y, self.quad_z, self.image, self.models,
+                            inputs=[self.quads, self.quad_y, self.quad_z, self.image, self.sil, self.models,
                                     int(a.appearance_samples), float(a.appearance_tau),
                                     float(a.appearance), self.cam_fit],
                             block_dim=self.block_dim, device=self.device, stream=self.stream)
@@ -534,31 +544,31 @@ class SwarmEngine:
             wp.synchronize_stream(self.stream)
         return self.x.numpy().copy()
 
-    def evaluate_states(self, states) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Fitness of given poses (n <= P) with the current observations, without touching the swarm's
-        search state: (F (n,), per-camera fitness (n, C), counts (n, C, 3), IoU (n, C)). For tests and tools."""
+    def evaluate_states(self, states, staged: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Fitness of given poses (n <= P) with the staged observations (``staged`` False: with the
+        ones already on the device, e.g. from :meth:`load_kept`), without touching the swarm's
+        positions: (F (n,), per-camera fitness (n, C), counts (n, C, 3), IoU (n, C))."""
         states = np.atleast_2d(np.asarray(states, dtype=np.float32))
         n = states.shape[0]
         if n > self.P:
             raise ValueError(f"at most {self.P} states per call")
-        saved = self.x.numpy().copy()
-        xs = saved.copy()
-        xs[:n] = states
-        wp.copy(self.x, wp.array(xs, dtype=float, device="cpu"), stream=self.stream)
-        self._upload_observations()
+        s = self.stream
+        wp.copy(self.x_hold, self.x, stream=s)
+        wp.copy(self.x, wp.array(states, dtype=float, device="cpu"), count=n * NDOF, stream=s)
+        if staged:
+            self._upload_observations()
         self.pbest_f.fill_(1.0e30)
         self._evaluate()
-        if self.stream is not None:
-            wp.synchronize_stream(self.stream)
-        res = (self.fit.numpy()[:n].astype(np.float64), self.cam_fit.numpy()[:n].astype(np.float64),
-               self.counts.numpy()[:n].copy(), self.cam_iou.numpy()[:n].astype(np.float64))
-        wp.copy(self.x, wp.array(saved, dtype=float, device="cpu"), stream=self.stream)
-        return res
+        wp.copy(self.x, self.x_hold, stream=s)
+        if s is not None:
+            wp.synchronize_stream(s)
+        return (self.fit.numpy()[:n].astype(np.float64), self.cam_fit.numpy()[:n].astype(np.float64),
+                self.counts.numpy()[:n].copy(), self.cam_iou.numpy()[:n].astype(np.float64))
 
-    def evaluate_bodies(self, states, bodies) -> tuple[np.ndarray, np.ndarray]:
-        """Fitness of n <= P poses, each with its own body (n rows of BodyDims.as_vector), with the
-        current observations, in one evaluation: (F (n,), per-camera IoU (n, C)). The swarm's search
-        state and its body are left as they were (the body fit, trackerd.track.bodyfit)."""
+    def evaluate_bodies(self, states, bodies, staged: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Fitness of n <= P poses, each with its own body (n rows of BodyDims.as_vector), in one
+        evaluation (``staged`` as :meth:`evaluate_states`): (F (n,), per-camera IoU (n, C)). The swarm's
+        positions and its body are left as they were (the body fit, trackerd.track.bodyfit)."""
         states = np.atleast_2d(np.asarray(states, dtype=np.float32))
         bodies = np.atleast_2d(np.asarray(bodies, dtype=np.float32))
         n = states.shape[0]
@@ -568,10 +578,39 @@ class SwarmEngine:
         rows[:n] = bodies
         self._write(self.body, rows)
         try:
-            f, _, _, iou = self.evaluate_states(states)
+            f, _, _, iou = self.evaluate_states(states, staged=staged)
         finally:
             self._write(self.body, self.body_rows)
         return f, iou
+
+    def _slot(self, slot: int) -> tuple[int, int, int]:
+        if not 0 <= slot < self.kept_slots:
+            raise ValueError(f"kept-observation slot {slot}: expected 0..{self.kept_slots - 1}")
+        C, H, W = self.C, self.height, self.width
+        return C * H * W, C, self.image.size
+
+    def keep_observations(self, slot: int) -> None:
+        """The observations the last frame was scored on (host or device path) into ``slot``,
+        device-to-device: the body fit's window without a copy to the host."""
+        n, c, ni = self._slot(slot)
+        s = self.stream
+        wp.copy(self.kept_sil, self.sil, dest_offset=slot * n, count=n, stream=s)
+        wp.copy(self.kept_dist, self.dist, dest_offset=slot * n, count=n, stream=s)
+        wp.copy(self.kept_valid, self.cam_valid, dest_offset=slot * c, count=c, stream=s)
+        if self.use_appearance:
+            wp.copy(self.kept_image, self.image, dest_offset=slot * ni, count=ni, stream=s)
+
+    def load_kept(self, slot: int) -> None:
+        """The observations kept in ``slot`` become the current ones (for
+        ``evaluate_bodies(..., staged=False)``; the next frame sets its own)."""
+        n, c, ni = self._slot(slot)
+        s = self.stream
+        wp.copy(self.sil, self.kept_sil, src_offset=slot * n, count=n, stream=s)
+        wp.copy(self.dist, self.kept_dist, src_offset=slot * n, count=n, stream=s)
+        wp.copy(self.cam_valid, self.kept_valid, src_offset=slot * c, count=c, stream=s)
+        if self.use_appearance:
+            wp.copy(self.image, self.kept_image, src_offset=slot * ni, count=ni, stream=s)
+        self._prepare_observation()
 
     def projected(self, depth: bool = False):
         """(quads (P, C, 11, 4, 2), ok (P, C, 11)) of the last evaluation, with ``depth`` also the

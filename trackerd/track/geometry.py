@@ -148,8 +148,8 @@ def _cover(q: np.ndarray, ok, z: np.ndarray, s: int, pt: np.ndarray, zs) -> tupl
 
 
 # Appearance term (kernels/fitness.py appearance_fitness): each sampled cone is sampled on a grid
-# inside its trapezoid; a sample the camera sees (no nearer cone covers it) scores by how close the
-# pixel's chromaticity is to the cone's colour, one it does not see APPEAR_HIDDEN.
+# inside its trapezoid; a sample the camera sees (no nearer cone covers it) on the silhouette scores
+# by how close the pixel's chromaticity is to the cone's colour, any other APPEAR_HIDDEN.
 APPEAR_ACROSS = (-0.5, 0.0, 0.5)   # across the cone, in half-widths from the axis
 
 

@@ -94,14 +94,16 @@ def fitness(state, body: BodyDims, cameras: list[Camera], silhouettes, distances
     return F, cam_fit, counts, cam_iou
 
 
-APPEAR_HIDDEN = 0.5                # the score of a sample the camera does not see
+APPEAR_HIDDEN = 0.5                # the score of a sample the camera does not see, or off the silhouette
 
 
-def appearance_score(quads, ok, depth, chroma, models, along: int, tau: float, cone_mask: int = ALL_CONES):
+def appearance_score(quads, ok, depth, chroma, silhouette, models, along: int, tau: float,
+                     cone_mask: int = ALL_CONES):
     """f3 of one particle in one camera: over the samples of the cones in ``cone_mask``, the mean of
-    exp(-|chroma - colour|^2 / tau^2) with the cone's colour where the camera sees the sample and
-    APPEAR_HIDDEN where it does not (1 when ``cone_mask`` samples no cone). ``chroma`` (H, W, 3)
-    the camera's :func:`chromaticity`, ``models`` (11, 3) the cones' colours."""
+    exp(-|chroma - colour|^2 / tau^2) with the cone's colour where the camera sees the sample on the
+    silhouette and APPEAR_HIDDEN where it does not see it or the sample is off the silhouette (1 when
+    ``cone_mask`` samples no cone). ``chroma`` (H, W, 3) the camera's :func:`chromaticity`,
+    ``silhouette`` (H, W) its foreground, ``models`` (11, 3) the cones' colours."""
     h, w = chroma.shape[:2]
     pts = appearance_points(quads, along)
     t = side_t(along)
@@ -113,7 +115,7 @@ def appearance_score(quads, ok, depth, chroma, models, along: int, tau: float, c
         for k in range(along):
             for j in range(len(APPEAR_ACROSS)):
                 px = appearance_visible(quads, ok, depth, s, t[k], pts[s, k, j], w, h)
-                if px is None:
+                if px is None or not silhouette[px[1], px[0]]:
                     total += APPEAR_HIDDEN
                 else:
                     d = chroma[px[1], px[0]] - cols[s]

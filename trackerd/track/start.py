@@ -124,7 +124,7 @@ class AutomaticStart:
         self.config = config.replace(particles=a.init_particles, iterations=a.init_iterations, schedule="flat",
                                      advanced=dict(adaptive_spread=0.0, wide_every=0, trunk_coupling=0.0,
                                                    pose_prior={}, limb_reset_every=0, forearm_reset_every=0,
-                                                   appearance=0.0))
+                                                   appearance=0.0, body_fit_rounds=0))
         self.advanced = a
         self.device = device
         self._engine: SwarmEngine | None = None

@@ -242,7 +242,7 @@ class Tracker:
         if status == "tracking":
             if self.config.advanced.appearance_update > 0:
                 self.learn_appearance(state, observations)
-            self._collect_for_fit(frame, state, lambda: (sils, dists, valid, images))
+            self._collect_for_fit(frame, state)
         return self._masked(frame, res, valid, status, t0)
 
     def _judge(self, frame: int, res, state) -> tuple[str, bool]:
@@ -263,12 +263,11 @@ class Tracker:
             res.state = np.nan_to_num(held if held is not None else state)
         return "lost", bad
 
-    def _collect_for_fit(self, frame, state, maps) -> None:
-        """Put every ``body_fit_spacing``-th tracked frame into the window; a full window starts a fit,
-        which then goes on ``body_fit_slice`` launches a frame (all at once with 0); the fit's steps
-        replace the engine's maps, and the next frame sets its own. ``maps()`` gives the frame's
-        (silhouettes, distances, valid, images), asked for only when the frame goes into the window
-        (the device path copies them to the host then only)."""
+    def _collect_for_fit(self, frame, state) -> None:
+        """Put every ``body_fit_spacing``-th tracked frame into the window (the observations it was
+        just scored on stay on the device: SwarmEngine.keep_observations); a full window starts a
+        fit, which then goes on ``body_fit_slice`` launches a frame (all at once with 0); the fit's
+        steps replace the engine's maps, and the next frame sets its own."""
         a = self.config.advanced
         if self.body_mode == "fixed" or self.fits_done >= a.body_fit_rounds:
             return
@@ -276,10 +275,9 @@ class Tracker:
             self._tracked += 1
             if self._tracked % a.body_fit_spacing:
                 return
-            sils, dists, valid, images = maps()
-            self._window.append(FitFrame(np.array(state, np.float64), [np.array(m) for m in sils],
-                                         [np.array(m) for m in dists], np.array(valid),
-                                         [None if m is None else np.array(m) for m in images]))
+            slot = len(self._window)
+            self.engine.keep_observations(slot)
+            self._window.append(FitFrame(np.array(state, np.float64), slot=slot))
             if len(self._window) < a.body_fit_window:
                 return
             self._fit = fit_steps(self.engine, self.body, self._window, rng=self.fit_rng,
@@ -320,8 +318,8 @@ class Tracker:
 
     def _step_device(self, maps, observations, frame: int, t0: float) -> PoseEstimate:
         """A tracking frame on the device path: the graph wraps the heading, computes the output
-        joints and follows the colours (kernels/output.py); the host only judges the track (and
-        copies the maps of the frames the body fit's window takes)."""
+        joints and follows the colours (kernels/output.py); the host only judges the track (the body
+        fit's window keeps its frames on the device)."""
         self.engine.set_device_observations(maps)
         res = self.engine.run_frame()
         valid = res.valid
@@ -334,7 +332,7 @@ class Tracker:
         if bad:
             joints = None               # not the graph's pose: the host's forward kinematics
         elif status == "tracking":
-            self._collect_for_fit(frame, state, lambda: self._obs_arrays(observations))
+            self._collect_for_fit(frame, state)
             if self._new_body:
                 joints = None           # the fit changed the body: the joints of the new one, as on the host
         return self._masked(frame, res, valid, status, t0, joints=joints)

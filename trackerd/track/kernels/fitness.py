@@ -398,8 +398,10 @@ def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype
 # Appearance term (optional, tracker.advanced.appearance > 0): each sampled cone (models[s][3] > 0) is
 # sampled on a grid inside its trapezoid, ``along`` points on the axis parameter t in [0.1, 0.9]
 # times three across it. A sample the camera sees (in the image, no cone whose axis is over
-# INNER_MARGIN nearer covers it) scores exp(-|chromaticity - colour|^2 / tau^2) with the cone's
-# colour, one it does not see APPEAR_HIDDEN. f3 is their mean (a stage that samples no cone: no
+# INNER_MARGIN nearer covers it) on the silhouette scores exp(-|chromaticity - colour|^2 / tau^2)
+# with the cone's colour; one it does not see, or one off the silhouette, APPEAR_HIDDEN: the colour
+# judges only the person's pixels, so a wall of the cone's colour (skin against a pink wall) does
+# not pull the cone off the person, where the silhouette terms alone judge it. f3 is their mean (a stage that samples no cone: no
 # change) and the camera's fitness becomes 1 - f1^w1 f2^w2 f3^w3. A cone shown over pixels of
 # another colour scores low, and so does a cone that hides another where the image shows that
 # one's colour. Numpy reference: trackerd.track.reference.appearance_score.
@@ -417,10 +419,10 @@ def appearance_score(b: float, g: float, r: float, m: wp.vec4, tau: float) -> fl
 @wp.func
 def model_sample(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
                  quad_z: wp.array3d(dtype=wp.vec2), image: wp.array4d(dtype=wp.uint8),
-                 models: wp.array(dtype=wp.vec4), p: int, c: int, i: int, along: int,
-                 tau: float) -> wp.vec2:
+                 sil: wp.array3d(dtype=wp.uint8), models: wp.array(dtype=wp.vec4), p: int, c: int, i: int,
+                 along: int, tau: float) -> wp.vec2:
     """(1, score) for sample i = (s * along + k) * 3 + j of a sampled cone s (score APPEAR_HIDDEN
-    where the camera does not see it), (0, 0) for a cone not sampled."""
+    where the camera does not see it or it is off the silhouette), (0, 0) for a cone not sampled."""
     per = along * 3
     s = i // per
     k = (i - s * per) // 3
@@ -444,23 +446,24 @@ def model_sample(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.v
             v = int(wp.floor(pt[1] + 0.5))
             if u >= 0 and v >= 0 and u < image.shape[2] and v < image.shape[1]:
                 if cover(quads, quad_y, quad_z, p, c, s, t, pt)[1] == 0:
-                    out = wp.vec2(1.0, appearance_score(float(image[c, v, u, 0]), float(image[c, v, u, 1]),
-                                                        float(image[c, v, u, 2]), m, tau))
+                    if sil[c, v, u] != wp.uint8(0):
+                        out = wp.vec2(1.0, appearance_score(float(image[c, v, u, 0]), float(image[c, v, u, 1]),
+                                                            float(image[c, v, u, 2]), m, tau))
     return out
 
 
 @wp.kernel
 def appearance_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype=wp.vec2),
                        quad_z: wp.array3d(dtype=wp.vec2), image: wp.array4d(dtype=wp.uint8),
-                       models: wp.array(dtype=wp.vec4), along: int, tau: float, w3: float,
-                       cam_fit: wp.array2d(dtype=float)):
+                       sil: wp.array3d(dtype=wp.uint8), models: wp.array(dtype=wp.vec4), along: int, tau: float,
+                       w3: float, cam_fit: wp.array2d(dtype=float)):
     """A block per (particle, camera) (launch_tiled, dim [P, C]): its threads take the samples in
     turn, a tile sum reduces them, and thread 0 folds f3^w3 into the camera's fitness (run after
     rasterize_fitness; a stage that samples no cone leaves it as it is)."""
     p, c, lane = wp.tid()
     acc = wp.vec2(0.0, 0.0)
     for i in range(lane, NSEG * along * 3, wp.block_dim()):
-        acc += model_sample(quads, quad_y, quad_z, image, models, p, c, i, along, tau)
+        acc += model_sample(quads, quad_y, quad_z, image, sil, models, p, c, i, along, tau)
     total = wp.tile_sum(wp.tile(acc, preserve_type=True))
     if lane == 0:
         t = total[0]
