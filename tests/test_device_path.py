@@ -203,7 +203,7 @@ def test_replay_processing_device_option(tiny_rec, tmp_path):
 
 def test_body_fit_on_the_device_path(rec):
     """The body fit's window takes the maps of every body_fit_spacing-th tracked frame: on the device
-    path only those frames are copied to the host, and the fit runs as on the host path."""
+    path they stay on the device (no tracked frame's maps are copied to the host), and the fit runs."""
     cams = tracking_cameras(rec, SIZE)
     cfg = tracker_config(tiny_tracker(3), body_fit_rounds=1, body_fit_window=2, body_fit_spacing=1,
                          body_fit_population=8, body_fit_generations=1)
@@ -221,5 +221,5 @@ def test_body_fit_on_the_device_path(rec):
             assert np.abs(est.joints - forward_kinematics(est.state, dev.body).joints).max() < 1e-5
         dp.release(od.maps)
     assert dev.fits_done == 1
-    # the window's two frames were copied, later frames were not
-    assert loaded[:2] == [True, True] and not any(loaded[2:])
+    # the window's frames were kept on the device, no tracked frame went to the host
+    assert len(loaded) >= 3 and not any(loaded)
