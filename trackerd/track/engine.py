@@ -583,33 +583,27 @@ class SwarmEngine:
             self._write(self.body, self.body_rows)
         return f, iou
 
-    def _slot(self, slot: int) -> tuple[int, int, int]:
+    def _kept_pairs(self, slot: int):
+        """(kept array, current array, elements per slot) of the observations a slot holds."""
         if not 0 <= slot < self.kept_slots:
             raise ValueError(f"kept-observation slot {slot}: expected 0..{self.kept_slots - 1}")
-        C, H, W = self.C, self.height, self.width
-        return C * H * W, C, self.image.size
+        n = self.C * self.height * self.width
+        pairs = [(self.kept_sil, self.sil, n), (self.kept_dist, self.dist, n), (self.kept_valid, self.cam_valid, self.C)]
+        if self.use_appearance:
+            pairs.append((self.kept_image, self.image, self.image.size))
+        return pairs
 
     def keep_observations(self, slot: int) -> None:
         """The observations the last frame was scored on (host or device path) into ``slot``,
         device-to-device: the body fit's window without a copy to the host."""
-        n, c, ni = self._slot(slot)
-        s = self.stream
-        wp.copy(self.kept_sil, self.sil, dest_offset=slot * n, count=n, stream=s)
-        wp.copy(self.kept_dist, self.dist, dest_offset=slot * n, count=n, stream=s)
-        wp.copy(self.kept_valid, self.cam_valid, dest_offset=slot * c, count=c, stream=s)
-        if self.use_appearance:
-            wp.copy(self.kept_image, self.image, dest_offset=slot * ni, count=ni, stream=s)
+        for kept, cur, n in self._kept_pairs(slot):
+            wp.copy(kept, cur, dest_offset=slot * n, count=n, stream=self.stream)
 
     def load_kept(self, slot: int) -> None:
         """The observations kept in ``slot`` become the current ones (for
         ``evaluate_bodies(..., staged=False)``; the next frame sets its own)."""
-        n, c, ni = self._slot(slot)
-        s = self.stream
-        wp.copy(self.sil, self.kept_sil, src_offset=slot * n, count=n, stream=s)
-        wp.copy(self.dist, self.kept_dist, src_offset=slot * n, count=n, stream=s)
-        wp.copy(self.cam_valid, self.kept_valid, src_offset=slot * c, count=c, stream=s)
-        if self.use_appearance:
-            wp.copy(self.image, self.kept_image, src_offset=slot * ni, count=ni, stream=s)
+        for kept, cur, n in self._kept_pairs(slot):
+            wp.copy(cur, kept, src_offset=slot * n, count=n, stream=self.stream)
         self._prepare_observation()
 
     def projected(self, depth: bool = False):
