@@ -111,7 +111,7 @@ class AdvancedConfig(Struct, forbid_unknown_fields=True, kw_only=True):
     inner_edges: EveryNth = 8
     """Edge samples per side of an arm cone in front of another cone (needs edges inside the
     silhouette: processing edge_method silhouette+canny); 0: off."""
-    appearance: NonNegative = 0.3
+    appearance: NonNegative = 0.15
     """Exponent of the appearance term f3 (each cone's colour); 0: off (the paper's fitness)."""
     appearance_samples: Count = 8
     """Sample points along each cone (times 3 across)."""
