@@ -401,10 +401,10 @@ def rasterize_fitness(quads: wp.array4d(dtype=wp.vec2), quad_y: wp.array3d(dtype
 # INNER_MARGIN nearer covers it) on the silhouette scores exp(-|chromaticity - colour|^2 / tau^2)
 # with the cone's colour; one it does not see, or one off the silhouette, APPEAR_HIDDEN: the colour
 # judges only the person's pixels, so a wall of the cone's colour (skin against a pink wall) does
-# not pull the cone off the person, where the silhouette terms alone judge it. f3 is their mean (a stage that samples no cone: no
-# change) and the camera's fitness becomes 1 - f1^w1 f2^w2 f3^w3. A cone shown over pixels of
-# another colour scores low, and so does a cone that hides another where the image shows that
-# one's colour. Numpy reference: trackerd.track.reference.appearance_score.
+# not pull the cone off the person, where the silhouette terms alone judge it. f3 is their mean (a
+# stage that samples no cone: no change) and the camera's fitness becomes 1 - f1^w1 f2^w2 f3^w3. A
+# cone shown over pixels of another colour scores low, and so does a cone that hides another where
+# the image shows that one's colour. Numpy reference: trackerd.track.reference.appearance_score.
 APPEAR_EPS = wp.constant(10.0)
 APPEAR_HIDDEN = wp.constant(0.5)
 
