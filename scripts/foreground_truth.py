@@ -30,7 +30,6 @@ def scores(folder: str, every: int, frames: int | None, extra: dict) -> dict:
     rec = Recording.open(folder)
     masks = read_masks(rec.root)
     proc = ProcessingConfig.from_dict({"tracking_size": default_tracking_size(rec), **extra}, source="--processing")
-    inter = truth = found = union = 0
     rows = []
     for idx, _, obs, _ in recording_observations(rec, proc, 0, frames):
         if idx % every:
@@ -42,7 +41,6 @@ def scores(folder: str, every: int, frames: int | None, extra: dict) -> dict:
             s = o.silhouette > 0
             i, g, f, u = int((s & m).sum()), int(m.sum()), int(s.sum()), int((s | m).sum())
             rows.append((i / max(g, 1), i / max(f, 1), i / max(u, 1)))
-            inter, truth, found, union = inter + i, truth + g, found + f, union + u
     r = np.array(rows).mean(axis=0) if rows else np.zeros(3)
     return {"recording": str(folder), "views": len(rows), "recall": round(float(r[0]), 4),
             "precision": round(float(r[1]), 4), "iou": round(float(r[2]), 4)}

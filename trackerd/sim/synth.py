@@ -62,8 +62,8 @@ from trackerd.sim.sinks import VideoSink, mp4v_works
 from trackerd.sim.subject import SUBJECTS, Subject, SubjectSpec, build_subject, measurements, subject_preset
 from trackerd.sim.surface import DressedSubject
 
-__all__ = ["MASKS_FILE", "read_masks", "CMU_CREDIT", "BODY_RENDERERS", "VOLUME_CENTRE", "make_rig", "Room", "BodyRenderer", "ShadowCaster",
-           "Palette", "SynthResult", "synthesize", "render_frame"]
+__all__ = ["MASKS_FILE", "read_masks", "CMU_CREDIT", "BODY_RENDERERS", "VOLUME_CENTRE", "make_rig", "Room",
+           "BodyRenderer", "ShadowCaster", "Palette", "SynthResult", "synthesize", "render_frame"]
 
 log = logging.getLogger(__name__)
 
@@ -395,7 +395,7 @@ def synthesize(motion: str | Path, out: str | Path, *, cameras: int = 4, size: t
                 media[entry["name"]] = next(iter(m))
             os.replace(gt_tmp, out / "ground_truth.jsonl")
             if packed is not None:
-                tmp = out / "masks.tmp.npz"
+                tmp = out / MASKS_FILE.replace(".npz", ".tmp.npz")
                 np.savez_compressed(tmp, size=np.array([width, height]),
                                     **{cam.name: np.stack(p) for cam, p in zip(rig, packed)})
                 os.replace(tmp, out / MASKS_FILE)
